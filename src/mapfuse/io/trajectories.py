@@ -1,0 +1,137 @@
+"""Trajectory readers and writers: TUM, KITTI poses, EuRoC ground-truth CSV.
+
+TUM:   ``t tx ty tz qx qy qz qw`` (quaternion order xyzw), seconds.
+KITTI: 12 numbers per line, row-major 3x4 [R|t]; no stamps (index, or a times file).
+EuRoC: ``timestamp[ns], px, py, pz, qw, qx, qy, qz, ...`` (quaternion order wxyz).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mapfuse.errors import FileFormatError
+from mapfuse.io.atomic import write_text
+from mapfuse.trajectory import Trajectory
+
+TRAJECTORY_FORMATS = ("tum", "kitti", "euroc")
+
+
+def trajectory_format(path: str | Path, fmt: str | None = None) -> str:
+    if fmt:
+        fmt = fmt.lower()
+        if fmt not in TRAJECTORY_FORMATS:
+            raise FileFormatError(f"unknown trajectory format {fmt!r}; known: {', '.join(TRAJECTORY_FORMATS)}")
+        return fmt
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext == ".tum":
+        return "tum"
+    if ext == ".kitti":
+        return "kitti"
+    if ext == ".csv":
+        return "euroc"
+    if ext == ".txt":
+        # a TUM line has 8 numbers, a KITTI line 12: decide from the first data line
+        for line in _lines(path):
+            n = len(line[1].replace(",", " ").split())
+            if n == 8:
+                return "tum"
+            if n == 12:
+                return "kitti"
+            raise FileFormatError(f"{path}:{line[0]}: {n} columns; TUM needs 8, KITTI 12 (use --format)")
+        raise FileFormatError(f"{path}: empty trajectory file")
+    raise FileFormatError(f"{path}: cannot tell the trajectory format from {ext!r}; pass a format (tum, kitti, euroc)")
+
+
+def _lines(path: Path):
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise FileFormatError(f"{path}: no such file") from None
+    except UnicodeDecodeError:
+        raise FileFormatError(f"{path}: not a text file") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if s and not s.startswith("#") and not s.startswith("%"):
+            yield lineno, s
+
+
+def _table(path: Path, width: int | tuple[int, int], delimiter: str | None = None) -> np.ndarray:
+    lo, hi = (width, width) if isinstance(width, int) else width
+    rows = []
+    for lineno, s in _lines(path):
+        parts = s.split(delimiter) if delimiter else s.split()
+        if not lo <= len(parts) <= hi:
+            expect = str(lo) if lo == hi else f"{lo}..{hi}"
+            raise FileFormatError(f"{path}:{lineno}: {len(parts)} columns, expected {expect}")
+        try:
+            rows.append([float(p) for p in parts[:lo]])
+        except ValueError:
+            raise FileFormatError(f"{path}:{lineno}: non-numeric value in {s[:60]!r}") from None
+    if not rows:
+        raise FileFormatError(f"{path}: no poses")
+    table = np.array(rows, dtype=np.float64)
+    if not np.all(np.isfinite(table)):
+        bad = int(np.argmax(~np.all(np.isfinite(table), axis=1)))
+        raise FileFormatError(f"{path}: non-finite value in pose {bad}")
+    return table
+
+
+def read_trajectory(path: str | Path, fmt: str | None = None, timestamps: np.ndarray | None = None) -> Trajectory:
+    """Read a trajectory; ``timestamps`` gives KITTI poses their times (index otherwise)."""
+    path = Path(path)
+    fmt = trajectory_format(path, fmt)
+    if fmt == "tum":
+        table = _table(path, 8)
+        traj = Trajectory.from_positions_quats(table[:, 0], table[:, 1:4], table[:, 4:8], order="xyzw")
+    elif fmt == "kitti":
+        table = _table(path, 12)
+        poses = np.tile(np.eye(4), (len(table), 1, 1))
+        poses[:, :3, :] = table.reshape(-1, 3, 4)
+        stamps = np.arange(len(table), dtype=float) if timestamps is None else np.asarray(timestamps, float)
+        if len(stamps) != len(poses):
+            raise FileFormatError(f"{path}: {len(poses)} poses but {len(stamps)} timestamps")
+        traj = Trajectory(stamps, poses)
+    else:
+        table = _table(path, (8, 64), delimiter=",")
+        traj = Trajectory.from_positions_quats(table[:, 0] * 1e-9, table[:, 1:4], table[:, 4:8], order="wxyz")
+    try:
+        traj.check_monotonic()
+    except Exception as exc:
+        raise FileFormatError(f"{path}: {exc}") from None
+    return traj
+
+
+def _num(v: float) -> str:
+    return repr(float(v))
+
+
+def write_trajectory(path: str | Path, traj: Trajectory, fmt: str | None = None) -> None:
+    """Write atomically with full float64 precision."""
+    path = Path(path)
+    fmt = trajectory_format(path, fmt) if fmt or path.suffix.lower() in (".tum", ".kitti", ".csv") else "tum"
+    if fmt == "tum":
+        q = traj.quaternions("xyzw")
+        rows = np.column_stack([traj.timestamps, traj.positions, q])
+        text = "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(" ".join(_num(v) for v in r) for r in rows)
+    elif fmt == "kitti":
+        rows = traj.poses[:, :3, :].reshape(len(traj), 12)
+        text = "\n".join(" ".join(_num(v) for v in r) for r in rows)
+    else:
+        q = traj.quaternions("wxyz")
+        stamps = np.round(traj.timestamps * 1e9).astype(np.int64)
+        lines = ["#timestamp [ns],p_x [m],p_y [m],p_z [m],q_w [],q_x [],q_y [],q_z []"]
+        for s, p, qq in zip(stamps, traj.positions, q):
+            lines.append(",".join([str(int(s))] + [_num(v) for v in (*p, *qq)]))
+        text = "\n".join(lines)
+    write_text(path, text + "\n")
+
+
+def quaternion_order_of(fmt: str) -> str:
+    """The quaternion order a trajectory format stores."""
+    return {"tum": "xyzw", "euroc": "wxyz"}.get(fmt, "none")
+
+
+__all__ = ["read_trajectory", "write_trajectory", "trajectory_format", "TRAJECTORY_FORMATS"]

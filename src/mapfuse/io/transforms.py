@@ -1,0 +1,34 @@
+"""4x4 transform text files (whitespace separated, 16 numbers or 12 for a 3x4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mapfuse import transforms as tf
+from mapfuse.errors import FileFormatError
+from mapfuse.io.atomic import write_text
+
+
+def read_transform(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    try:
+        values = np.array(path.read_text().split(), dtype=float)
+    except FileNotFoundError:
+        raise FileFormatError(f"{path}: no such file") from None
+    except ValueError as exc:
+        raise FileFormatError(f"{path}: not a numeric transform ({exc})") from None
+    if values.size == 12:
+        values = np.concatenate([values, [0, 0, 0, 1]])
+    if values.size != 16:
+        raise FileFormatError(f"{path}: expected 16 (4x4) or 12 (3x4) numbers, found {values.size}")
+    T = values.reshape(4, 4)
+    if not tf.is_valid_transform(T):
+        raise FileFormatError(f"{path}: not a valid SE(3)/Sim(3) transform")
+    return T
+
+
+def write_transform(path: str | Path, T: np.ndarray) -> None:
+    rows = "\n".join(" ".join(repr(float(v)) for v in row) for row in np.asarray(T))
+    write_text(path, rows + "\n")

@@ -1,0 +1,115 @@
+"""Neighbourhoods, normals and covariances (k-NN or radius), on small_gicp's KD-tree.
+
+Points are centred before they reach the tree so that projected coordinates (1e5..1e7) keep their
+precision; callers get results in their own frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import small_gicp
+from scipy.spatial import cKDTree
+
+from mapfuse.errors import InputError
+
+NUM_THREADS = 2
+
+
+class NeighborIndex:
+    """KD-tree over centred points; queries accept points in the original frame."""
+
+    def __init__(self, points: np.ndarray, num_threads: int = NUM_THREADS):
+        points = np.asarray(points, dtype=np.float64)
+        if len(points) == 0:
+            raise InputError("cannot build a neighbour index on an empty cloud")
+        self.offset = points.mean(axis=0)
+        self.num_threads = num_threads
+        self._tree = small_gicp.KdTree(points - self.offset, num_threads)
+        self.size = len(points)
+
+    def nearest(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Index and squared distance of the nearest indexed point for each query point."""
+        idx, d2 = self._tree.batch_knn_search(np.asarray(query, float) - self.offset, 1, self.num_threads)
+        return idx[:, 0].astype(np.int64), d2[:, 0]
+
+    def knn(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if k > self.size:
+            raise InputError(f"need at least {k} points for {k}-NN, cloud has {self.size}")
+        idx, d2 = self._tree.batch_knn_search(np.asarray(query, float) - self.offset, k, self.num_threads)
+        return idx.astype(np.int64), d2
+
+
+def mean_spacing(points: np.ndarray, sample: int = 5000, seed: int = 0) -> float:
+    """Mean nearest-neighbour distance (the cloud 'resolution'), on a sample for large clouds."""
+    points = np.asarray(points, float)
+    if len(points) < 2:
+        raise InputError("resolution needs at least 2 points")
+    index = NeighborIndex(points)
+    q = points if len(points) <= sample else points[np.random.default_rng(seed).choice(len(points), sample, replace=False)]
+    _, d2 = index.knn(q, 2)
+    return float(np.sqrt(d2[:, 1]).mean())
+
+
+def local_covariances(points: np.ndarray, k: int = 20, radius: float | None = None,
+                      index: NeighborIndex | None = None) -> np.ndarray:
+    """Per-point 3x3 sample covariance of the k nearest neighbours (or of those within ``radius``)."""
+    points = np.asarray(points, float)
+    n = len(points)
+    if n < max(3, k if radius is None else 3):
+        raise InputError(f"need at least {max(3, k)} points to estimate normals/covariances, cloud has {n}")
+    if radius is not None:
+        centred = points - points.mean(axis=0)
+        tree = cKDTree(centred)
+        pairs = tree.query_pairs(radius, output_type="ndarray")
+        i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+        j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+        cnt = np.bincount(i, minlength=n).astype(float)
+        q = centred[j]
+        s1 = np.zeros((n, 3))
+        np.add.at(s1, i, q)
+        s2 = np.zeros((n, 9))
+        np.add.at(s2, i, (q[:, :, None] * q[:, None, :]).reshape(-1, 9))
+        mean = s1 / cnt[:, None]
+        cov = s2.reshape(n, 3, 3) / cnt[:, None, None] - mean[:, :, None] * mean[:, None, :]
+        cov[cnt < 3] = np.eye(3) * radius * radius
+        return cov
+    index = index or NeighborIndex(points)
+    idx, _ = index.knn(points, k)
+    nb = points[idx] - points[:, None, :]  # relative coordinates: precise for large offsets
+    mean = nb.mean(axis=1)
+    d = nb - mean[:, None, :]
+    return np.einsum("nki,nkj->nij", d, d) / k
+
+
+def normals_from_covariances(covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (smallest-eigenvalue eigenvectors) and surface variation l0/(l0+l1+l2)."""
+    w, v = np.linalg.eigh(covs)
+    normals = v[:, :, 0]
+    curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-300)
+    return normals, curvature
+
+
+def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray | None) -> np.ndarray:
+    """Flip normals toward a sensor origin when one is known (else toward the cloud's outside)."""
+    if viewpoint is None:
+        viewpoint = points.mean(axis=0)
+        flip = np.einsum("ij,ij->i", normals, points - viewpoint) < 0  # point away from the centroid
+    else:
+        flip = np.einsum("ij,ij->i", normals, np.asarray(viewpoint, float) - points) < 0
+    out = normals.copy()
+    out[flip] *= -1
+    return out
+
+
+def estimate_normals(points: np.ndarray, k: int = 20, radius: float | None = None,
+                     viewpoint: np.ndarray | None = None) -> np.ndarray:
+    normals, _ = normals_from_covariances(local_covariances(points, k=k, radius=radius))
+    return orient_normals(np.asarray(points, float), normals, viewpoint)
+
+
+def plane_covariances(covs: np.ndarray, epsilon: float) -> np.ndarray:
+    """Q diag(1, 1, e) Q^T: the plane-shaped covariance of GICP (Segal) and FGICP (digital-twin Eq. 6)."""
+    _, v = np.linalg.eigh(covs)
+    # eigh sorts ascending: column 0 is the normal; put e on it and 1 on the tangent directions
+    diag = np.array([epsilon, 1.0, 1.0])
+    return np.einsum("nij,j,nkj->nik", v, diag, v)
