@@ -61,13 +61,16 @@ class GlobalConfig:
     scale_range: tuple[float, float] = (0.01, 100.0)  # allowed |T| scale target/source
     scale_hypotheses: int = 9  # feature radii tried around the extent-ratio prior
     scale_hypothesis_span: float = 4.0  # hypotheses cover prior / span .. prior * span
-    max_correspondences: int = 3000
+    max_correspondences: int = 1500
     mutual_filter: bool = True
     ratio_test: float = 0.95  # Lowe ratio on the two best feature distances (1 disables)
     inlier_factor: float = 1.5  # consistency / inlier threshold = factor x target voxel
     min_consensus: int = 6
     min_fitness: float = 0.15  # fraction of source points near the target after alignment
+    min_coverage: float = 0.05  # fraction of target points near the aligned source
     max_points: int = 4000  # per cloud after downsampling (features are O(n k))
+    clique_seeds: int = 5  # greedy cliques grown per scale hypothesis
+    verify_candidates: int = 3  # candidates refined by ICP before choosing
     seed: int = 0
 
 

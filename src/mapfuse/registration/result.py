@@ -92,6 +92,7 @@ class GlobalResult:
     consensus: int
     num_correspondences: int
     fitness: float
+    coverage: float
     inlier_rmse: float
     trustworthy: bool
     reason: str
@@ -106,6 +107,7 @@ class GlobalResult:
             "consensus": self.consensus,
             "num_correspondences": self.num_correspondences,
             "fitness": self.fitness,
+            "coverage": self.coverage,
             "inlier_rmse": self.inlier_rmse,
             "trustworthy": self.trustworthy,
             "reason": self.reason,

@@ -1,0 +1,233 @@
+"""Global registration with no initial guess, across unknown scale.
+
+Pipeline: centre and normalise both clouds (RMS radius) to get a scale prior, then for a small set of
+scale hypotheses around it compute FPFH on the source at the hypothesised radius (feature radii scaled
+by the hypothesis, so matching features describe the same physical neighbourhood), match features,
+and keep the largest set of pairwise-consistent correspondences: two correspondences agree when the
+target distance equals scale x the source distance (a scale-invariant test once scale is bounded).
+A greedy maximum clique on that consistency graph, then Umeyama Sim(3) and truncated-least-squares
+re-estimation, gives each hypothesis a transform; the hypothesis with the best fitness wins.
+Why this choice: monocular maps only differ from the reference by a similarity, and the extent
+ratio is a usable prior up to the overlap fraction; scanning hypotheses in that band covers partial
+overlap while the clique test rejects > 95 % outlier matches without random sampling.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from mapfuse import transforms as tf
+from mapfuse.alignment import umeyama
+from mapfuse.cloud import PointCloud, as_points
+from mapfuse.errors import InputError, MapfuseError, RegistrationError
+from mapfuse.registration.config import GlobalConfig
+from mapfuse.registration.features import fpfh, match_features
+from mapfuse.registration.fine import voxel_downsample
+from mapfuse.registration.neighbors import NeighborIndex
+from mapfuse.registration.result import GlobalResult
+
+log = logging.getLogger(__name__)
+
+
+def _downsample_to(points: np.ndarray, voxel: float, max_points: int, seed: int) -> tuple[np.ndarray, float]:
+    down = voxel_downsample(points, voxel)
+    while len(down) > max_points:
+        voxel *= 1.25
+        down = voxel_downsample(points, voxel)
+    return down, voxel
+
+
+def _rms_radius(points: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
+
+
+def greedy_cliques(adjacency: np.ndarray, seeds: int = 5) -> list[np.ndarray]:
+    """Greedy cliques grown from the ``seeds`` highest-degree nodes, largest first.
+
+    Each step adds the candidate with the highest degree and intersects the candidate set with its
+    neighbours: O(K) per step, O(K x clique size) per seed.
+    """
+    if len(adjacency) == 0:
+        return []
+    degree = adjacency.sum(axis=1).astype(np.int64)
+    out = []
+    for seed in np.argsort(-degree)[:seeds]:
+        cand = adjacency[seed].copy()
+        clique = [int(seed)]
+        score = np.where(cand, degree, -1)
+        while True:
+            nxt = int(np.argmax(score))
+            if score[nxt] < 0:
+                break
+            clique.append(nxt)
+            cand &= adjacency[nxt]
+            score = np.where(cand, degree, -1)
+        out.append(np.array(clique, dtype=np.int64))
+    out.sort(key=len, reverse=True)
+    return out
+
+
+def _consistency(src: np.ndarray, tgt: np.ndarray, scale_lo: float, scale_hi: float, eps: float) -> np.ndarray:
+    """Pairwise scale-consistency: |p_i - p_j| in the target within [lo, hi] x the source distance (+- eps)."""
+    ls = np.linalg.norm(src[:, None, :] - src[None, :, :], axis=2)
+    lt = np.linalg.norm(tgt[:, None, :] - tgt[None, :, :], axis=2)
+    ok = (lt >= scale_lo * ls - eps) & (lt <= scale_hi * ls + eps)
+    np.fill_diagonal(ok, False)
+    return ok
+
+
+def _fit_clique(src, tgt, clique, eps, with_scale):
+    T = umeyama(src[clique], tgt[clique], with_scale=with_scale)
+    inliers = clique
+    for _ in range(5):  # truncated least squares: re-fit on every match within eps
+        r = np.linalg.norm(tf.apply(T, src) - tgt, axis=1)
+        new = np.nonzero(r <= eps)[0]
+        if len(new) < 3 or np.array_equal(new, inliers):
+            break
+        inliers = new
+        T = umeyama(src[inliers], tgt[inliers], with_scale=with_scale)
+    return T, inliers
+
+
+def robust_similarity(src: np.ndarray, tgt: np.ndarray, scale_guess: float, scale_band: float, eps: float,
+                      with_scale: bool, seeds: int = 5) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Candidate (T, inlier indices) from matched points with mostly-outlier correspondences, best first."""
+    if len(src) < 3:
+        return []
+    lo, hi = (scale_guess / scale_band, scale_guess * scale_band) if with_scale else (1.0, 1.0)
+    out = []
+    for clique in greedy_cliques(_consistency(src, tgt, lo, hi, 2 * eps), seeds):
+        if len(clique) < 3:
+            continue
+        if with_scale:  # tighter second pass with the clique's own scale
+            sc = tf.sim3_decompose(umeyama(src[clique], tgt[clique], with_scale=True))[0]
+            tight = greedy_cliques(_consistency(src, tgt, sc, sc, 2 * eps), 1)
+            if tight and len(tight[0]) >= max(3, 0.8 * len(clique)):
+                clique = tight[0]
+        out.append(_fit_clique(src, tgt, clique, eps, with_scale))
+    out.sort(key=lambda c: len(c[1]), reverse=True)
+    return out
+
+
+def _overlap(T, src_d, tgt_d, index_t, eps) -> tuple[float, float, float]:
+    """(fitness, coverage, rmse): source fraction near the target, target fraction near the moved source."""
+    moved = tf.apply(T, src_d)
+    _, d2 = index_t.nearest(moved)
+    within = d2 <= eps * eps
+    _, d2_back = NeighborIndex(moved).nearest(tgt_d)
+    rmse = float(np.sqrt(d2[within].mean())) if within.any() else float("inf")
+    return float(within.mean()), float((d2_back <= eps * eps).mean()), rmse
+
+
+def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
+    """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
+    at a tight threshold: coarse consensus alone cannot separate look-alike poses."""
+    from mapfuse.registration.fine import register
+
+    best, best_key = pool[0], None
+    for cand in pool:
+        try:
+            r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], voxel_size=0.0, with_scale=cfg.with_scale,
+                         max_correspondence_distance=2 * eps, max_iterations=15, k_neighbors=10)
+        except MapfuseError:  # a candidate that cannot be refined is simply not chosen
+            continue
+        if cfg.with_scale and not (cand["hyp"] / cand["band"] ** 2 <= r.scale <= cand["hyp"] * cand["band"] ** 2):
+            continue
+        fitness, coverage, rmse = _overlap(r.T_target_source, cand["src_d"], tgt_d, index_t, eps / 3.0)
+        key = (np.sqrt(fitness * coverage), cand["key"])
+        cand["verified_tight_overlap"] = key[0]
+        if best_key is None or key > best_key:
+            best_key = key
+            best = dict(cand, T=r.T_target_source)
+            best["fitness"], best["coverage"], best["rmse"] = _overlap(r.T_target_source, cand["src_d"], tgt_d,
+                                                                       index_t, eps)
+    return best
+
+
+def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
+                    config: GlobalConfig | None = None, **overrides) -> GlobalResult:
+    """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess."""
+    cfg = replace(config or GlobalConfig(), **overrides)
+    t0 = time.perf_counter()
+    src_all, tgt_all = as_points(source), as_points(target)
+    for name, pts in (("source", src_all), ("target", tgt_all)):
+        if len(pts) < 20:
+            raise InputError(f"{name} cloud has {len(pts)} points; global registration needs at least 20")
+    cs, ct = src_all.mean(axis=0), tgt_all.mean(axis=0)
+    src_c, tgt_c = src_all - cs, tgt_all - ct
+    rs, rt = _rms_radius(src_c), _rms_radius(tgt_c)
+    if rs <= 0 or rt <= 0:
+        raise InputError("a cloud has all its points at one location")
+    prior = rt / rs if cfg.with_scale else 1.0
+
+    vt = cfg.voxel_size or rt / 30.0
+    tgt_d, vt = _downsample_to(tgt_c, vt, cfg.max_points, cfg.seed)
+    if len(tgt_d) < 20:
+        raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
+    f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt)
+    index_t = NeighborIndex(tgt_d)
+    eps = cfg.inlier_factor * vt
+
+    if cfg.with_scale:
+        hyps = prior * cfg.scale_hypothesis_span ** np.linspace(-1, 1, cfg.scale_hypotheses)
+        lo, hi = cfg.scale_range
+        hyps = hyps[(hyps >= lo) & (hyps <= hi)]
+        if len(hyps) == 0:
+            raise InputError(f"the extent ratio {prior:.3g} lies outside scale_range {cfg.scale_range}")
+        band = cfg.scale_hypothesis_span ** (1.0 / max(cfg.scale_hypotheses - 1, 1)) * 1.05
+    else:
+        hyps, band = np.array([1.0]), 1.0
+
+    pool: list[dict] = []
+    report: list[dict] = []
+    for s_h in hyps:
+        try:
+            src_d, _ = _downsample_to(src_c, vt / s_h, cfg.max_points, cfg.seed)
+            if len(src_d) < 20:
+                continue
+            f_s = fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h)
+        except InputError as exc:
+            log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
+            continue
+        si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences)
+        if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
+            si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences)
+        for T, inl in robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds):
+            scale = tf.sim3_decompose(T)[0]
+            rep = {"scale_hypothesis": float(s_h), "consensus": int(len(inl)), "scale": float(scale),
+                   "matches": int(len(si))}
+            report.append(rep)
+            if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
+                rep["rejected"] = "scale left its hypothesis band"
+                continue
+            fitness, coverage, rmse = _overlap(T, src_d, tgt_d, index_t, eps)
+            rep.update(fitness=fitness, coverage=coverage)
+            pool.append({"T": T, "inliers": inl, "fitness": fitness, "coverage": coverage, "rmse": rmse,
+                         "matches": len(si), "hyp": float(s_h), "band": band, "src_d": src_d,
+                         "key": float(np.sqrt(fitness * coverage * len(inl)))})
+    if not pool:
+        raise RegistrationError("global registration found no consistent correspondences at any scale")
+    pool.sort(key=lambda c: c["key"], reverse=True)
+    best = _verify(pool[: cfg.verify_candidates], tgt_d, index_t, eps, cfg)
+    T_c, inl = best["T"], best["inliers"]
+    # back to the original frames: p_t = ct + T_c (p_s - cs)
+    T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
+    scale = tf.sim3_decompose(T)[0]
+    trustworthy, reason = True, "consensus and overlap above thresholds"
+    if len(inl) < cfg.min_consensus:
+        trustworthy, reason = False, f"consensus {len(inl)} below {cfg.min_consensus}"
+    elif best["fitness"] < cfg.min_fitness:
+        trustworthy, reason = False, f"fitness {best['fitness']:.3f} below {cfg.min_fitness}"
+    elif best["coverage"] < cfg.min_coverage:
+        trustworthy, reason = False, f"the source explains only {best['coverage']:.3f} of the target (min {cfg.min_coverage})"
+    elif cfg.with_scale and not (cfg.scale_range[0] <= scale <= cfg.scale_range[1]):
+        trustworthy, reason = False, f"scale {scale:.4g} outside {cfg.scale_range}"
+    return GlobalResult(
+        T_target_source=T, scale=scale, consensus=int(len(inl)), num_correspondences=int(best["matches"]),
+        fitness=best["fitness"], coverage=best["coverage"], inlier_rmse=best["rmse"], trustworthy=trustworthy,
+        reason=reason, time_s=time.perf_counter() - t0, voxel_size_target=float(vt), scale_hypotheses=report,
+    )
