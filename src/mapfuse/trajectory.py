@@ -50,10 +50,22 @@ class Trajectory:
     def quaternions(self, order: str) -> np.ndarray:
         return tf.matrix_to_quat(self.rotations, order)
 
-    def check_monotonic(self) -> None:
-        if len(self) > 1 and np.any(np.diff(self.timestamps) <= 0):
-            bad = int(np.argmax(np.diff(self.timestamps) <= 0)) + 1
-            raise InputError(f"timestamps are not strictly increasing (pose {bad})")
+    def check_monotonic(self, strict: bool = False) -> None:
+        """Raise when stamps go backwards (or repeat, when ``strict``)."""
+        d = np.diff(self.timestamps)
+        bad_mask = d <= 0 if strict else d < 0
+        if len(self) > 1 and np.any(bad_mask):
+            bad = int(np.argmax(bad_mask)) + 1
+            word = "strictly increasing" if strict else "non-decreasing"
+            raise InputError(f"timestamps are not {word} (pose {bad}: {self.timestamps[bad]!r} after "
+                             f"{self.timestamps[bad - 1]!r})")
+
+    def without_duplicate_stamps(self) -> Trajectory:
+        """Keep the first pose of each repeated timestamp (motion-capture files round stamps)."""
+        if len(self) < 2:
+            return self
+        keep = np.concatenate([[True], np.diff(self.timestamps) > 0])
+        return self if keep.all() else self.select(keep)
 
     def transformed(self, T_new_old: np.ndarray) -> Trajectory:
         """Re-express in another world frame via a similarity; poses stay SE(3).

@@ -287,7 +287,8 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
     converged, reason = False, "max iterations reached"
     for lvl, v in enumerate(levels):
         factor = (v / levels[-1]) if levels[-1] > 0 else 2 ** (len(levels) - 1 - lvl)
-        src_l, tgt_l = voxel_downsample(src_c, v), voxel_downsample(tgt_c, v)
+        # the voxel is in target units; the source may be in other units (a monocular map)
+        src_l, tgt_l = voxel_downsample(src_c, v / tf.sim3_decompose(T)[0]), voxel_downsample(tgt_c, v)
         need = cfg.k_neighbors if cfg.method != "p2p" else 1
         if cfg.method == "plane2plane" or cfg.method in ("gicp", "fgicp"):
             need = cfg.k_neighbors

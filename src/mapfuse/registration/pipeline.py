@@ -64,9 +64,13 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     if fcfg.voxel_size is None:
         fcfg = replace(fcfg, voxel_size=g.voxel_size_target / 2.0)
     if fcfg.max_correspondence_distance is None:
-        fcfg = replace(fcfg, max_correspondence_distance=3.0 * g.voxel_size_target)
+        # finest level; the pyramid widens it x2 per coarser level (4x at the top)
+        fcfg = replace(fcfg, max_correspondence_distance=1.0 * g.voxel_size_target)
     if fcfg.pyramid_levels == 1:
         fcfg = replace(fcfg, pyramid_levels=3)
+    if fcfg.kernel == "none":
+        # parts seen by one robot only (roofs from the air, facades from the street) must not pull
+        fcfg = replace(fcfg, kernel="cauchy", kernel_scale=fcfg.kernel_scale or g.voxel_size_target / 2.0)
 
     starts = [("global", g.T_target_source)]
     if init is not None:

@@ -1,0 +1,1 @@
+"""Command-line interface: thin layers that parse arguments, call one library function, write results."""

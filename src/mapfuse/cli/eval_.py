@@ -1,0 +1,83 @@
+"""`mapfuse eval GROUND_TRUTH ESTIMATE [ESTIMATE...]`: ATE/RPE, trueness and repeatability, spline distance."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+from pathlib import Path
+
+from mapfuse.cli.common import status, write_json
+from mapfuse.eval import ALIGNMENTS, ate, repeated_runs, rpe, spline_distance
+from mapfuse.io import TRAJECTORY_FORMATS, read_trajectory
+from mapfuse.io.atomic import write_text
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("eval", help="trajectory errors against a ground truth (one or many estimates)")
+    p.add_argument("ground_truth")
+    p.add_argument("estimates", nargs="+")
+    p.add_argument("--align", choices=ALIGNMENTS, default="se3")
+    p.add_argument("--align-first", type=int, help="fit the alignment on the first N matched poses only")
+    p.add_argument("--assoc", choices=("time", "interpolate", "index"), default="time")
+    p.add_argument("--max-dt", type=float, default=0.01, help="max timestamp difference for association [s]")
+    p.add_argument("--horizontal", action="store_true", help="headline numbers from x, y only")
+    p.add_argument("--rpe-delta", type=float, help="also compute RPE over this many frames")
+    p.add_argument("--spline", action="store_true", help="also the windowed distance to a ground-truth spline")
+    p.add_argument("--format", choices=TRAJECTORY_FORMATS, help="trajectory format when the extension does not tell")
+    p.add_argument("--gt-times", help="timestamps file for a KITTI ground truth (one per line)")
+    p.add_argument("-o", "--output", help="output folder for metrics.json, table.csv and plots")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    times = np.loadtxt(args.gt_times) if args.gt_times else None
+    gt = read_trajectory(args.ground_truth, args.format, timestamps=times)
+    ests = [read_trajectory(e, args.format, timestamps=times if args.assoc == "index" else None)
+            for e in args.estimates]
+    results = []
+    per = {}
+    for path, est in zip(args.estimates, ests):
+        r = ate(gt, est, align=args.align, assoc=args.assoc, max_dt=args.max_dt, align_first_n=args.align_first)
+        d = r.to_dict()
+        if args.rpe_delta:
+            d["rpe"] = rpe(gt, est, args.rpe_delta, "frames", args.assoc, args.max_dt)
+        if args.spline:
+            d["spline"] = spline_distance(gt, est.transformed(r.alignment))
+        per[path] = d
+        results.append((path, r))
+    key = "ate_horizontal" if args.horizontal else "ate"
+    out: dict = dict(per[args.estimates[0]]) if len(ests) == 1 else {"estimates": per}
+    if len(ests) > 1:
+        out["summary"] = repeated_runs(gt, ests, align=args.align, max_dt=args.max_dt)
+    header = ["estimate", "matched", "rmse_m", "mean_m", "median_m", "std_m", "min_m", "max_m", "scale"]
+    rows = [[p, r.matched_poses] + [getattr(r, "horizontal" if args.horizontal else "translation")[k]
+                                    for k in header[2:8]] + [r.scale] for p, r in results]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    print(f"{'estimate':40s} {'matched':>7s} {'rmse':>10s} {'mean':>10s} {'median':>10s} {'max':>10s}")
+    for row in rows:
+        print(f"{Path(row[0]).name[:40]:40s} {row[1]:7d} {row[2]:10.6f} {row[3]:10.6f} {row[4]:10.6f} {row[7]:10.6f}")
+    if len(ests) > 1:
+        s = out["summary"]
+        print(f"trueness rmse {s['trueness']['rmse_m']:.6f} m, repeatability mean {s['repeatability']['mean_m']:.6f} m, "
+              f"best/worst run rmse {s['best_run_rmse_m']:.6f}/{s['worst_run_rmse_m']:.6f} m")
+    if args.output:
+        from mapfuse.eval.plots import box_plot, error_over_time_plot, trajectory_error_plot
+
+        outdir = Path(args.output)
+        outdir.mkdir(parents=True, exist_ok=True)
+        write_json(outdir / "metrics.json", {**out, "headline": key})
+        write_text(outdir / "table.csv", buf.getvalue())
+        p0, r0 = results[0]
+        trajectory_error_plot(outdir / "trajectory_top_view.png", r0.reference_xyz, r0.estimate_xyz, r0.errors_m,
+                              Path(p0).name)
+        error_over_time_plot(outdir / "error_over_time.png",
+                             {Path(p).name: (r.timestamps, r.errors_m) for p, r in results})
+        box_plot(outdir / "error_box_plot.png", {Path(p).name: r.errors_m for p, r in results})
+        status(f"wrote results to {outdir}")
+    return 0

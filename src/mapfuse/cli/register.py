@@ -1,0 +1,82 @@
+"""`mapfuse register SOURCE TARGET`: fine registration, or global + fine with --global."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from mapfuse import transforms as tf
+from mapfuse.cli.common import status, write_json
+from mapfuse.errors import DegenerateGeometryError, RegistrationError
+from mapfuse.io import CLOUD_FORMATS, read_cloud, read_transform, write_cloud
+from mapfuse.registration import METHODS, FineConfig, GlobalConfig, register, register_coarse_to_fine
+from mapfuse.registration.kernels import KERNELS
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("register", help="register SOURCE onto TARGET (T_target_source)",
+                       description="Estimate T_target_source, which maps SOURCE points into the TARGET frame.")
+    p.add_argument("source")
+    p.add_argument("target")
+    p.add_argument("--method", choices=METHODS, default="gicp")
+    p.add_argument("--scale", action="store_true", help="estimate a similarity (Sim(3)) instead of SE(3)")
+    p.add_argument("--global", dest="use_global", action="store_true",
+                   help="no initial guess needed: global feature registration, then fine")
+    p.add_argument("--init", help="initial guess: text file with a 4x4 (or 3x4) T_target_source")
+    p.add_argument("--voxel", type=float, help="voxel size for downsampling (target units); 0 disables")
+    p.add_argument("--max-distance", type=float, help="maximum correspondence distance")
+    p.add_argument("--max-iterations", type=int, default=50)
+    p.add_argument("--kernel", choices=KERNELS, default="none")
+    p.add_argument("--kernel-scale", type=float)
+    p.add_argument("--pyramid", type=int, default=1, help="coarse-to-fine voxel pyramid levels")
+    p.add_argument("--format", choices=CLOUD_FORMATS, help="input format when the extension does not tell")
+    p.add_argument("--output-cloud", help="write the transformed source here")
+    p.add_argument("-o", "--output", help="write the result as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    src = read_cloud(args.source, args.format)
+    tgt = read_cloud(args.target, args.format)
+    status(f"source {len(src)} points, target {len(tgt)} points")
+    init = read_transform(args.init) if args.init else None
+    fine = FineConfig(method=args.method, with_scale=args.scale, voxel_size=args.voxel,
+                      max_correspondence_distance=args.max_distance, max_iterations=args.max_iterations,
+                      kernel=args.kernel, kernel_scale=args.kernel_scale, pyramid_levels=args.pyramid).validate()
+    if args.use_global:
+        res = register_coarse_to_fine(src, tgt, init=init, with_scale=args.scale, global_config=GlobalConfig(),
+                                      fine_config=fine)
+        out = res.to_dict()
+        fine_res = res.fine_result
+        if not res.trustworthy:
+            raise RegistrationError(f"registration unreliable: {res.reason}")
+        status(f"global: consensus {res.global_result.consensus}, fitness {res.global_result.fitness:.3f}, "
+               f"{res.global_result.time_s:.2f} s; chosen start: {res.chosen}")
+    else:
+        fine_res = register(src, tgt, init=init, config=fine)
+        out = fine_res.to_dict()
+        if fine_res.degenerate:
+            raise DegenerateGeometryError(
+                f"registration unreliable: the geometry leaves {len(fine_res.degenerate_directions)} "
+                "direction(s) unconstrained (a plane or a line?)")
+        if not fine_res.converged:
+            raise RegistrationError(f"registration did not converge within {fine_res.iterations} iterations")
+    # flatten the headline fields so every result file has them at the top level
+    headline = fine_res.to_dict()
+    for key in ("T_target_source", "scale", "rotation", "translation", "fitness", "inlier_rmse", "iterations",
+                "converged", "covariance"):
+        out.setdefault(key, headline[key])
+    out["time_s"] = float(out.get("time_per_stage_s", {}).get("total_s", headline["time_s"]))
+    T = np.asarray(out["T_target_source"])
+    s, R, t = tf.sim3_decompose(T)
+    ang = np.degrees(np.linalg.norm(tf.so3_log(R)))
+    print(f"T_target_source ({fine_res.method}{', with scale' if args.scale else ''}): "
+          f"rotation {ang:.3f} deg, translation [{t[0]:.4f} {t[1]:.4f} {t[2]:.4f}], scale {s:.6f}")
+    print(f"fitness {fine_res.fitness:.3f}, inlier rmse {fine_res.inlier_rmse:.4g}, "
+          f"{fine_res.iterations} iterations, converged: {fine_res.reason}, {out['time_s']:.3f} s")
+    if args.output_cloud:
+        write_cloud(args.output_cloud, src.transformed(T))
+    if args.output:
+        write_json(args.output, out)
+    return 0
