@@ -1,0 +1,72 @@
+"""Shared fixtures. Real data comes from ../shared/data (or $MAPFUSE_DATA); under CI=true its absence fails."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mapfuse import transforms as tf
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _data_root() -> Path:
+    return Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    root = _data_root()
+    if not root.is_dir():
+        msg = f"real test data not found at {root} (set MAPFUSE_DATA)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return root
+
+
+def bunny_pose(data_dir: Path, name: str) -> np.ndarray:
+    """T_world_scan from bun.conf: p_world = R(q)^T p_scan + t (the conjugate-quaternion convention)."""
+    for line in (data_dir / "stanford_bunny_scans/data/bun.conf").read_text().splitlines():
+        p = line.split()
+        if len(p) == 9 and p[0] == "bmesh" and p[1] == name:
+            t = np.array(p[2:5], float)
+            q = np.array(p[5:9], float)
+            return tf.make_transform(tf.quat_to_matrix(q, "xyzw").T, t)
+    raise KeyError(name)
+
+
+def bunny_gt(data_dir: Path, source: str, target: str) -> np.ndarray:
+    """T_target_source between two bunny scans."""
+    return tf.invert(bunny_pose(data_dir, target)) @ bunny_pose(data_dir, source)
+
+
+@pytest.fixture(scope="session")
+def bunny_pair(data_dir):
+    from mapfuse.io import read_cloud
+
+    d = data_dir / "stanford_bunny_scans/data"
+    return read_cloud(d / "bun045.ply"), read_cloud(d / "bun000.ply"), bunny_gt(data_dir, "bun045.ply", "bun000.ply")
+
+
+@pytest.fixture(scope="session")
+def lidar_pair(data_dir):
+    from mapfuse.io import read_cloud
+
+    d = data_dir / "lidar_pair_koide_gicp/small_gicp"
+    return read_cloud(d / "source.ply"), read_cloud(d / "target.ply"), np.loadtxt(d / "T_target_source.txt")
+
+
+@pytest.fixture(scope="session")
+def bunny_side_union(data_dir):
+    """The side scans fused in bun000's frame with the reference poses: a 'ground' map of the bunny."""
+    from mapfuse.cloud import PointCloud
+    from mapfuse.io import read_cloud
+
+    d = data_dir / "stanford_bunny_scans/data"
+    T0 = tf.invert(bunny_pose(data_dir, "bun000.ply"))
+    names = ["bun000.ply", "bun045.ply", "bun090.ply", "bun180.ply", "bun270.ply", "bun315.ply"]
+    return PointCloud(np.vstack([tf.apply(T0 @ bunny_pose(data_dir, n), read_cloud(d / n).points) for n in names]))

@@ -1,0 +1,88 @@
+"""Global registration with no initial guess and unknown scale, on real pairs."""
+
+import numpy as np
+import pytest
+
+from mapfuse import transforms as tf
+from mapfuse.errors import InputError
+from mapfuse.registration import register_coarse_to_fine, register_global
+from mapfuse.simulate import random_similarity
+
+
+def _errors_in_source_frame(T_est, P, T_gt):
+    """Undo the known perturbation P (source' = P source) so the error reads in target units."""
+    s = tf.sim3_decompose(T_est @ P)[0]
+    e = tf.transform_errors(T_est @ P, T_gt)
+    return e["rotation_error_deg"], e["translation_error"], s
+
+
+def _check_pair(src_pts, tgt_pts, T_gt, seed, trials, fine_rot_deg, fine_trans):
+    rng = np.random.default_rng(seed)
+    extent = float(np.linalg.norm(tgt_pts.max(0) - tgt_pts.min(0)))
+    for _ in range(trials):
+        P = random_similarity(rng, np.pi, extent, (0.05, 20.0))
+        moved = tf.apply(P, src_pts)
+        g = register_global(moved, tgt_pts)
+        rot, trans, s = _errors_in_source_frame(g.T_target_source, P, T_gt)
+        assert g.trustworthy, g.reason
+        assert rot < 5.0 and trans < 0.05 * extent, (rot, trans)
+        r = register_coarse_to_fine(moved, tgt_pts)
+        rot, trans, s = _errors_in_source_frame(r.T_target_source, P, T_gt)
+        assert r.trustworthy, r.reason
+        assert rot < fine_rot_deg and trans < fine_trans, (rot, trans)
+        assert s == pytest.approx(1.0, rel=0.01)
+
+
+def test_bunny_side_pair_unknown_pose_and_scale(bunny_pair):
+    src, tgt, T_gt = bunny_pair
+    _check_pair(src.points, tgt.points, T_gt, seed=11, trials=3, fine_rot_deg=0.5, fine_trans=0.002)
+
+
+def test_aerial_view_against_side_map(data_dir, bunny_side_union):
+    """top2 (the bunny seen from above, like a drone) against the side scans fused into one 'ground' map."""
+    from conftest import bunny_gt
+
+    from mapfuse.io import read_cloud
+
+    src = read_cloud(data_dir / "stanford_bunny_scans/data/top2.ply").points
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    _check_pair(src, bunny_side_union.points, T_gt, seed=12, trials=3, fine_rot_deg=0.5, fine_trans=0.002)
+
+
+def test_lidar_pair_unknown_pose_and_scale(lidar_pair):
+    src, tgt, T_gt = lidar_pair
+    # the reference T itself is ~1.5 cm / 0.2 deg uncertain
+    _check_pair(src.points, tgt.points, T_gt, seed=13, trials=2, fine_rot_deg=0.6, fine_trans=0.1)
+
+
+def test_rigid_global_without_scale(lidar_pair):
+    src, tgt, T_gt = lidar_pair
+    P = tf.make_transform(tf.so3_exp([0.3, -2.0, 0.8]), [30.0, -12.0, 4.0])
+    g = register_global(tf.apply(P, src.points), tgt.points, with_scale=False)
+    rot, trans, s = _errors_in_source_frame(g.T_target_source, P, T_gt)
+    assert g.trustworthy and rot < 5.0 and trans < 2.0 and s == pytest.approx(1.0, abs=1e-9)
+
+
+def test_bad_initial_guess_is_overruled(lidar_pair):
+    """A rough fix off by tens of metres, tens of degrees and tens of percent in scale."""
+    src, tgt, T_gt = lidar_pair
+    bad = tf.make_transform(tf.so3_exp([0, 0, np.radians(35)]), [25.0, -15.0, 3.0], scale=1.3) @ T_gt
+    r = register_coarse_to_fine(src, tgt, init=bad)
+    rot, trans, s = _errors_in_source_frame(r.T_target_source, np.eye(4), T_gt)
+    assert r.trustworthy and rot < 0.6 and trans < 0.1 and s == pytest.approx(1.0, rel=0.01)
+    assert r.chosen == "global"
+
+
+def test_non_overlapping_clouds_are_not_trusted(data_dir, lidar_pair):
+    """The bunny against a street scan: whatever the search finds must not be called a success."""
+    from mapfuse.io import read_cloud
+
+    bunny = read_cloud(data_dir / "stanford_bunny_scans/data/bun000.ply").points
+    _, tgt, _ = lidar_pair
+    r = register_coarse_to_fine(bunny, tgt.points)
+    assert not r.trustworthy
+
+
+def test_too_small_input():
+    with pytest.raises(InputError, match="at least 20"):
+        register_global(np.random.default_rng(0).normal(size=(10, 3)), np.zeros((100, 3)))
