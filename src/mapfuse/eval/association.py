@@ -45,8 +45,10 @@ def interpolate_poses(traj: Trajectory, stamps: np.ndarray, max_gap: float | Non
     ts = traj.timestamps
     inside = (stamps >= ts[0]) & (stamps <= ts[-1])
     if max_gap is not None and len(ts) > 1:
+        # a stamp is covered when its bracketing samples are close together, or it sits on a sample
         k = np.clip(np.searchsorted(ts, stamps), 1, len(ts) - 1)
-        inside &= (ts[k] - ts[k - 1]) <= max_gap
+        near = np.minimum(np.abs(stamps - ts[k - 1]), np.abs(ts[k] - stamps))
+        inside &= ((ts[k] - ts[k - 1]) <= max_gap) | (near <= 1e-9 * max(1.0, abs(ts[-1])))
     q = stamps[inside]
     poses = np.tile(np.eye(4), (len(q), 1, 1))
     if len(q):
@@ -63,7 +65,8 @@ def interpolate_poses(traj: Trajectory, stamps: np.ndarray, max_gap: float | Non
 def associate(reference: Trajectory, estimate: Trajectory, mode: str = "time", max_dt: float = 0.01,
               offset: float = 0.0, min_matches: int = 3) -> Association:
     """Pair poses. ``time``: nearest stamps within max_dt (evo's rule, shorter trajectory drives);
-    ``interpolate``: reference interpolated at each estimate stamp (reference gaps <= max_dt x 10 allowed);
+    ``interpolate``: reference interpolated at each estimate stamp (across reference gaps up to
+    max(10 x max_dt, 1.5 x its median spacing));
     ``index``: pose i with pose i."""
     if mode not in ASSOCIATIONS:
         raise AssociationError(f"unknown association {mode!r}; use one of {', '.join(ASSOCIATIONS)}")
@@ -91,7 +94,8 @@ def associate(reference: Trajectory, estimate: Trajectory, mode: str = "time", m
                 i_est, i_ref = nearest_time_indices(est_ts, reference.timestamps, max_dt)
             ref, est = reference.select(i_ref), estimate.select(i_est)
         else:
-            poses, inside = interpolate_poses(reference, est_ts, max_gap=max(max_dt * 10, 1e-9))
+            spacing = float(np.median(np.diff(reference.timestamps))) if len(reference) > 1 else 0.0
+            poses, inside = interpolate_poses(reference, est_ts, max_gap=max(max_dt * 10, 1.5 * spacing))
             ref = Trajectory(est_ts[inside], poses)
             est = estimate.select(np.nonzero(inside)[0])
     if len(ref) < min_matches:

@@ -133,8 +133,8 @@ def repeated_runs(reference: Trajectory, runs: list[Trajectory], align: str = "s
                   grid_dt: float | None = None) -> dict:
     """Accuracy per run, trueness (error of the mean of the runs) and repeatability (best vs worst spread).
 
-    Each run is aligned to the reference on its own, then all runs are interpolated on common reference
-    stamps (those every run covers) so that their positions can be averaged.
+    Each run is aligned to the reference on its own, then all runs are interpolated at the first run's
+    stamps (those every run covers within its own sample spacing) so that their positions can be averaged.
     """
     if len(runs) < 2:
         raise InputError("trueness and repeatability need at least 2 runs")
@@ -142,12 +142,14 @@ def repeated_runs(reference: Trajectory, runs: list[Trajectory], align: str = "s
     aligned = [r.transformed(res.alignment) for r, res in zip(runs, results)]
     lo = max(a.timestamps[0] for a in aligned)
     hi = min(a.timestamps[-1] for a in aligned)
-    stamps = reference.timestamps[(reference.timestamps >= lo) & (reference.timestamps <= hi)]
+    # evaluate where the runs really have estimates: the first run's stamps inside the common span
+    stamps = aligned[0].timestamps[(aligned[0].timestamps >= lo) & (aligned[0].timestamps <= hi)]
     if grid_dt:
         stamps = stamps[np.unique(np.floor((stamps - stamps[0]) / grid_dt), return_index=True)[1]]
     if len(stamps) < 3:
-        raise AssociationError("the runs share no common time span with the reference")
-    gaps = [max(np.max(np.diff(a.timestamps)) if len(a) > 1 else 0.0, max_dt) * 1.01 for a in aligned]
+        raise AssociationError("the runs share no common time span")
+    # interpolate a run only across its ordinary sample spacing, never across a gap in it
+    gaps = [max(1.5 * float(np.median(np.diff(a.timestamps))) if len(a) > 1 else 0.0, max_dt) for a in aligned]
     pos = []
     mask = np.ones(len(stamps), bool)
     for a, gap in zip(aligned, gaps):
@@ -156,8 +158,11 @@ def repeated_runs(reference: Trajectory, runs: list[Trajectory], align: str = "s
         full[inside] = poses[:, :3, 3]
         pos.append(full)
         mask &= inside
+    gt_poses, covered = interpolate_poses(reference, stamps, max_gap=max(max_dt, 1.5 * float(np.median(np.diff(
+        reference.timestamps)))))
+    mask &= covered
     pos = np.array(pos)[:, mask]
-    gt_poses, _ = interpolate_poses(reference, stamps[mask])
+    gt_poses = gt_poses[mask[covered]]
     gt = gt_poses[:, :3, 3]
     per_run_err = np.linalg.norm(pos - gt[None], axis=2)  # runs x stamps
     trueness = np.linalg.norm(pos.mean(axis=0) - gt, axis=1)
