@@ -13,8 +13,8 @@ class FineConfig:
     with_scale: bool = False
     max_correspondence_distance: float | None = None  # default: 4 x voxel (or resolution)
     max_iterations: int = 50
-    rotation_tolerance_rad: float = 1e-5
-    translation_tolerance: float | None = None  # default: 1e-4 x voxel
+    rotation_tolerance_rad: float = 1e-4
+    translation_tolerance: float | None = None  # default: 1e-3 x voxel (or resolution)
     kernel: str = "none"  # none | huber | cauchy | geman_mcclure | tls
     kernel_scale: float | None = None  # default: voxel size
     voxel_size: float | None = None  # None: derived (extent / 100 for large clouds); 0: no downsampling

@@ -28,9 +28,7 @@ from mapfuse.registration.neighbors import (
     NeighborIndex,
     local_covariances,
     mean_spacing,
-    normals_from_covariances,
     orient_normals,
-    plane_covariances,
 )
 from mapfuse.registration.result import RegistrationResult
 
@@ -63,36 +61,35 @@ def auto_voxel(points: np.ndarray, max_points: int = AUTO_VOXEL_MAX_POINTS) -> f
 
 
 class _Surface:
-    """Per-cloud geometry the methods need: points, unit normals and covariances (lazily)."""
+    """Per-cloud geometry the methods need, computed once: k-NN covariances and their eigen-decomposition."""
 
     def __init__(self, points: np.ndarray, cfg: FineConfig, viewpoint):
         self.points = points
         self.cfg = cfg
         self.viewpoint = viewpoint
-        self._covs = None
+        self._eig = None
         self._normals = None
 
     @property
-    def covs(self) -> np.ndarray:
-        if self._covs is None:
-            self._covs = local_covariances(self.points, k=self.cfg.k_neighbors, radius=self.cfg.normal_radius)
-        return self._covs
+    def eig(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._eig is None:
+            covs = local_covariances(self.points, k=self.cfg.k_neighbors, radius=self.cfg.normal_radius)
+            self._eig = np.linalg.eigh(covs)  # ascending: column 0 is the normal direction
+        return self._eig
 
     @property
     def normals(self) -> np.ndarray:
         if self._normals is None:
-            n, _ = normals_from_covariances(self.covs)
-            self._normals = orient_normals(self.points, n, self.viewpoint)
+            self._normals = orient_normals(self.points, self.eig[1][:, :, 0], self.viewpoint)
         return self._normals
 
     def gicp_covs(self, method: str) -> np.ndarray:
-        if method == "fgicp":
-            return plane_covariances(self.covs, self.cfg.fgicp_epsilon)
-        # GICP: the k-NN PCA covariance, normalised and with its smallest eigenvalue floored
-        w, v = np.linalg.eigh(self.covs)
-        w = w / np.maximum(w[:, 2:3], 1e-300)
-        w = np.maximum(w, self.cfg.gicp_min_eigen_ratio)
-        return np.einsum("nij,nj,nkj->nik", v, w, v)
+        w, v = self.eig
+        if method == "fgicp":  # digital-twin Eq. 6: Q diag(1, 1, e) Q^T, e on the normal
+            diag = np.broadcast_to(np.array([self.cfg.fgicp_epsilon, 1.0, 1.0]), w.shape)
+        else:  # GICP: the PCA covariance, normalised, smallest eigenvalue floored
+            diag = np.maximum(w / np.maximum(w[:, 2:3], 1e-300), self.cfg.gicp_min_eigen_ratio)
+        return np.einsum("nij,nj,nkj->nik", v, diag, v)
 
 
 def _point_jacobian(q: np.ndarray, with_scale: bool) -> np.ndarray:
@@ -154,15 +151,13 @@ class _Solver:
         dist = np.sqrt(np.einsum("ij,ij->i", e, e))
         w = robust_weights(dist, self.cfg.kernel, self.kernel_scale)
         if M is None:
-            H = np.einsum("m,mri,mrj->ij", w, J, J)
-            g = np.einsum("m,mri,mr->i", w, J, e)
+            H, g = _gauss_newton_sums(J, J, e, w)
             chi2 = float(np.sum(w * dist * dist))
             nres = e.shape[1] * len(e)
         else:
             MJ = M @ J
-            H = np.einsum("m,mri,mrj->ij", w, J, MJ)
-            g = np.einsum("m,mri,mr->i", w, MJ, e)
-            chi2 = float(np.einsum("m,mr,mrs,ms->", w, e, M, e))
+            H, g = _gauss_newton_sums(J, MJ, e, w)
+            chi2 = float(w @ np.einsum("mr,mr->m", e, (M @ e[:, :, None])[:, :, 0]))
             nres = 3 * len(e)
         return H, g, chi2, nres
 
@@ -196,13 +191,20 @@ class _Solver:
         for k, dR in enumerate(dRs):
             J[:, :, 3 + k] = -(p @ dR.T)
         w = robust_weights(np.linalg.norm(e, axis=1), self.cfg.kernel, self.kernel_scale)
-        MJ = M @ J
-        H = np.einsum("m,mri,mrj->ij", w, J, MJ)
-        g = np.einsum("m,mri,mr->i", w, MJ, e)
+        H, g = _gauss_newton_sums(J, M @ J, e, w)
         dx = -_solve(H, g)
         x = np.concatenate([t, [ax, ay, az]]) + dx
         T_new = tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
         return T_new, _delta(T_new, T)
+
+
+def _gauss_newton_sums(J: np.ndarray, MJ: np.ndarray, e: np.ndarray, w: np.ndarray):
+    """H = sum w J^T M J and g = sum w (M J)^T e as two matrix products (BLAS, not per-point loops)."""
+    m, r, d = J.shape
+    wMJ = (MJ * w[:, None, None]).reshape(m * r, d)
+    H = J.reshape(m * r, d).T @ wMJ
+    g = wMJ.T @ e.reshape(m * r)
+    return H, g
 
 
 def _euler_zyx_derivatives(ax, ay, az):
@@ -301,7 +303,7 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
         index = NeighborIndex(tgt_l)
         lvl_dist = max_dist * factor
         solver = _Solver(src_s, tgt_s, index, cfg, lvl_dist, (cfg.kernel_scale or resolution) * factor,
-                         (cfg.translation_tolerance or 1e-4 * resolution))
+                         (cfg.translation_tolerance or 1e-3 * resolution))
         converged, reason = False, "max iterations reached"
         for _ in range(cfg.max_iterations):
             q, idx, d2, ok = solver.correspondences(T)

@@ -105,11 +105,3 @@ def estimate_normals(points: np.ndarray, k: int = 20, radius: float | None = Non
                      viewpoint: np.ndarray | None = None) -> np.ndarray:
     normals, _ = normals_from_covariances(local_covariances(points, k=k, radius=radius))
     return orient_normals(np.asarray(points, float), normals, viewpoint)
-
-
-def plane_covariances(covs: np.ndarray, epsilon: float) -> np.ndarray:
-    """Q diag(1, 1, e) Q^T: the plane-shaped covariance of GICP (Segal) and FGICP (digital-twin Eq. 6)."""
-    _, v = np.linalg.eigh(covs)
-    # eigh sorts ascending: column 0 is the normal; put e on it and 1 on the tangent directions
-    diag = np.array([epsilon, 1.0, 1.0])
-    return np.einsum("nij,j,nkj->nik", v, diag, v)
