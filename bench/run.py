@@ -1,0 +1,250 @@
+"""Benchmarks against the peers users would pick instead (Open3D, small_gicp, KISS-Matcher, evo).
+
+    python bench/run.py --json bench/results.json [--cases fine,global,eval,georef] [--repeats 5] [--poses 20]
+
+Installs nothing: peers come from `pip install ".[bench]"`; a missing peer is reported as missing.
+Every time is a median of interleaved repeats after a warm-up, with all libraries pinned to the same
+thread count, and reported next to its accuracy against the ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import THREADS, interleaved, peak_memory_of, pin_threads  # noqa: E402
+
+pin_threads()
+
+import numpy as np  # noqa: E402
+
+import peers  # noqa: E402
+from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.io import read_cloud, read_trajectory  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def bunny_pose(name):
+    for line in (DATA / "stanford_bunny_scans/data/bun.conf").read_text().splitlines():
+        p = line.split()
+        if len(p) == 9 and p[0] == "bmesh" and p[1] == name:
+            return tf.make_transform(tf.quat_to_matrix(np.array(p[5:9], float), "xyzw").T, np.array(p[2:5], float))
+    raise KeyError(name)
+
+
+def pairs():
+    d = DATA / "lidar_pair_koide_gicp/small_gicp"
+    b = DATA / "stanford_bunny_scans/data"
+    T0 = tf.invert(bunny_pose("bun000.ply"))
+    side = ["bun000.ply", "bun045.ply", "bun090.ply", "bun180.ply", "bun270.ply", "bun315.ply"]
+    union = np.vstack([tf.apply(T0 @ bunny_pose(n), read_cloud(b / n).points) for n in side])
+    return {
+        "lidar": (read_cloud(d / "source.ply").points, read_cloud(d / "target.ply").points,
+                  np.loadtxt(d / "T_target_source.txt"), 0.25, 1.0),
+        "bunny bun045->bun000": (read_cloud(b / "bun045.ply").points, read_cloud(b / "bun000.ply").points,
+                                 T0 @ bunny_pose("bun045.ply"), 0.002, 0.01),
+        "bunny top2->bun000": (read_cloud(b / "top2.ply").points, read_cloud(b / "bun000.ply").points,
+                               T0 @ bunny_pose("top2.ply"), 0.002, 0.01),
+        "bunny top2->side scans": (read_cloud(b / "top2.ply").points, union, T0 @ bunny_pose("top2.ply"), 0.002, 0.01),
+    }
+
+
+def errors(T, T_gt):
+    e = tf.transform_errors(T, T_gt)
+    return {"err_r_deg": e["rotation_error_deg"], "err_t": e["translation_error"], "scale_error": e["scale_error"]}
+
+
+# ---------------------------------------------------------------- case 1: fine registration
+def case_fine(repeats: int) -> list[dict]:
+    from mapfuse.registration import register
+
+    rows = []
+    for name, (src, tgt, T_gt, voxel, max_dist) in pairs().items():
+        if name == "bunny top2->side scans":
+            continue
+        perturb = tf.make_transform(tf.so3_exp(np.radians(5.0) * np.array([0.6, 0.8, 0.0])), [3 * voxel, -2 * voxel, 2 * voxel])
+        init = perturb @ T_gt
+        cands = {}
+        for m in ("p2p", "p2plane", "plane2plane", "gicp", "fgicp"):
+            cands[f"mapfuse {m}"] = (lambda m=m: register(src, tgt, m, init=init, voxel_size=voxel,
+                                                          max_correspondence_distance=max_dist).T_target_source)
+        for kind in ("ICP", "PLANE_ICP", "GICP", "VGICP"):
+            fn = peers.small_gicp_align(kind, voxel, max_dist, THREADS)
+            cands[f"small_gicp {kind}"] = (lambda fn=fn: fn(src, tgt, init))
+        if peers.available("open3d"):
+            for kind in ("p2p", "p2plane", "symmetric", "gicp"):
+                fn = peers.open3d_icp(kind, voxel, max_dist)
+                cands[f"open3d {kind}"] = (lambda fn=fn: fn(src, tgt, init))
+        res = interleaved(cands, repeats=repeats)
+        for label, rec in res.items():
+            row = {"case": "fine", "data": name, "method": label, "time_s": rec["median_s"], "error": rec["error"]}
+            if rec["value"] is not None and rec["error"] is None:
+                row.update(errors(rec["value"], T_gt))
+            rows.append(row)
+        if not peers.available("open3d"):
+            rows.append({"case": "fine", "data": name, "method": "open3d", "error": "missing (pip install .[bench])"})
+        print(f"fine {name}: done", file=sys.stderr)
+    return rows
+
+
+# ---------------------------------------------------------------- case 2: global registration
+def case_global(poses: int) -> list[dict]:
+    from mapfuse.registration import register_global
+    from mapfuse.simulate import random_similarity
+
+    rows = []
+    rng = np.random.default_rng(2026)
+    for name, (src, tgt, T_gt, voxel, _) in pairs().items():
+        if name == "bunny top2->bun000":
+            continue  # 8 % overlap: reported in the notes, see BENCHMARKS.md
+        extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
+        gvoxel = float(np.sqrt(np.mean(np.sum((tgt - tgt.mean(0)) ** 2, axis=1)))) / 30.0
+        methods = {"mapfuse (unknown scale)": "scale", "mapfuse (rigid)": "rigid"}
+        if peers.available("open3d"):
+            methods.update({"open3d FPFH+RANSAC": peers.open3d_global("ransac", gvoxel),
+                            "open3d FPFH+FGR": peers.open3d_global("fgr", gvoxel)})
+        if peers.available("kiss_matcher"):
+            methods["KISS-Matcher"] = peers.kiss_matcher_global(gvoxel)
+        stats = {m: {"ok": 0, "times": [], "n": 0} for m in methods}
+        for _ in range(poses):
+            P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
+            s = float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))
+            moved_rigid = tf.apply(P, src)
+            moved_scaled = moved_rigid * s  # scale about the origin of the moved frame
+            S = tf.make_transform(scale=s)
+            for m, fn in methods.items():  # interleaved: every method sees the same pose in turn
+                scaled = fn == "scale"
+                t0 = time.perf_counter()
+                try:
+                    if fn == "scale":
+                        T = register_global(moved_scaled, tgt).T_target_source
+                    elif fn == "rigid":
+                        T = register_global(moved_rigid, tgt, with_scale=False).T_target_source
+                    else:
+                        T = fn(moved_rigid, tgt)
+                except Exception:
+                    T = np.eye(4)
+                dt = time.perf_counter() - t0
+                T_true = T_gt @ tf.invert(S @ P if scaled else P)
+                e = tf.transform_errors(T @ (S @ P if scaled else P), T_gt)
+                del T_true
+                ok = e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent
+                stats[m]["ok"] += int(ok)
+                stats[m]["n"] += 1
+                stats[m]["times"].append(dt)
+        for m, st in stats.items():
+            rows.append({"case": "global", "data": name, "method": m, "success_rate": st["ok"] / st["n"],
+                         "poses": st["n"], "median_time_s": float(np.median(st["times"])),
+                         "unknown_scale": m == "mapfuse (unknown scale)"})
+        for missing in ("open3d", "kiss_matcher"):
+            if not peers.available(missing):
+                rows.append({"case": "global", "data": name, "method": missing, "error": "missing"})
+        print(f"global {name}: done", file=sys.stderr)
+    return rows
+
+
+# ---------------------------------------------------------------- case 4: trajectory evaluation
+def case_eval(repeats: int) -> list[dict]:
+    from mapfuse.eval import ate
+
+    d = DATA / "evo_trajectories"
+    gt_path, est_path = d / "KITTI_00_gt.txt", d / "KITTI_00_ORB.txt"
+    cands = {"mapfuse ate (read + align + stats)": lambda: ate(read_trajectory(gt_path), read_trajectory(est_path),
+                                                                align="se3", assoc="index").rmse_m}
+    if peers.available("evo"):
+        from evo.core import metrics
+        from evo.main_ape import ape
+        from evo.tools import file_interface
+
+        def evo_run():
+            ref = file_interface.read_kitti_poses_file(str(gt_path))
+            est = file_interface.read_kitti_poses_file(str(est_path))
+            return ape(ref, est, metrics.PoseRelation.translation_part, align=True).stats["rmse"]
+
+        cands["evo ape (read + align + stats)"] = evo_run
+    res = interleaved(cands, repeats=repeats)
+    rows = [{"case": "eval", "data": "KITTI 00 (4541 poses)", "method": k, "time_s": v["median_s"],
+             "ate_rmse_m": v["value"], "error": v["error"]} for k, v in res.items()]
+    if not peers.available("evo"):
+        rows.append({"case": "eval", "data": "KITTI 00", "method": "evo", "error": "missing"})
+    return rows
+
+
+# ---------------------------------------------------------------- case 5: georef end to end
+GEOREF_DEMO = """
+import json, time, resource
+from mapfuse.demo import make_scenario
+from mapfuse.georef import georeference
+sc = make_scenario(7)
+t0 = time.perf_counter()
+r = georeference(sc.reference_map, sc.moving_map, sc.moving_trajectory, sc.ground_truth, sc.init_guess)
+dt = time.perf_counter() - t0
+print(json.dumps({"time_s": dt, "reference_points": len(sc.reference_map), "improvement": r.metrics["trajectory"]["improvement"],
+  "corrected_rmse_m": r.metrics["trajectory"]["corrected"]["rmse_m"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+GEOREF_10M = """
+import json, time, resource, numpy as np
+from mapfuse.cloud import PointCloud
+from mapfuse.demo import make_scenario
+from mapfuse.georef import georeference
+sc = make_scenario(7)
+rng = np.random.default_rng(0)
+ref = sc.reference_map.points
+reps = int(np.ceil(10_000_000 / len(ref)))
+big = np.repeat(ref, reps, axis=0)[:10_000_000]
+big += rng.normal(scale=0.01, size=big.shape)  # jitter: the size test only, not an accuracy claim
+cloud = PointCloud(big)
+del big
+t0 = time.perf_counter()
+r = georeference(cloud, sc.moving_map, sc.moving_trajectory, sc.ground_truth, sc.init_guess)
+dt = time.perf_counter() - t0
+print(json.dumps({"time_s": dt, "reference_points": len(cloud), "improvement": r.metrics["trajectory"]["improvement"],
+  "corrected_rmse_m": r.metrics["trajectory"]["corrected"]["rmse_m"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def case_georef() -> list[dict]:
+    rows = []
+    for label, code in (("demo (35k-point reference)", GEOREF_DEMO), ("demo reference repeated to 10M points", GEOREF_10M)):
+        rec = peak_memory_of(code)
+        rows.append({"case": "georef", "data": label, "method": "mapfuse georef", **rec})
+        print(f"georef {label}: {rec}", file=sys.stderr)
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", default="bench/results.json")
+    ap.add_argument("--cases", default="fine,global,eval,georef")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--poses", type=int, default=20)
+    args = ap.parse_args()
+    rows = []
+    cases = args.cases.split(",")
+    if "fine" in cases:
+        rows += case_fine(args.repeats)
+    if "global" in cases:
+        rows += case_global(args.poses)
+    if "eval" in cases:
+        rows += case_eval(args.repeats)
+    if "georef" in cases:
+        rows += case_georef()
+    out = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
+                       "processor": platform.processor(), "threads": THREADS,
+                       "peers": {p: peers.available(p) for p in ("open3d", "small_gicp", "kiss_matcher", "evo")}},
+           "command": " ".join(sys.argv), "rows": rows}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(out, indent=2, default=float))
+    print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,35 @@
+"""Outlier removal: radius (UAV thesis: radius defaults to the cloud resolution) and statistical."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mapfuse.cloud import PointCloud
+from mapfuse.errors import InputError
+from mapfuse.registration.neighbors import NeighborIndex, mean_spacing
+
+
+def radius_outlier_removal(cloud: PointCloud, radius: float | None = None, min_neighbors: int = 2) -> PointCloud:
+    """Drop points with fewer than ``min_neighbors`` others within ``radius``.
+
+    ``radius`` defaults to the cloud resolution (mean nearest-neighbour distance) times 2.
+    """
+    if len(cloud) < 2:
+        return cloud
+    if radius is None:
+        radius = 2.0 * mean_spacing(cloud.points)
+    if not radius > 0:
+        raise InputError(f"radius must be positive, got {radius}")
+    tree = cKDTree(cloud.points - cloud.points.mean(axis=0))
+    counts = tree.query_ball_point(tree.data, radius, return_length=True, workers=2) - 1
+    return cloud.select(counts >= min_neighbors)
+
+
+def statistical_outlier_removal(cloud: PointCloud, k: int = 16, std_ratio: float = 2.0) -> PointCloud:
+    """Drop points whose mean distance to their k neighbours exceeds mean + std_ratio x std (PCL's SOR)."""
+    if len(cloud) <= k:
+        raise InputError(f"statistical outlier removal needs more than k={k} points, cloud has {len(cloud)}")
+    _, d2 = NeighborIndex(cloud.points).knn(cloud.points, k + 1)
+    md = np.sqrt(d2[:, 1:]).mean(axis=1)
+    return cloud.select(md <= md.mean() + std_ratio * md.std())
