@@ -58,6 +58,16 @@ def _keys(fn: Callable) -> set[str]:
     return set(inspect.signature(fn).parameters) - {"cloud"}
 
 
+def _number(value):
+    """YAML 1.1 reads 1.0e6 (no sign in the exponent) as a string: take it as the number it means."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 @dataclass
 class FilterStep:
     name: str
@@ -91,7 +101,7 @@ class FilterPipeline:
             if bad:
                 raise InputError(f"{source}: filters[{i}] ({name}): unknown key {sorted(bad)[0]!r}; "
                                  f"known: {', '.join(sorted(_keys(FILTERS[name])))}")
-            steps.append(FilterStep(name, params))
+            steps.append(FilterStep(name, {k: _number(v) for k, v in params.items()}))
         if not steps:
             raise InputError(f"{source}: the filter list is empty")
         return cls(steps)

@@ -167,9 +167,10 @@ def calibrate_stereo_chessboard(lefts: list, rights: list, pattern: tuple[int, i
         raise InputError(f"the chessboard {pattern} was found in only {len(objs)} pairs; need at least 3")
     _, K1, D1, _, _ = cv2.calibrateCamera(objs, pl, size, None, None)
     _, K2, D2, _, _ = cv2.calibrateCamera(objs, pr, size, None, None)
-    rms, K1, D1, K2, D2, R, T, _, _, per_view = cv2.stereoCalibrateExtended(
-        objs, pl, pr, K1, D1, K2, D2, size, None, None, flags=cv2.CALIB_FIX_INTRINSIC + cv2.CALIB_USE_INTRINSIC_GUESS,
-        criteria=crit)[:10]
-    per_pair = np.sqrt(np.mean(np.asarray(per_view) ** 2, axis=1)).tolist()
+    out = cv2.stereoCalibrateExtended(objs, pl, pr, K1, D1, K2, D2, size, None, None,
+                                      flags=cv2.CALIB_FIX_INTRINSIC + cv2.CALIB_USE_INTRINSIC_GUESS, criteria=crit)
+    rms, K1, D1, K2, D2, R, T = out[:7]
+    per_view = np.asarray(out[-1], float).reshape(len(objs), -1)  # per pair: left and right RMS
+    per_pair = np.sqrt(np.mean(per_view ** 2, axis=1)).tolist()
     return StereoCalibration(PinholeCamera(K1, D1, size), PinholeCamera(K2, D2, size),
                              tf.make_transform(R, T.ravel()), rms_px=float(rms), per_pair_rms_px=per_pair)

@@ -59,8 +59,13 @@ def rectify_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, 
     else:
         R = calib.T_right_left[:3, :3].copy()
         T = calib.T_right_left[:3, 3].reshape(3, 1).copy()
-        R1, R2, P1, P2, Q, roi1, roi2 = cv2.stereoRectify(K1, calib.left.dist, K2, calib.right.dist, (w, h), R, T,
-                                                          alpha=0)
+        if calib.baseline <= 1e-9:
+            raise InputError("the calibration does not give a rectifiable pair (zero baseline)")
+        try:
+            R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K1, calib.left.dist, K2, calib.right.dist, (w, h), R, T,
+                                                        alpha=0)
+        except cv2.error as exc:
+            raise InputError(f"the calibration does not give a rectifiable pair ({str(exc).strip().splitlines()[-1]})") from None
         if not np.all(np.isfinite(Q)) or abs(Q[3, 2]) < 1e-12:
             raise InputError("the calibration does not give a rectifiable pair (no horizontal baseline)")
         m1 = cv2.initUndistortRectifyMap(K1, calib.left.dist, R1, P1, (w, h), cv2.CV_32FC1)
@@ -71,10 +76,8 @@ def rectify_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, 
         size = (max(1, int(round(w * scale))), max(1, int(round(h * scale))))
         l_r = cv2.resize(l_r, size, interpolation=cv2.INTER_AREA)
         r_r = cv2.resize(r_r, size, interpolation=cv2.INTER_AREA)
-        S = np.diag([1.0 / scale, 1.0 / scale, 1.0, 1.0])
-        Q = Q @ S  # pixel coordinates of the scaled image map back to full-resolution ones
-        Q = Q.copy()
-        Q[3, 2] = Q[3, 2] * scale  # disparities shrink with the image as well
+        # scaled pixels and disparities (u', v', d') = scale x (u, v, d) map back through Q
+        Q = Q @ np.diag([1.0 / scale, 1.0 / scale, 1.0 / scale, 1.0])
         P1 = np.diag([scale, scale, 1.0]) @ P1
     return l_r, r_r, Q, P1
 

@@ -1,0 +1,97 @@
+"""`mapfuse stereo LEFT RIGHT --calib FILE -o cloud.ply` and `mapfuse calibrate` (chessboard pairs)."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+
+from mapfuse.cli.common import status
+from mapfuse.errors import FileFormatError, InputError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("stereo", help="stereo pair(s) -> point cloud (rectify, SGBM, reproject)")
+    p.add_argument("left", help="left image, or a glob of left images (with --right-glob and --poses)")
+    p.add_argument("right")
+    p.add_argument("--calib", required=True, help="EuRoC cam0 sensor.yaml, KITTI/ORB-SLAM yaml, or mapfuse calibration")
+    p.add_argument("--calib-right", help="right camera sensor.yaml (EuRoC) when not beside the left one")
+    p.add_argument("--min-depth", type=float)
+    p.add_argument("--max-depth", type=float)
+    p.add_argument("--scale", type=float, default=1.0, help="image scale factor before matching")
+    p.add_argument("--stripe", type=float, nargs=2, metavar=("LO", "HI"), help="keep camera-frame heights (y) in [LO, HI]")
+    p.add_argument("--block-size", type=int, default=5)
+    p.add_argument("--uniqueness", type=int, default=10)
+    p.add_argument("--poses", help="with globs: TUM trajectory of the left camera, one pose per image, to fuse one map")
+    p.add_argument("--voxel", type=float, help="voxel size for the fused map")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--disparity-out", help="write the (last) disparity as a PNG")
+    p.set_defaults(func=run)
+
+    c = sub.add_parser("calibrate", help="stereo calibration from chessboard pairs (Zhang's method)")
+    c.add_argument("--left", required=True, help="glob of left images")
+    c.add_argument("--right", required=True, help="glob of right images (same order)")
+    c.add_argument("--pattern", type=int, nargs=2, default=(9, 6), metavar=("COLS", "ROWS"), help="inner corners")
+    c.add_argument("--square", type=float, default=1.0, help="square size (the baseline's unit)")
+    c.add_argument("-o", "--output", required=True, help="calibration YAML (read back by `mapfuse stereo`)")
+    c.set_defaults(func=run_calibrate)
+
+
+def _imread(path: str):
+    import cv2
+
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FileFormatError(f"{path}: cannot read image")
+    return img
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from mapfuse.cloud import PointCloud
+    from mapfuse.filters import voxel_grid
+    from mapfuse.io import read_trajectory, write_cloud
+    from mapfuse.sensors import SGBMConfig, read_calibration, stereo_to_cloud
+
+    calib = read_calibration(args.calib, args.calib_right)
+    cfg = SGBMConfig(block_size=args.block_size, uniqueness_ratio=args.uniqueness)
+    lefts = sorted(glob.glob(args.left)) if any(ch in args.left for ch in "*?[") else [args.left]
+    rights = sorted(glob.glob(args.right)) if any(ch in args.right for ch in "*?[") else [args.right]
+    if len(lefts) != len(rights) or not lefts:
+        raise InputError(f"{len(lefts)} left and {len(rights)} right images")
+    poses = None
+    if len(lefts) > 1:
+        if not args.poses:
+            raise InputError("several pairs need --poses (one left-camera pose per pair) to fuse one map")
+        poses = read_trajectory(args.poses)
+        if len(poses) != len(lefts):
+            raise InputError(f"{len(poses)} poses for {len(lefts)} image pairs")
+    clouds = []
+    disp = None
+    for i, (lp, rp) in enumerate(zip(lefts, rights)):
+        cloud, disp = stereo_to_cloud(_imread(lp), _imread(rp), calib, cfg, args.min_depth, args.max_depth,
+                                      args.scale, tuple(args.stripe) if args.stripe else None)
+        clouds.append(cloud.transformed(poses.poses[i]) if poses is not None else cloud)
+        status(f"{lp}: {len(cloud)} points")
+    out = PointCloud.concatenate(clouds) if len(clouds) > 1 else clouds[0]
+    if args.voxel:
+        out = voxel_grid(out, args.voxel)
+    write_cloud(args.output, out)
+    if args.disparity_out:
+        d = np.nan_to_num(disp, nan=0.0)
+        cv2.imwrite(args.disparity_out, (255.0 * d / max(float(d.max()), 1e-9)).astype(np.uint8))
+    print(f"{len(out)} points written to {args.output}")
+    return 0
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from mapfuse.sensors import calibrate_stereo_chessboard, write_calibration
+
+    lefts, rights = sorted(glob.glob(args.left)), sorted(glob.glob(args.right))
+    calib = calibrate_stereo_chessboard(lefts, rights, tuple(args.pattern), args.square)
+    write_calibration(args.output, calib)
+    for path, rms in zip(lefts, calib.per_pair_rms_px):
+        status(f"{path}: {rms:.3f} px")
+    print(f"stereo RMS {calib.rms_px:.3f} px over {len(calib.per_pair_rms_px)} pairs, baseline {calib.baseline:.4f}")
+    return 0
