@@ -22,17 +22,23 @@ def voxel_grid(cloud: PointCloud, size: float) -> PointCloud:
     if len(cloud) == 0:
         return cloud
     lo = cloud.points.min(axis=0) - size / 2.0
-    ijk = np.floor((cloud.points - lo) / size).astype(np.int64)
-    _, inverse, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+    rel = cloud.points - lo
+    ijk = np.floor(rel / size).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2 ** 62:  # one integer key per voxel: a 1-D sort
+        key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     n = len(counts)
 
     def mean(values: np.ndarray) -> np.ndarray:
-        out = np.zeros((n,) + values.shape[1:])
-        np.add.at(out, inverse, values)
-        return out / counts.reshape((-1,) + (1,) * (values.ndim - 1))
+        flat = values.reshape(len(values), -1)
+        out = np.column_stack([np.bincount(inverse, weights=flat[:, j], minlength=n) for j in range(flat.shape[1])])
+        return (out / counts[:, None]).reshape((n,) + values.shape[1:])
 
-    kwargs = {"points": mean(cloud.points - lo) + lo}
+    kwargs = {"points": mean(rel) + lo}
     if cloud.normals is not None:
         nrm = mean(cloud.normals)
         kwargs["normals"] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)

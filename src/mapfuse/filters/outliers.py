@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError
@@ -21,9 +20,13 @@ def radius_outlier_removal(cloud: PointCloud, radius: float | None = None, min_n
         radius = 2.0 * mean_spacing(cloud.points)
     if not radius > 0:
         raise InputError(f"radius must be positive, got {radius}")
-    tree = cKDTree(cloud.points - cloud.points.mean(axis=0))
-    counts = tree.query_ball_point(tree.data, radius, return_length=True, workers=2) - 1
-    return cloud.select(counts >= min_neighbors)
+    if min_neighbors < 1:
+        return cloud
+    if len(cloud) <= min_neighbors:
+        return cloud.select(np.zeros(len(cloud), bool))
+    # 'at least m others within r' is 'the m-th nearest other point lies within r': one k-NN query
+    _, d2 = NeighborIndex(cloud.points).knn(cloud.points, min_neighbors + 1)
+    return cloud.select(d2[:, min_neighbors] <= radius * radius)
 
 
 def statistical_outlier_removal(cloud: PointCloud, k: int = 16, std_ratio: float = 2.0) -> PointCloud:

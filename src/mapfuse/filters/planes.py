@@ -15,7 +15,7 @@ from scipy.sparse.csgraph import connected_components
 
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError
-from mapfuse.registration.neighbors import NeighborIndex, local_covariances, normals_from_covariances, orient_normals
+from mapfuse.registration.neighbors import local_covariances, normals_from_covariances, orient_normals
 
 
 @dataclass
@@ -97,11 +97,10 @@ def plane_fitting(cloud: PointCloud, k: int = 12, delta: float = 0.01, angle_deg
     oriented = sensor_origin is not None
     origin = np.asarray(sensor_origin, float) if oriented else cloud.points.mean(axis=0)
     rel = cloud.points - origin  # sensor frame: depth-dependent thresholds need it
-    covs = local_covariances(rel, k=k)
+    covs, idx = local_covariances(rel, k=k, return_neighbors=True)
     normals, _ = normals_from_covariances(covs)
     if oriented:
         normals = orient_normals(rel, normals, np.zeros(3))
-    idx, _ = NeighborIndex(rel).knn(rel, k)
     cont = discontinuity_map(rel, normals, idx[:, 1:], delta, angle_deg, depth_axis, oriented)
     i = np.repeat(np.arange(n), k - 1)
     j = idx[:, 1:].ravel()

@@ -51,8 +51,10 @@ def mean_spacing(points: np.ndarray, sample: int = 5000, seed: int = 0) -> float
 
 
 def local_covariances(points: np.ndarray, k: int = 20, radius: float | None = None,
-                      index: NeighborIndex | None = None) -> np.ndarray:
-    """Per-point 3x3 sample covariance of the k nearest neighbours (or of those within ``radius``)."""
+                      index: NeighborIndex | None = None, return_neighbors: bool = False):
+    """Per-point 3x3 sample covariance of the k nearest neighbours (or of those within ``radius``).
+
+    With ``return_neighbors`` (k-NN only) also the (N, k) neighbour indices, nearest first."""
     points = np.asarray(points, float)
     n = len(points)
     if n < max(3, k if radius is None else 3):
@@ -76,17 +78,62 @@ def local_covariances(points: np.ndarray, k: int = 20, radius: float | None = No
     index = index or NeighborIndex(points)
     idx, _ = index.knn(points, k)
     nb = points[idx] - points[:, None, :]  # relative coordinates: precise for large offsets
-    mean = nb.mean(axis=1)
-    d = nb - mean[:, None, :]
-    return np.einsum("nki,nkj->nij", d, d) / k
+    d = nb - nb.mean(axis=1, keepdims=True)
+    x, y, z = d[:, :, 0], d[:, :, 1], d[:, :, 2]
+    covs = np.empty((n, 3, 3))
+    covs[:, 0, 0] = np.einsum("nk,nk->n", x, x)
+    covs[:, 1, 1] = np.einsum("nk,nk->n", y, y)
+    covs[:, 2, 2] = np.einsum("nk,nk->n", z, z)
+    covs[:, 0, 1] = covs[:, 1, 0] = np.einsum("nk,nk->n", x, y)
+    covs[:, 0, 2] = covs[:, 2, 0] = np.einsum("nk,nk->n", x, z)
+    covs[:, 1, 2] = covs[:, 2, 1] = np.einsum("nk,nk->n", y, z)
+    covs /= k
+    return (covs, idx) if return_neighbors else covs
+
+
+def symmetric_eigenvalues(covs: np.ndarray) -> np.ndarray:
+    """Ascending eigenvalues of many symmetric 3x3 matrices in closed form (the trigonometric method):
+    several times faster than a batched LAPACK call, and all a normal needs."""
+    a00, a11, a22 = covs[:, 0, 0], covs[:, 1, 1], covs[:, 2, 2]
+    a01, a02, a12 = covs[:, 0, 1], covs[:, 0, 2], covs[:, 1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(np.maximum(p2 / 6.0, 0.0))
+    safe = np.where(p > 1e-300, p, 1.0)
+    b00, b11, b22 = (a00 - q) / safe, (a11 - q) / safe, (a22 - q) / safe
+    b01, b02, b12 = a01 / safe, a02 / safe, a12 / safe
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    phi = np.arccos(np.clip(r, -1.0, 1.0)) / 3.0
+    l_max = q + 2.0 * p * np.cos(phi)
+    l_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    l_mid = 3.0 * q - l_max - l_min
+    return np.column_stack([l_min, l_mid, l_max])
 
 
 def normals_from_covariances(covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (smallest-eigenvalue eigenvectors) and surface variation l0/(l0+l1+l2)."""
-    w, v = np.linalg.eigh(covs)
-    normals = v[:, :, 0]
+    """Unit normals (smallest-eigenvalue eigenvectors) and surface variation l0/(l0+l1+l2), closed form.
+
+    The eigenvector is the largest cross product of two rows of (C - l0 I), whose rows span the plane
+    orthogonal to it; isotropic neighbourhoods (no preferred direction) fall back to LAPACK."""
+    w = symmetric_eigenvalues(covs)
+    M = covs - w[:, 0, None, None] * np.eye(3)
+    c01 = np.cross(M[:, 0], M[:, 1])
+    c02 = np.cross(M[:, 0], M[:, 2])
+    c12 = np.cross(M[:, 1], M[:, 2])
+    cands = np.stack([c01, c02, c12], axis=1)
+    norms = np.linalg.norm(cands, axis=2)
+    best = np.argmax(norms, axis=1)
+    rows = np.arange(len(covs))
+    normals = cands[rows, best]
+    nn = norms[rows, best]
+    scale = np.maximum(w[:, 2], 1e-300)
+    weak = nn <= 1e-10 * scale * scale  # repeated smallest eigenvalue: the cross products vanish
+    normals = normals / np.where(weak, 1.0, nn)[:, None]
+    if weak.any():
+        normals[weak] = np.linalg.eigh(covs[weak])[1][:, :, 0]
     curvature = w[:, 0] / np.maximum(w.sum(axis=1), 1e-300)
-    return normals, curvature
+    return normals, np.maximum(curvature, 0.0)
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray | None) -> np.ndarray:
