@@ -111,7 +111,7 @@ def case_global(poses: int) -> list[dict]:
                             "open3d FPFH+FGR": peers.open3d_global("fgr", gvoxel)})
         if peers.available("kiss_matcher"):
             methods["KISS-Matcher"] = peers.kiss_matcher_global(gvoxel)
-        stats = {m: {"ok": 0, "times": [], "n": 0} for m in methods}
+        stats = {m: {"ok": 0, "times": [], "n": 0, "error": None} for m in methods}
         for _ in range(poses):
             P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
             s = float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))
@@ -128,12 +128,11 @@ def case_global(poses: int) -> list[dict]:
                         T = register_global(moved_rigid, tgt, with_scale=False).T_target_source
                     else:
                         T = fn(moved_rigid, tgt)
-                except Exception:
+                except Exception as exc:  # counted as a failure, the reason kept
+                    stats[m]["error"] = f"{type(exc).__name__}: {exc}"
                     T = np.eye(4)
                 dt = time.perf_counter() - t0
-                T_true = T_gt @ tf.invert(S @ P if scaled else P)
                 e = tf.transform_errors(T @ (S @ P if scaled else P), T_gt)
-                del T_true
                 ok = e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent
                 stats[m]["ok"] += int(ok)
                 stats[m]["n"] += 1
@@ -141,11 +140,81 @@ def case_global(poses: int) -> list[dict]:
         for m, st in stats.items():
             rows.append({"case": "global", "data": name, "method": m, "success_rate": st["ok"] / st["n"],
                          "poses": st["n"], "median_time_s": float(np.median(st["times"])),
-                         "unknown_scale": m == "mapfuse (unknown scale)"})
+                         "unknown_scale": m == "mapfuse (unknown scale)", "error": st["error"]})
         for missing in ("open3d", "kiss_matcher"):
             if not peers.available(missing):
                 rows.append({"case": "global", "data": name, "method": missing, "error": "missing"})
         print(f"global {name}: done", file=sys.stderr)
+    return rows
+
+
+# ---------------------------------------------------------------- case 3: filter chain
+def _euroc_cloud(n_points: int) -> np.ndarray:
+    import glob
+
+    import cv2
+
+    from mapfuse.sensors import read_calibration, stereo_to_cloud
+
+    d = DATA / "euroc_V1_01_micro/mav0"
+    calib = read_calibration(d / "cam0/sensor.yaml")
+    pts = []
+    for f in sorted(glob.glob(str(d / "cam0/data/*.png"))):
+        cloud, _ = stereo_to_cloud(cv2.imread(f, 0), cv2.imread(f.replace("cam0", "cam1"), 0), calib,
+                                   min_depth=0.3, max_depth=8.0)
+        pts.append(cloud.points)
+        if sum(len(p) for p in pts) >= n_points:
+            break
+    allp = np.vstack(pts)
+    return allp[np.random.default_rng(0).choice(len(allp), n_points, replace=False)]
+
+
+def case_filters(repeats: int) -> list[dict]:
+    from mapfuse.cloud import PointCloud
+    from mapfuse.filters import pass_through, plane_fitting, radius_outlier_removal, statistical_outlier_removal, voxel_grid
+
+    rows = []
+    for n in (15_000, 1_000_000):
+        pts = _euroc_cloud(n)
+        cloud = PointCloud(pts)
+        voxel = 0.01 if n == 15_000 else 0.02
+        steps = {
+            "voxel": lambda c: voxel_grid(c, voxel),
+            "radius_outlier": lambda c: radius_outlier_removal(c, 3 * voxel, 2),
+            "statistical_outlier": lambda c: statistical_outlier_removal(c, 8, 2.0),
+            "plane_fitting": lambda c: plane_fitting(c, k=10, delta=0.01, angle_deg=10.0, min_points=50).cloud,
+        }
+
+        def chain(c=cloud):
+            c = pass_through(c, "z", 0.3, 8.0)
+            for fn in steps.values():
+                c = fn(c)
+            return len(c)
+
+        cands = {f"mapfuse {k}": (lambda fn=fn: len(fn(cloud))) for k, fn in steps.items()}
+        cands["mapfuse whole chain (range, voxel, radius, statistical, planes)"] = chain
+        if peers.available("open3d"):
+            import open3d as o3d
+
+            pc = peers._o3d_cloud(pts)
+            cands["open3d voxel_down_sample"] = lambda: len(pc.voxel_down_sample(voxel).points)
+            cands["open3d remove_radius_outlier"] = lambda: len(pc.remove_radius_outlier(2, 3 * voxel)[1])
+            cands["open3d remove_statistical_outlier"] = lambda: len(pc.remove_statistical_outlier(8, 2.0)[1])
+            cands["open3d segment_plane (one plane)"] = lambda: len(pc.segment_plane(0.01, 3, 1000)[1])
+
+            def o3d_chain():
+                c = pc.crop(o3d.geometry.AxisAlignedBoundingBox([-1e9, -1e9, 0.3], [1e9, 1e9, 8.0]))
+                c = c.voxel_down_sample(voxel)
+                c = c.remove_radius_outlier(2, 3 * voxel)[0]
+                c = c.remove_statistical_outlier(8, 2.0)[0]
+                return len(c.segment_plane(0.01, 3, 1000)[1])
+
+            cands["open3d whole chain (crop, voxel, radius, statistical, one plane)"] = o3d_chain
+        res = interleaved(cands, repeats=repeats if n < 100_000 else max(3, repeats // 2))
+        for k, v in res.items():
+            rows.append({"case": "filters", "data": f"EuRoC stereo points, {n:,}", "method": k, "time_s": v["median_s"],
+                         "points_out": v["value"], "error": v["error"]})
+        print(f"filters {n}: done", file=sys.stderr)
     return rows
 
 
@@ -222,7 +291,7 @@ def case_georef() -> list[dict]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", default="bench/results.json")
-    ap.add_argument("--cases", default="fine,global,eval,georef")
+    ap.add_argument("--cases", default="fine,global,filters,eval,georef")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--poses", type=int, default=20)
     args = ap.parse_args()
@@ -232,6 +301,8 @@ def main() -> int:
         rows += case_fine(args.repeats)
     if "global" in cases:
         rows += case_global(args.poses)
+    if "filters" in cases:
+        rows += case_filters(args.repeats)
     if "eval" in cases:
         rows += case_eval(args.repeats)
     if "georef" in cases:

@@ -137,7 +137,10 @@ def plane_fitting(cloud: PointCloud, k: int = 12, delta: float = 0.01, angle_deg
         # a region can hold several planes joined by a gentle fold (a roof ridge): take them out one by one
         members = np.nonzero(labels == lab)[0]
         while len(members) >= min_points:
-            plane, inl = ransac_plane(cloud.points[members], thr, seed=len(planes))
+            try:
+                plane, inl = ransac_plane(cloud.points[members], thr, seed=len(planes))
+            except InputError:  # a degenerate (collinear) region holds no plane
+                break
             if inl.sum() < min_points:
                 break
             on = members[inl]

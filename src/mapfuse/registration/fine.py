@@ -24,11 +24,12 @@ from mapfuse.errors import DegenerateGeometryError, InputError, RegistrationErro
 from mapfuse.registration.config import FineConfig
 from mapfuse.registration.kernels import robust_weights
 from mapfuse.registration.neighbors import (
-    NUM_THREADS,
     NeighborIndex,
     local_covariances,
     mean_spacing,
+    normals_from_covariances,
     orient_normals,
+    symmetric_eigenvalues,
 )
 from mapfuse.registration.result import RegistrationResult
 
@@ -61,35 +62,46 @@ def auto_voxel(points: np.ndarray, max_points: int = AUTO_VOXEL_MAX_POINTS) -> f
 
 
 class _Surface:
-    """Per-cloud geometry the methods need, computed once: k-NN covariances and their eigen-decomposition."""
+    """Per-cloud geometry the methods need, computed once: k-NN covariances, their eigenvalues and normals
+    (closed form, see :func:`normals_from_covariances`)."""
 
     def __init__(self, points: np.ndarray, cfg: FineConfig, viewpoint):
         self.points = points
         self.cfg = cfg
         self.viewpoint = viewpoint
-        self._eig = None
+        self._geom = None
         self._normals = None
 
     @property
-    def eig(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._eig is None:
+    def geom(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._geom is None:
             covs = local_covariances(self.points, k=self.cfg.k_neighbors, radius=self.cfg.normal_radius)
-            self._eig = np.linalg.eigh(covs)  # ascending: column 0 is the normal direction
-        return self._eig
+            normals, _ = normals_from_covariances(covs)
+            self._geom = (covs, symmetric_eigenvalues(covs), normals)
+        return self._geom
 
     @property
     def normals(self) -> np.ndarray:
         if self._normals is None:
-            self._normals = orient_normals(self.points, self.eig[1][:, :, 0], self.viewpoint)
+            self._normals = orient_normals(self.points, self.geom[2], self.viewpoint)
         return self._normals
 
     def gicp_covs(self, method: str) -> np.ndarray:
-        w, v = self.eig
-        if method == "fgicp":  # digital-twin Eq. 6: Q diag(1, 1, e) Q^T, e on the normal
-            diag = np.broadcast_to(np.array([self.cfg.fgicp_epsilon, 1.0, 1.0]), w.shape)
-        else:  # GICP: the PCA covariance, normalised, smallest eigenvalue floored
-            diag = np.maximum(w / np.maximum(w[:, 2:3], 1e-300), self.cfg.gicp_min_eigen_ratio)
-        return np.einsum("nij,nj,nkj->nik", v, diag, v)
+        covs, w, n = self.geom
+        nnT = n[:, :, None] * n[:, None, :]
+        if method == "fgicp":  # digital-twin Eq. 6: Q diag(1, 1, e) Q^T = I - (1 - e) n n^T
+            return np.eye(3) - (1.0 - self.cfg.fgicp_epsilon) * nnT
+        # GICP: the PCA covariance scaled so its largest eigenvalue is 1, the smallest floored at the
+        # minimum ratio (only the normal direction needs lifting unless the patch is a line)
+        eps = self.cfg.gicp_min_eigen_ratio
+        wmax = np.maximum(w[:, 2], 1e-300)
+        out = covs / wmax[:, None, None] + np.maximum(eps - w[:, 0] / wmax, 0.0)[:, None, None] * nnT
+        line = w[:, 1] / wmax < eps
+        if line.any():
+            lw, lv = np.linalg.eigh(covs[line])
+            diag = np.maximum(lw / np.maximum(lw[:, 2:3], 1e-300), eps)
+            out[line] = np.einsum("nij,nj,nkj->nik", lv, diag, lv)
+        return out
 
 
 def _point_jacobian(q: np.ndarray, with_scale: bool) -> np.ndarray:
@@ -144,7 +156,7 @@ class _Solver:
             J = np.einsum("ij,ijk->ik", n, Jp)[:, None, :]
             return e, J, None
         C = self.tgt_covs[idx[ok]] + (s * s) * (R @ self.src_covs[ok] @ R.T)
-        return (qm - y), Jp, np.linalg.inv(C)
+        return (qm - y), Jp, inv3(C)
 
     def normal_equations(self, T, q, idx, ok):
         e, J, M = self._residuals(T, q, idx, ok)
@@ -182,8 +194,7 @@ class _Solver:
         ax, ay, az = tf.matrix_to_euler_zyx(R)
         p = self.src.points[ok]
         y = self.tgt.points[idx[ok]]
-        C = self.tgt_covs[idx[ok]] + R @ self.src_covs[ok] @ R.T
-        M = np.linalg.inv(C)
+        M = inv3(self.tgt_covs[idx[ok]] + R @ self.src_covs[ok] @ R.T)
         e = y - (p @ R.T + t)
         dRs = _euler_zyx_derivatives(ax, ay, az)
         J = np.zeros((len(p), 3, 6))
@@ -196,6 +207,24 @@ class _Solver:
         x = np.concatenate([t, [ax, ay, az]]) + dx
         T_new = tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
         return T_new, _delta(T_new, T)
+
+
+def inv3(C: np.ndarray) -> np.ndarray:
+    """Inverses of many symmetric positive-definite 3x3 matrices via the adjugate (vectorised)."""
+    a, b, c = C[:, 0, 0], C[:, 0, 1], C[:, 0, 2]
+    d, e, f = C[:, 1, 1], C[:, 1, 2], C[:, 2, 2]
+    A = d * f - e * e
+    B = c * e - b * f
+    Cc = b * e - c * d
+    det = a * A + b * B + c * Cc
+    out = np.empty_like(C)
+    out[:, 0, 0] = A
+    out[:, 0, 1] = out[:, 1, 0] = B
+    out[:, 0, 2] = out[:, 2, 0] = Cc
+    out[:, 1, 1] = a * f - c * c
+    out[:, 1, 2] = out[:, 2, 1] = b * c - a * e
+    out[:, 2, 2] = a * d - b * b
+    return out / det[:, None, None]
 
 
 def _gauss_newton_sums(J: np.ndarray, MJ: np.ndarray, e: np.ndarray, w: np.ndarray):
