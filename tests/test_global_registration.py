@@ -86,3 +86,22 @@ def test_non_overlapping_clouds_are_not_trusted(data_dir, lidar_pair):
 def test_too_small_input():
     with pytest.raises(InputError, match="at least 20"):
         register_global(np.random.default_rng(0).normal(size=(10, 3)), np.zeros((100, 3)))
+
+
+def test_aerial_view_against_one_side_scan_is_never_confidently_wrong(data_dir):
+    """top2 -> bun000 alone: only ~8 % of top2 lies within 2 mm of bun000, and a wrong pose fits the
+    coarse geometry better than the true one (measured: ICP fitness 0.52 vs 0.47 at 4 mm). mapfuse
+    must then either find the pose or say that it cannot, never return a trusted wrong pose."""
+    from conftest import bunny_gt
+
+    from mapfuse.io import read_cloud
+
+    d = data_dir / "stanford_bunny_scans/data"
+    src, tgt = read_cloud(d / "top2.ply").points, read_cloud(d / "bun000.ply").points
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        P = random_similarity(rng, np.pi, 0.3, (0.1, 10.0))
+        g = register_global(tf.apply(P, src), tgt)
+        rot, _, _ = _errors_in_source_frame(g.T_target_source, P, T_gt)
+        assert rot < 5.0 or not g.trustworthy, (rot, g.reason)

@@ -66,11 +66,14 @@ class GlobalConfig:
     ratio_test: float = 0.95  # Lowe ratio on the two best feature distances (1 disables)
     inlier_factor: float = 1.5  # consistency / inlier threshold = factor x target voxel
     min_consensus: int = 6
-    min_fitness: float = 0.15  # fraction of source points near the target after alignment
+    min_fitness: float = 0.25  # fraction of source points near the target after alignment
     min_coverage: float = 0.05  # fraction of target points near the aligned source
+    min_overlap: float = 0.25  # geometric mean of fitness and coverage (measured: true poses >= 0.49 on the
+    #                            real pairs, wrong look-alike poses of top2 -> bun000 <= 0.20)
     max_points: int = 4000  # per cloud after downsampling (features are O(n k))
     clique_seeds: int = 5  # greedy cliques grown per scale hypothesis
-    verify_candidates: int = 3  # candidates refined by ICP before choosing
+    verify_candidates: int = 5  # candidates refined by ICP before choosing
+    max_ambiguity: float = 0.6  # a distinct rival pose scoring above this fraction of the winner: untrusted
     seed: int = 0
 
 

@@ -314,6 +314,7 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
         levels[-1] = 0.0
 
     length = max(np.linalg.norm(tgt_c.max(0) - tgt_c.min(0)) / 2.0, 1e-12)
+    scale0 = tf.sim3_decompose(T)[0]
     total_iters = 0
     converged, reason = False, "max iterations reached"
     for lvl, v in enumerate(levels):
@@ -343,6 +344,8 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
             T_new, (drot, dtrans) = solver.step(T, q, idx, ok)
             if not np.all(np.isfinite(T_new)):
                 raise RegistrationError("the solve produced a non-finite transform")
+            if solver.dof == 7 and not 1e-6 < tf.sim3_decompose(T_new)[0] / scale0 < 1e6:
+                raise RegistrationError("the scale estimate diverged (the clouds barely overlap?)")
             T = T_new
             total_iters += 1
             if drot < cfg.rotation_tolerance_rad and dtrans < solver.trans_tol:

@@ -123,12 +123,18 @@ def _overlap(T, src_d, tgt_d, index_t, eps) -> tuple[float, float, float]:
     return float(within.mean()), float((d2_back <= eps * eps).mean()), rmse
 
 
+def _distinct(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:
+    e = tf.transform_errors(Ta, Tb)
+    return e["rotation_error_deg"] > 10.0 or e["translation_error"] > 10.0 * eps
+
+
 def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
-    at a tight threshold: coarse consensus alone cannot separate look-alike poses."""
+    at a tight threshold: coarse consensus alone cannot separate look-alike poses. When a clearly
+    different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1)."""
     from mapfuse.registration.fine import register
 
-    best, best_key = pool[0], None
+    refined = []
     for cand in pool:
         try:
             r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], voxel_size=0.0, with_scale=cfg.with_scale,
@@ -137,14 +143,16 @@ def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
             continue
         if cfg.with_scale and not (cand["hyp"] / cand["band"] ** 2 <= r.scale <= cand["hyp"] * cand["band"] ** 2):
             continue
-        fitness, coverage, rmse = _overlap(r.T_target_source, cand["src_d"], tgt_d, index_t, eps / 3.0)
-        key = (np.sqrt(fitness * coverage), cand["key"])
-        cand["verified_tight_overlap"] = key[0]
-        if best_key is None or key > best_key:
-            best_key = key
-            best = dict(cand, T=r.T_target_source)
-            best["fitness"], best["coverage"], best["rmse"] = _overlap(r.T_target_source, cand["src_d"], tgt_d,
-                                                                       index_t, eps)
+        fitness, coverage, _ = _overlap(r.T_target_source, cand["src_d"], tgt_d, index_t, eps / 3.0)
+        refined.append((np.sqrt(fitness * coverage), cand["key"], r.T_target_source, cand))
+    if not refined:
+        best = dict(pool[0], ambiguity=0.0)
+        return best
+    refined.sort(key=lambda x: (x[0], x[1]), reverse=True)
+    score, _, T, cand = refined[0]
+    rivals = [x[0] for x in refined[1:] if _distinct(x[2], T, eps)]
+    best = dict(cand, T=T, ambiguity=float(rivals[0] / score) if rivals and score > 0 else 0.0)
+    best["fitness"], best["coverage"], best["rmse"] = _overlap(T, cand["src_d"], tgt_d, index_t, eps)
     return best
 
 
@@ -197,6 +205,8 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
             si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences)
         for T, inl in robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds):
+            if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
+                continue
             scale = tf.sim3_decompose(T)[0]
             rep = {"scale_hypothesis": float(s_h), "consensus": int(len(inl)), "scale": float(scale),
                    "matches": int(len(si))}
@@ -212,7 +222,14 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     if not pool:
         raise RegistrationError("global registration found no consistent correspondences at any scale")
     pool.sort(key=lambda c: c["key"], reverse=True)
-    best = _verify(pool[: cfg.verify_candidates], tgt_d, index_t, eps, cfg)
+    # verify the best few *different* poses, so that a look-alike rival, if any, gets compared
+    chosen: list[dict] = []
+    for cand in pool:
+        if all(_distinct(cand["T"], c["T"], eps) for c in chosen):
+            chosen.append(cand)
+        if len(chosen) == cfg.verify_candidates:
+            break
+    best = _verify(chosen, tgt_d, index_t, eps, cfg)
     T_c, inl = best["T"], best["inliers"]
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
@@ -224,10 +241,17 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         trustworthy, reason = False, f"fitness {best['fitness']:.3f} below {cfg.min_fitness}"
     elif best["coverage"] < cfg.min_coverage:
         trustworthy, reason = False, f"the source explains only {best['coverage']:.3f} of the target (min {cfg.min_coverage})"
+    elif np.sqrt(best["fitness"] * best["coverage"]) < cfg.min_overlap:
+        trustworthy, reason = False, (f"overlap sqrt(fitness x coverage) = {np.sqrt(best['fitness'] * best['coverage']):.3f} "
+                                      f"below {cfg.min_overlap}")
     elif cfg.with_scale and not (cfg.scale_range[0] <= scale <= cfg.scale_range[1]):
         trustworthy, reason = False, f"scale {scale:.4g} outside {cfg.scale_range}"
+    elif best["ambiguity"] > cfg.max_ambiguity:
+        trustworthy, reason = False, (f"ambiguous: a different pose fits {best['ambiguity']:.0%} as well "
+                                      "(too little distinctive overlap)")
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=int(len(inl)), num_correspondences=int(best["matches"]),
         fitness=best["fitness"], coverage=best["coverage"], inlier_rmse=best["rmse"], trustworthy=trustworthy,
+        ambiguity=best["ambiguity"],
         reason=reason, time_s=time.perf_counter() - t0, voxel_size_target=float(vt), scale_hypotheses=report,
     )

@@ -98,6 +98,7 @@ class GlobalResult:
     reason: str
     time_s: float
     voxel_size_target: float
+    ambiguity: float = 0.0  # best distinct rival's verified score / the winner's (1: indistinguishable)
     scale_hypotheses: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -113,5 +114,6 @@ class GlobalResult:
             "reason": self.reason,
             "time_s": self.time_s,
             "voxel_size_target": self.voxel_size_target,
+            "ambiguity": self.ambiguity,
             "scale_hypotheses": self.scale_hypotheses,
         })
