@@ -130,6 +130,7 @@ def test_cli_eval_many_runs(tmp_path, data_dir, capsys):
     assert (out / "table.csv").read_text().count("\n") == 11
     for png in ("trajectory_top_view.png", "error_over_time.png", "error_box_plot.png"):
         assert (out / png).stat().st_size > 1000
+        assert png in (out / "report.html").read_text()  # offline: images referenced by relative name
     assert "trueness" in capsys.readouterr().out
 
 

@@ -210,3 +210,17 @@ def test_cli_calibrate_then_stereo(tmp_path, data_dir, capsys):
     rc = main(["stereo", str(e / "cam0/data/*.png"), str(e / "cam1/data/*.png"), "--calib",
                str(e / "cam0/sensor.yaml"), "-o", str(tmp_path / "x.ply")])
     assert rc == 2 and "--poses" in capsys.readouterr().err and not (tmp_path / "x.ply").exists()
+
+
+def test_reads_opencv_filestorage_calibration(tmp_path, data_dir):
+    """The layout OpenCV's stereo_calib sample writes (M1 D1 M2 D2 R T as !!opencv-matrix)."""
+    d = data_dir / "opencv_samples_stereo_calib/chessboard_stereo_calib"
+    lefts = sorted(glob.glob(str(d / "left*.jpg")))
+    c = calibrate_stereo_chessboard(lefts, [p.replace("left", "right") for p in lefts], (9, 6), 0.025)
+    fs = cv2.FileStorage(str(tmp_path / "cv.yml"), cv2.FILE_STORAGE_WRITE)
+    for name, value in (("M1", c.left.K), ("D1", c.left.dist), ("M2", c.right.K), ("D2", c.right.dist),
+                        ("R", c.T_right_left[:3, :3]), ("T", c.T_right_left[:3, 3].reshape(3, 1))):
+        fs.write(name, np.asarray(value, float))
+    fs.release()
+    back = read_calibration(tmp_path / "cv.yml")
+    assert np.allclose(back.left.K, c.left.K) and back.baseline == pytest.approx(c.baseline)

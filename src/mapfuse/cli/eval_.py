@@ -79,5 +79,16 @@ def run(args: argparse.Namespace) -> int:
         error_over_time_plot(outdir / "error_over_time.png",
                              {Path(p).name: (r.timestamps, r.errors_m) for p, r in results})
         box_plot(outdir / "error_box_plot.png", {Path(p).name: r.errors_m for p, r in results})
+        from mapfuse.report import html_page
+
+        tables = {Path(p).name: {k: v for k, v in r.translation.items()} for p, r in results}
+        if len(ests) > 1:
+            summ = out["summary"]
+            tables["trueness and repeatability"] = {"trueness rmse [m]": summ["trueness"]["rmse_m"],
+                                                    "repeatability mean [m]": summ["repeatability"]["mean_m"],
+                                                    "best / worst run rmse [m]": [summ["best_run_rmse_m"],
+                                                                                  summ["worst_run_rmse_m"]]}
+        html_page(outdir / "report.html", f"mapfuse eval ({args.align} alignment)", tables,
+                  ["trajectory_top_view.png", "error_over_time.png", "error_box_plot.png"])
         status(f"wrote results to {outdir}")
     return 0

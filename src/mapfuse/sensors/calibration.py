@@ -43,6 +43,8 @@ class StereoCalibration:
 
 def _yaml_matrix(node) -> np.ndarray:
     if isinstance(node, dict) and "data" in node:
+        if "sizes" in node:  # OpenCV n-d matrix (1-D vectors)
+            return np.asarray(node["data"], float).reshape([int(v) for v in node["sizes"]])
         return np.asarray(node["data"], float).reshape(int(node["rows"]), int(node["cols"]))
     return np.asarray(node, float)
 
@@ -53,7 +55,7 @@ def _load_yaml(path: Path) -> dict:
     text = path.read_text()
     if text.startswith("%YAML"):
         text = text.split("\n", 1)[1]  # OpenCV's directive line is YAML 1.0, which PyYAML rejects
-    text = text.replace("!!opencv-matrix", "")
+    text = text.replace("!!opencv-matrix", "").replace("!!opencv-nd-matrix", "")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -105,11 +107,11 @@ def read_calibration(path: str | Path, right: str | Path | None = None) -> Stere
             raise FileFormatError(f"{path}: settings lack {exc}") from None
         cam = PinholeCamera(K, dist, size)
         return StereoCalibration(cam, cam, tf.make_transform(None, [-baseline, 0, 0]), rectified=True)
-    if "K1" in d:
+    if "K1" in d or "M1" in d:  # mapfuse's own, or OpenCV stereo_calib's (M1 D1 M2 D2 R T, no size)
         try:
-            size = tuple(int(v) for v in d["image_size"])
-            left = PinholeCamera(_yaml_matrix(d["K1"]), _yaml_matrix(d["D1"]), size)
-            right_c = PinholeCamera(_yaml_matrix(d["K2"]), _yaml_matrix(d["D2"]), size)
+            size = tuple(int(v) for v in d.get("image_size", (0, 0)))
+            left = PinholeCamera(_yaml_matrix(d.get("K1", d.get("M1"))), _yaml_matrix(d["D1"]), size)
+            right_c = PinholeCamera(_yaml_matrix(d.get("K2", d.get("M2"))), _yaml_matrix(d["D2"]), size)
             T = tf.make_transform(_yaml_matrix(d["R"]), _yaml_matrix(d["T"]).ravel())
         except KeyError as exc:
             raise FileFormatError(f"{path}: calibration lacks {exc}") from None
