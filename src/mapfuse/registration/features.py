@@ -72,9 +72,9 @@ def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
 
 
 def match_features(f_source: np.ndarray, f_target: np.ndarray, mutual: bool = True, ratio: float = 0.95,
-                   max_matches: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   max_matches: int | None = None, tree_target: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Source/target index pairs of nearest features (mutual and Lowe-ratio filtered), best first."""
-    tree_t = cKDTree(f_target)
+    tree_t = tree_target if tree_target is not None else cKDTree(f_target)
     d, idx = tree_t.query(f_source, k=2, workers=2)
     src = np.arange(len(f_source))
     tgt = idx[:, 0]

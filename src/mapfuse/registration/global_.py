@@ -19,6 +19,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mapfuse import transforms as tf
 from mapfuse.alignment import umeyama
@@ -71,10 +72,17 @@ def greedy_cliques(adjacency: np.ndarray, seeds: int = 5) -> list[np.ndarray]:
     return out
 
 
+def _pairwise_distances(p: np.ndarray) -> np.ndarray:
+    """All pairwise distances through one matrix product (|a|^2 + |b|^2 - 2 a.b), on centred points."""
+    c = p - p.mean(axis=0)
+    sq = np.einsum("ij,ij->i", c, c)
+    d2 = sq[:, None] + sq[None, :] - 2.0 * (c @ c.T)
+    return np.sqrt(np.maximum(d2, 0.0))
+
+
 def _consistency(src: np.ndarray, tgt: np.ndarray, scale_lo: float, scale_hi: float, eps: float) -> np.ndarray:
     """Pairwise scale-consistency: |p_i - p_j| in the target within [lo, hi] x the source distance (+- eps)."""
-    ls = np.linalg.norm(src[:, None, :] - src[None, :, :], axis=2)
-    lt = np.linalg.norm(tgt[:, None, :] - tgt[None, :, :], axis=2)
+    ls, lt = _pairwise_distances(src), _pairwise_distances(tgt)
     ok = (lt >= scale_lo * ls - eps) & (lt <= scale_hi * ls + eps)
     np.fill_diagonal(ok, False)
     return ok
@@ -178,6 +186,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
     f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt)
     index_t = NeighborIndex(tgt_d)
+    tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
     eps = cfg.inlier_factor * vt
 
     if cfg.with_scale:
@@ -201,9 +210,9 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         except InputError as exc:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
             continue
-        si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences)
+        si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
         if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
-            si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences)
+            si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
         for T, inl in robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds):
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
