@@ -101,13 +101,17 @@ def open3d_global(kind: str, voxel: float):
 def kiss_matcher_global(voxel: float):
     import kiss_matcher
 
+    # KISS-Matcher refuses voxels below a few centimetres (it is tuned for metric LiDAR scans): small
+    # objects are magnified before the call and the translation scaled back, which changes nothing else
+    gain = max(1.0, 0.05 / voxel)
+
     def run(src: np.ndarray, tgt: np.ndarray) -> np.ndarray:
-        params = kiss_matcher.KISSMatcherConfig(voxel)
+        params = kiss_matcher.KISSMatcherConfig(voxel * gain)
         matcher = kiss_matcher.KISSMatcher(params)
-        sol = matcher.estimate(src.astype(np.float64), tgt.astype(np.float64))
+        sol = matcher.estimate((src * gain).astype(np.float64), (tgt * gain).astype(np.float64))
         T = np.eye(4)
         T[:3, :3] = np.asarray(sol.rotation)
-        T[:3, 3] = np.asarray(sol.translation)
+        T[:3, 3] = np.asarray(sol.translation) / gain
         return T
 
     return run

@@ -246,8 +246,17 @@ def case_eval(repeats: int) -> list[dict]:
 
 
 # ---------------------------------------------------------------- case 5: georef end to end
-GEOREF_DEMO = """
-import json, time, resource
+# peak memory from the kernel's high-water mark of this process's own address space: ru_maxrss would
+# include the parent's size at fork time (Linux keeps it across exec)
+HWM = """
+def hwm_mb():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+"""
+
+GEOREF_DEMO = HWM + """
+import json, time
 from mapfuse.demo import make_scenario
 from mapfuse.georef import georeference
 sc = make_scenario(7)
@@ -255,11 +264,11 @@ t0 = time.perf_counter()
 r = georeference(sc.reference_map, sc.moving_map, sc.moving_trajectory, sc.ground_truth, sc.init_guess)
 dt = time.perf_counter() - t0
 print(json.dumps({"time_s": dt, "reference_points": len(sc.reference_map), "improvement": r.metrics["trajectory"]["improvement"],
-  "corrected_rmse_m": r.metrics["trajectory"]["corrected"]["rmse_m"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+  "corrected_rmse_m": r.metrics["trajectory"]["corrected"]["rmse_m"], "peak_rss_mb": hwm_mb()}))
 """
 
-GEOREF_10M = """
-import json, time, resource, numpy as np
+GEOREF_10M = HWM + """
+import json, time, numpy as np
 from mapfuse.cloud import PointCloud
 from mapfuse.demo import make_scenario
 from mapfuse.georef import georeference
@@ -275,7 +284,7 @@ t0 = time.perf_counter()
 r = georeference(cloud, sc.moving_map, sc.moving_trajectory, sc.ground_truth, sc.init_guess)
 dt = time.perf_counter() - t0
 print(json.dumps({"time_s": dt, "reference_points": len(cloud), "improvement": r.metrics["trajectory"]["improvement"],
-  "corrected_rmse_m": r.metrics["trajectory"]["corrected"]["rmse_m"], "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+  "corrected_rmse_m": r.metrics["trajectory"]["corrected"]["rmse_m"], "peak_rss_mb": hwm_mb()}))
 """
 
 
