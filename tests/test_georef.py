@@ -147,3 +147,23 @@ def test_cli_georef_unreliable_writes_nothing(tmp_path, demo, data_dir, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("mapfuse georef: error: registration unreliable")
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_cli_georef_config_file(tmp_path, demo, capsys):
+    """`mapfuse defaults georef` writes a file `--config` reads back; a bad key is named, nothing runs."""
+    inp = tmp_path / "in"
+    write_cloud(inp / "ref.ply", demo.reference_map)
+    write_cloud(inp / "drone.ply", demo.moving_map)
+    write_trajectory(inp / "drone.tum", demo.moving_trajectory)
+    assert main(["defaults", "georef"]) == 0
+    defaults = capsys.readouterr().out
+    (tmp_path / "g.yaml").write_text(defaults.replace("fine_method: gicp", "fine_method: plane2plane"))
+    args = ["georef", "--reference", str(inp / "ref.ply"), "--moving", str(inp / "drone.ply"),
+            "--trajectory", str(inp / "drone.tum")]
+    assert main(args + ["--config", str(tmp_path / "g.yaml"), "-o", str(tmp_path / "out")]) == 0
+    used = json.loads((tmp_path / "out/config.json").read_text())["georef"]
+    assert used["fine_method"] == "plane2plane"
+    (tmp_path / "bad.yaml").write_text("fine_config: {voxel: 0.5}\n")
+    assert main(args + ["--config", str(tmp_path / "bad.yaml"), "-o", str(tmp_path / "out2")]) == 2
+    assert "unknown key 'voxel'" in capsys.readouterr().err
+    assert not (tmp_path / "out2").exists()

@@ -13,7 +13,7 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError, RegistrationError
 from mapfuse.eval.association import associate
 from mapfuse.eval.metrics import error_stats
-from mapfuse.registration.config import FineConfig, GlobalConfig
+from mapfuse.registration.config import FineConfig, GlobalConfig, config_from_dict
 from mapfuse.registration.pipeline import PipelineResult, register_coarse_to_fine
 from mapfuse.registration.result import _jsonable
 from mapfuse.trajectory import Trajectory
@@ -115,8 +115,8 @@ def georeference(reference: PointCloud, moving: PointCloud, trajectory: Trajecto
     check_trajectory_in_map(trajectory, moving, "moving")
     if ground_truth is not None:  # fail before the expensive work when the stamps cannot match
         associate(ground_truth, trajectory, "interpolate", cfg.max_dt)
-    gcfg = GlobalConfig(**cfg.global_config)
-    fcfg = FineConfig(method=cfg.fine_method, **cfg.fine_config)
+    gcfg = config_from_dict(GlobalConfig, cfg.global_config)
+    fcfg = replace(config_from_dict(FineConfig, cfg.fine_config), method=cfg.fine_method)
     reg = register_coarse_to_fine(moving, reference, init=init, with_scale=cfg.with_scale, global_config=gcfg,
                                   fine_config=fcfg, min_fitness=cfg.min_fitness)
     if not reg.trustworthy:

@@ -72,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         outdir = Path(args.output)
         outdir.mkdir(parents=True, exist_ok=True)
         write_json(outdir / "metrics.json", {**out, "headline": key})
+        write_json(outdir / "config.json", {k: v for k, v in vars(args).items() if k != "func"})
         write_text(outdir / "table.csv", buf.getvalue())
         p0, r0 = results[0]
         trajectory_error_plot(outdir / "trajectory_top_view.png", r0.reference_xyz, r0.estimate_xyz, r0.errors_m,

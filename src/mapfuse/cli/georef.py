@@ -20,10 +20,10 @@ def add_parser(sub) -> None:
     p.add_argument("--ground-truth", help="ground-truth trajectory of the moving robot in the reference frame")
     p.add_argument("--trajectory-format", choices=TRAJECTORY_FORMATS)
     p.add_argument("--init", help="rough T_reference_moving (4x4 similarity text file)")
-    p.add_argument("--method", choices=METHODS, default="gicp", help="fine registration method")
+    p.add_argument("--method", choices=METHODS, help="fine registration method (default gicp)")
     p.add_argument("--no-scale", action="store_true", help="the moving map is metric: estimate SE(3) only")
-    p.add_argument("--units-per-metre", type=float, default=1.0, help="reference units per metre (3.28084 for feet)")
-    p.add_argument("--config", help="YAML file with GeorefConfig keys (flags override it)")
+    p.add_argument("--units-per-metre", type=float, help="reference units per metre (3.28084 for feet; default 1)")
+    p.add_argument("--config", help="YAML file with GeorefConfig keys (`mapfuse defaults georef`); flags override it")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -34,7 +34,17 @@ def config_from_args(args: argparse.Namespace) -> GeorefConfig:
     for key in data:
         if key not in known:
             raise InputError(f"{args.config}: unknown key {key!r}; known: {', '.join(sorted(known))}")
-    data.update(fine_method=args.method, with_scale=not args.no_scale, units_per_metre=args.units_per_metre)
+    # flags given on the command line override the file; unset flags leave the file's values
+    if args.method is not None:
+        data["fine_method"] = args.method
+    if args.no_scale:
+        data["with_scale"] = False
+    if args.units_per_metre is not None:
+        data["units_per_metre"] = args.units_per_metre
+    from mapfuse.registration.config import FineConfig, GlobalConfig, config_from_dict
+
+    config_from_dict(FineConfig, data.get("fine_config") or {})  # name a bad nested key now, not mid-run
+    config_from_dict(GlobalConfig, data.get("global_config") or {})
     return GeorefConfig(**data)
 
 

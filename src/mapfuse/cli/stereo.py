@@ -69,11 +69,15 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"{len(poses)} poses for {len(lefts)} image pairs")
     clouds = []
     disp = None
-    for i, (lp, rp) in enumerate(zip(lefts, rights)):
+    from tqdm import tqdm
+
+    pairs = tqdm(list(zip(lefts, rights)), desc="stereo pairs", unit="pair", disable=len(lefts) < 2 or None)
+    for i, (lp, rp) in enumerate(pairs):
         cloud, disp = stereo_to_cloud(_imread(lp), _imread(rp), calib, cfg, args.min_depth, args.max_depth,
                                       args.scale, tuple(args.stripe) if args.stripe else None)
         clouds.append(cloud.transformed(poses.poses[i]) if poses is not None else cloud)
-        status(f"{lp}: {len(cloud)} points")
+        if len(lefts) == 1:
+            status(f"{lp}: {len(cloud)} points")
     out = PointCloud.concatenate(clouds) if len(clouds) > 1 else clouds[0]
     if args.voxel:
         out = voxel_grid(out, args.voxel)
