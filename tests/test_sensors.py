@@ -224,3 +224,39 @@ def test_reads_opencv_filestorage_calibration(tmp_path, data_dir):
     fs.release()
     back = read_calibration(tmp_path / "cv.yml")
     assert np.allclose(back.left.K, c.left.K) and back.baseline == pytest.approx(c.baseline)
+
+
+def test_cli_stereo_sequence_into_one_map(tmp_path, data_dir):
+    """Three EuRoC pairs with their Vicon cam0 poses fuse into one map whose frames agree."""
+    import shutil
+
+    from mapfuse.cli.main import main
+    from mapfuse.eval import interpolate_poses
+    from mapfuse.io import read_cloud, write_trajectory
+    from mapfuse.registration.neighbors import NeighborIndex
+    from mapfuse.trajectory import Trajectory
+
+    d = data_dir / "euroc_V1_01_micro"
+    _, T_B0 = read_euroc_camera(d / "mav0/cam0/sensor.yaml")
+    files = sorted(glob.glob(str(d / "mav0/cam0/data/*.png")))[::10][:3]
+    for side in ("cam0", "cam1"):
+        (tmp_path / side).mkdir()
+        for f in files:
+            shutil.copy(f.replace("cam0", side), tmp_path / side)
+    stamps = np.array([int(p.split("/")[-1][:-4]) for p in files]) * 1e-9
+    body = read_trajectory(d / "V101_gt_evo.txt")
+    poses, inside = interpolate_poses(body, stamps)
+    assert inside.all()
+    write_trajectory(tmp_path / "cam0.tum", Trajectory(stamps, poses @ T_B0))
+    rc = main(["stereo", str(tmp_path / "cam0/*.png"), str(tmp_path / "cam1/*.png"), "--calib",
+               str(d / "mav0/cam0/sensor.yaml"), "--calib-right", str(d / "mav0/cam1/sensor.yaml"),
+               "--poses", str(tmp_path / "cam0.tum"), "--min-depth", "0.5", "--max-depth", "5",
+               "-o", str(tmp_path / "map.ply")])
+    assert rc == 0
+    fused = read_cloud(tmp_path / "map.ply")
+    single, _ = stereo_to_cloud(cv2.imread(files[0], 0), cv2.imread(files[0].replace("cam0", "cam1"), 0),
+                                read_calibration(d / "mav0/cam0/sensor.yaml"), min_depth=0.5, max_depth=5)
+    first = single.transformed(poses[0] @ T_B0)
+    rest = fused.points[len(first):]
+    _, d2 = NeighborIndex(first.points).nearest(rest)
+    assert np.median(np.sqrt(d2)) < 0.02  # the later frames land on the first one's surfaces

@@ -40,8 +40,10 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
 
 
-def rectify_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, scale: float = 1.0):
-    """(left_rect, right_rect, Q, P1) with the images optionally resized by ``scale``."""
+def rectify_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, scale: float = 1.0,
+                 return_rotation: bool = False):
+    """(left_rect, right_rect, Q, P1) with the images optionally resized by ``scale``; with
+    ``return_rotation`` also R1, the rotation from the left camera frame to the rectified one."""
     if left.shape[:2] != right.shape[:2]:
         raise InputError(f"image size mismatch: left {left.shape[:2]}, right {right.shape[:2]}")
     h, w = left.shape[:2]
@@ -55,6 +57,7 @@ def rectify_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, 
         f, cx, cy = K1[0, 0], K1[0, 2], K1[1, 2]
         Q = np.array([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, f], [0, 0, 1.0 / baseline, 0]])
         P1 = np.hstack([K1, np.zeros((3, 1))])
+        R1 = np.eye(3)
         l_r, r_r = left, right
     else:
         R = calib.T_right_left[:3, :3].copy()
@@ -79,6 +82,8 @@ def rectify_pair(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, 
         # scaled pixels and disparities (u', v', d') = scale x (u, v, d) map back through Q
         Q = Q @ np.diag([1.0 / scale, 1.0 / scale, 1.0 / scale, 1.0])
         P1 = np.diag([scale, scale, 1.0]) @ P1
+    if return_rotation:
+        return l_r, r_r, Q, P1, R1
     return l_r, r_r, Q, P1
 
 
@@ -113,13 +118,19 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, config: SGBMConfig | Non
 
 def disparity_to_cloud(disp: np.ndarray, Q: np.ndarray, color: np.ndarray | None = None,
                        min_depth: float | None = None, max_depth: float | None = None,
-                       stripe: tuple[float, float] | None = None) -> PointCloud:
+                       stripe: tuple[float, float] | None = None, R_rect_left: np.ndarray | None = None) -> PointCloud:
     """Reproject valid disparities with Q; keep depths in range and, with ``stripe``, heights (camera y,
-    pointing down) inside [lo, hi]."""
+    pointing down) inside [lo, hi]. With ``R_rect_left`` (OpenCV's R1) the points are rotated back into
+    the unrectified left camera frame before the limits apply."""
     valid = np.isfinite(disp) & (disp > 0)
     if not valid.any():
         raise InputError("the disparity map has no valid pixel")
     pts = cv2.reprojectImageTo3D(np.where(valid, disp, 0).astype(np.float32), Q.astype(np.float64))
+    pts = pts.astype(np.float64)
+    valid &= np.all(np.isfinite(pts), axis=2)
+    pts[~valid] = 0.0  # zero disparity reprojects to infinity
+    if R_rect_left is not None:
+        pts = pts @ np.asarray(R_rect_left, float)  # p_left = R1^T p_rect, row vectors
     keep = valid & np.all(np.isfinite(pts), axis=2)
     z = pts[..., 2]
     if min_depth is not None:
@@ -141,8 +152,9 @@ def disparity_to_cloud(disp: np.ndarray, Q: np.ndarray, color: np.ndarray | None
 def stereo_to_cloud(left: np.ndarray, right: np.ndarray, calib: StereoCalibration, config: SGBMConfig | None = None,
                     min_depth: float | None = None, max_depth: float | None = None, scale: float = 1.0,
                     stripe: tuple[float, float] | None = None) -> tuple[PointCloud, np.ndarray]:
-    """Rectify, match and reproject: returns the cloud in the (rectified) left camera frame and the disparity."""
-    l_r, r_r, Q, P1 = rectify_pair(left, right, calib, scale)
+    """Rectify, match and reproject: returns the cloud in the left camera's own frame (the rectifying
+    rotation undone, so that left-camera poses apply directly) and the disparity of the rectified pair."""
+    l_r, r_r, Q, P1, R1 = rectify_pair(left, right, calib, scale, return_rotation=True)
     cfg = config or SGBMConfig()
     if min_depth or max_depth:
         d0, nd = disparity_band(P1[0, 0], calib.baseline, min_depth, max_depth, cfg.num_disparities)
@@ -150,4 +162,4 @@ def stereo_to_cloud(left: np.ndarray, right: np.ndarray, calib: StereoCalibratio
 
         cfg = replace(cfg, min_disparity=d0, num_disparities=nd)
     disp = sgbm_disparity(l_r, r_r, cfg)
-    return disparity_to_cloud(disp, Q, l_r, min_depth, max_depth, stripe), disp
+    return disparity_to_cloud(disp, Q, l_r, min_depth, max_depth, stripe, R_rect_left=R1), disp
