@@ -11,8 +11,9 @@ from mapfuse.cloud import PointCloud
 from mapfuse.trajectory import Trajectory
 
 
-def look_rotation(forward: np.ndarray, up_hint: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_rotation(forward: np.ndarray, up_hint: np.ndarray | None = None) -> np.ndarray:
     """Camera-to-world rotation with camera z = forward, x = right, y = down (OpenCV convention)."""
+    up_hint = np.array([0.0, 0.0, 1.0]) if up_hint is None else np.asarray(up_hint, float)
     z = np.asarray(forward, float)
     z = z / np.linalg.norm(z)
     x = np.cross(z, up_hint)

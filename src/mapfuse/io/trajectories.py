@@ -129,9 +129,4 @@ def write_trajectory(path: str | Path, traj: Trajectory, fmt: str | None = None)
     write_text(path, text + "\n")
 
 
-def quaternion_order_of(fmt: str) -> str:
-    """The quaternion order a trajectory format stores."""
-    return {"tum": "xyzw", "euroc": "wxyz"}.get(fmt, "none")
-
-
 __all__ = ["read_trajectory", "write_trajectory", "trajectory_format", "TRAJECTORY_FORMATS"]

@@ -52,7 +52,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def auto_voxel(points: np.ndarray, max_points: int = AUTO_VOXEL_MAX_POINTS) -> float:
-    """0 for clouds small enough to use raw, else the smallest doubling of the spacing that fits."""
+    """0 for clouds small enough to use raw, else the spacing grown by 1.5x steps until the cloud fits."""
     if len(points) <= max_points:
         return 0.0
     v = mean_spacing(points)
