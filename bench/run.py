@@ -31,11 +31,9 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def bunny_pose(name):
-    for line in (DATA / "stanford_bunny_scans/data/bun.conf").read_text().splitlines():
-        p = line.split()
-        if len(p) == 9 and p[0] == "bmesh" and p[1] == name:
-            return tf.make_transform(tf.quat_to_matrix(np.array(p[5:9], float), "xyzw").T, np.array(p[2:5], float))
-    raise KeyError(name)
+    from mapfuse.io.datasets import read_bunny_conf
+
+    return read_bunny_conf(DATA / "stanford_bunny_scans/data/bun.conf")[name]
 
 
 def pairs():

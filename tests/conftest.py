@@ -29,14 +29,10 @@ def data_dir() -> Path:
 
 
 def bunny_pose(data_dir: Path, name: str) -> np.ndarray:
-    """T_world_scan from bun.conf: p_world = R(q)^T p_scan + t (the conjugate-quaternion convention)."""
-    for line in (data_dir / "stanford_bunny_scans/data/bun.conf").read_text().splitlines():
-        p = line.split()
-        if len(p) == 9 and p[0] == "bmesh" and p[1] == name:
-            t = np.array(p[2:5], float)
-            q = np.array(p[5:9], float)
-            return tf.make_transform(tf.quat_to_matrix(q, "xyzw").T, t)
-    raise KeyError(name)
+    """T_world_scan from bun.conf (the conjugate-quaternion convention of its README)."""
+    from mapfuse.io.datasets import read_bunny_conf
+
+    return read_bunny_conf(data_dir / "stanford_bunny_scans/data/bun.conf")[name]
 
 
 def bunny_gt(data_dir: Path, source: str, target: str) -> np.ndarray:

@@ -176,3 +176,22 @@ def test_transform_file(tmp_path):
     (tmp_path / "bad.txt").write_text("1 2 3\n")
     with pytest.raises(FileFormatError, match="16"):
         read_transform(tmp_path / "bad.txt")
+
+
+def test_bunny_conf_convention(data_dir, tmp_path):
+    """bun.conf with the conjugate quaternion: bun045 mapped into bun000's frame lies on bun000."""
+    from mapfuse import transforms as tf
+    from mapfuse.io.datasets import read_bunny_conf
+    from mapfuse.registration.neighbors import NeighborIndex
+
+    d = data_dir / "stanford_bunny_scans/data"
+    poses = read_bunny_conf(d / "bun.conf")
+    assert np.allclose(poses["bun000.ply"], np.eye(4)) and len(poses) == 10
+    src, tgt = read_cloud(d / "bun045.ply"), read_cloud(d / "bun000.ply")
+    T = tf.invert(poses["bun000.ply"]) @ poses["bun045.ply"]
+    _, d2 = NeighborIndex(tgt.points).nearest(tf.apply(T, src.points))
+    _, d2_plain = NeighborIndex(tgt.points).nearest(src.points)
+    assert np.median(np.sqrt(d2)) < 0.001 < np.median(np.sqrt(d2_plain))
+    (tmp_path / "bad.conf").write_text("bmesh a.ply 1 2 3\n")
+    with pytest.raises(FileFormatError, match=":1: a bmesh line"):
+        read_bunny_conf(tmp_path / "bad.conf")

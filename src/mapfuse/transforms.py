@@ -38,12 +38,21 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
 
 
-def euler_zyx_to_matrix(ax: float, ay: float, az: float) -> np.ndarray:
-    """R = Rz(az) @ Ry(ay) @ Rx(ax) (the digital-twin paper's Eq. 8)."""
+def axis_rotations(ax: float, ay: float, az: float) -> tuple[np.ndarray, ...]:
+    """(Rx, Ry, Rz) and their derivatives (dRx/dax, dRy/day, dRz/daz)."""
     cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
     Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    dRx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
+    dRy = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
+    dRz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
+    return Rx, Ry, Rz, dRx, dRy, dRz
+
+
+def euler_zyx_to_matrix(ax: float, ay: float, az: float) -> np.ndarray:
+    """R = Rz(az) @ Ry(ay) @ Rx(ax) (the digital-twin paper's Eq. 8)."""
+    Rx, Ry, Rz = axis_rotations(ax, ay, az)[:3]
     return Rz @ Ry @ Rx
 
 

@@ -237,13 +237,8 @@ def _gauss_newton_sums(J: np.ndarray, MJ: np.ndarray, e: np.ndarray, w: np.ndarr
 
 
 def _euler_zyx_derivatives(ax, ay, az):
-    cx, sx, cy, sy, cz, sz = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay), np.cos(az), np.sin(az)
-    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    dRx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
-    dRy = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
-    dRz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
+    """dR/dax, dR/day, dR/daz of R = Rz Ry Rx."""
+    Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(ax, ay, az)
     return Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx
 
 
