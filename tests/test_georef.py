@@ -167,3 +167,29 @@ def test_cli_georef_config_file(tmp_path, demo, capsys):
     assert main(args + ["--config", str(tmp_path / "bad.yaml"), "-o", str(tmp_path / "out2")]) == 2
     assert "unknown key 'voxel'" in capsys.readouterr().err
     assert not (tmp_path / "out2").exists()
+
+
+def test_near_flat_airborne_tile_is_never_confidently_wrong(data_dir):
+    """A drone map cut from a real airborne LiDAR tile (state-plane coordinates ~1.6e6, 62 units of relief):
+    scale is poorly pinned down by near-flat terrain. georef must either get it right or refuse."""
+    rng = np.random.default_rng(3)
+    ref = read_cloud(data_dir / "lidar_urban_las_pdal/4_6_crop.las")
+    c = ref.points.mean(axis=0)
+    n = 120
+    path = np.column_stack([np.linspace(-50, 50, n) + c[0], 20 * np.sin(np.linspace(0, 3, n)) + c[1],
+                            np.full(n, c[2] + 60)])
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = look_rotation(np.array([0, 0, -1.0]), np.array([0, 1.0, 0]))
+    poses[:, :3, 3] = path
+    gt = Trajectory(np.arange(n) * 0.5, poses)
+    near = ref.select(np.linalg.norm(ref.points[:, :2] - c[:2], axis=1) < 70)
+    T_slam_world = tf.invert(random_similarity(rng, np.pi, 0, (0.2, 5)) @ tf.translation_matrix(-(c + [0, 0, 60])))
+    moving = monocular_map(near, T_slam_world, 4000, 0.1, 0.03, rng)
+    est = drifting(gt, 0.02, rng)
+    try:
+        r = georeference(ref, moving, est.transformed(T_slam_world), gt)
+    except RegistrationError as exc:
+        assert "unreliable" in str(exc) or "failed" in str(exc)
+        return
+    err = tf.transform_errors(r.T_reference_moving, tf.invert(T_slam_world))
+    assert err["scale_error"] < 0.01 and err["rotation_error_deg"] < 1.0

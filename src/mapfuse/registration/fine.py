@@ -255,14 +255,20 @@ def _solve(H, g):
         return np.linalg.lstsq(H, g, rcond=None)[0]
 
 
-def _constraint_analysis(src_q: np.ndarray, tgt_normals: np.ndarray, length: float, ratio: float):
-    """Eigen-analysis of the point-to-plane information of the matched pairs (rotation scaled by length).
+def _constraint_analysis(src_q: np.ndarray, tgt_normals: np.ndarray, length: float, ratio: float,
+                         with_scale: bool = False):
+    """Eigen-analysis of the point-to-plane information of the matched pairs (rotation scaled by length,
+    log-scale by length too when the scale is estimated).
 
     Directions whose eigenvalue falls below ``ratio`` x the largest are not constrained by the geometry
-    (a plane leaves in-plane translation and rotation about its normal free; a line more).
+    (a plane leaves in-plane translation and rotation about its normal free; a line more; with a scale,
+    a plane also trades scale against translation along its normal).
     """
     Jw = np.cross(src_q, tgt_normals) / length
-    J = np.hstack([Jw, tgt_normals])
+    cols = [Jw, tgt_normals]
+    if with_scale:
+        cols.append((np.einsum("ij,ij->i", src_q, tgt_normals) / length)[:, None])
+    J = np.hstack(cols)
     H = J.T @ J
     w, v = np.linalg.eigh(H)
     free = w < ratio * max(w[-1], 1e-300)
@@ -365,7 +371,8 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
     if solver.dof == 7:
         Ad[3:6, 6] = -c
     cov = Ad @ cov @ Ad.T
-    eigvals, free = _constraint_analysis(q[ok], tgt_s.normals[idx[ok]], length, cfg.degeneracy_ratio)
+    eigvals, free = _constraint_analysis(q[ok], tgt_s.normals[idx[ok]], length, cfg.degeneracy_ratio,
+                                         with_scale=solver.dof == 7)
     if free:
         reason = f"{reason}; geometry leaves {len(free)} direction(s) unconstrained"
     T_full = Ci @ T @ C

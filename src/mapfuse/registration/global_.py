@@ -132,8 +132,9 @@ def _overlap(T, src_d, tgt_d, index_t, eps) -> tuple[float, float, float]:
 
 
 def _distinct(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:
+    """Poses that differ by more than 10 deg, 10 inlier thresholds of translation or 10 % of scale."""
     e = tf.transform_errors(Ta, Tb)
-    return e["rotation_error_deg"] > 10.0 or e["translation_error"] > 10.0 * eps
+    return e["rotation_error_deg"] > 10.0 or e["translation_error"] > 10.0 * eps or e["scale_error"] > 0.1
 
 
 def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
@@ -144,12 +145,15 @@ def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
 
     refined = []
     for cand in pool:
+        kw = dict(voxel_size=0.0, max_correspondence_distance=2 * eps, max_iterations=15, k_neighbors=10)
         try:
-            r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], voxel_size=0.0, with_scale=cfg.with_scale,
-                         max_correspondence_distance=2 * eps, max_iterations=15, k_neighbors=10)
+            r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], with_scale=cfg.with_scale, **kw)
+            s0 = tf.sim3_decompose(cand["T"])[0]
+            if cfg.with_scale and abs(r.scale / s0 - 1.0) > 0.15:
+                # a scale that runs away during refinement lets the source shrink into whatever it overlaps
+                # (near-flat terrain does this); score such a candidate rigidly at its own scale instead
+                r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], with_scale=False, **kw)
         except MapfuseError:  # a candidate that cannot be refined is simply not chosen
-            continue
-        if cfg.with_scale and not (cand["hyp"] / cand["band"] ** 2 <= r.scale <= cand["hyp"] * cand["band"] ** 2):
             continue
         fitness, coverage, _ = _overlap(r.T_target_source, cand["src_d"], tgt_d, index_t, eps / 3.0)
         refined.append((np.sqrt(fitness * coverage), cand["key"], r.T_target_source, cand))

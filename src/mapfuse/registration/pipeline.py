@@ -102,6 +102,9 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         trustworthy, reason = False, f"fine registration did not converge ({fine.reason})"
     elif fine.degenerate:
         trustworthy, reason = False, f"geometry leaves {len(fine.degenerate_directions)} direction(s) unconstrained"
+    elif chosen == "global" and with_scale and abs(fine.scale / g.scale - 1.0) > 0.2:
+        # the data pin the scale down poorly when refinement moves it this far from the global solution
+        trustworthy, reason = False, f"scale unstable: global {g.scale:.4g}, refined {fine.scale:.4g}"
     times["total_s"] = time.perf_counter() - t0
     return PipelineResult(fine.T_target_source, fine.scale, trustworthy, reason, chosen, g, fine, times, candidates)
 
