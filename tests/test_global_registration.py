@@ -105,3 +105,21 @@ def test_aerial_view_against_one_side_scan_is_never_confidently_wrong(data_dir):
         g = register_global(tf.apply(P, src), tgt)
         rot, _, _ = _errors_in_source_frame(g.T_target_source, P, T_gt)
         assert rot < 5.0 or not g.trustworthy, (rot, g.reason)
+
+
+def test_initial_guess_alone_when_global_finds_nothing(lidar_pair, monkeypatch):
+    """If the global stage cannot produce any candidate, a user's guess is still refined (not discarded)."""
+    import mapfuse.registration.pipeline as pipeline
+    from mapfuse.errors import RegistrationError
+
+    def no_candidates(*args, **kwargs):
+        raise RegistrationError("global registration found no consistent correspondences at any scale")
+
+    monkeypatch.setattr(pipeline, "register_global", no_candidates)
+    src, tgt, T_gt = lidar_pair
+    guess = tf.make_transform(tf.so3_exp([0, 0, np.radians(3)]), [0.4, -0.3, 0.0]) @ T_gt
+    r = register_coarse_to_fine(src, tgt, init=guess, with_scale=False)
+    rot, trans, _ = _errors_in_source_frame(r.T_target_source, np.eye(4), T_gt)
+    assert r.chosen == "initial_guess" and r.global_result is None and rot < 0.6 and trans < 0.1
+    with pytest.raises(RegistrationError, match="no consistent"):
+        register_coarse_to_fine(src, tgt)

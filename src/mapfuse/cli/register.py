@@ -51,8 +51,9 @@ def run(args: argparse.Namespace) -> int:
         fine_res = res.fine_result
         if not res.trustworthy:
             raise RegistrationError(f"registration unreliable: {res.reason}")
-        status(f"global: consensus {res.global_result.consensus}, fitness {res.global_result.fitness:.3f}, "
-               f"{res.global_result.time_s:.2f} s; chosen start: {res.chosen}")
+        if res.global_result is not None:
+            status(f"global: consensus {res.global_result.consensus}, fitness {res.global_result.fitness:.3f}, "
+                   f"{res.global_result.time_s:.2f} s; chosen start: {res.chosen}")
     else:
         fine_res = register(src, tgt, init=init, config=fine)
         out = fine_res.to_dict()

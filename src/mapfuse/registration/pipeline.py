@@ -57,22 +57,31 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     gcfg = replace(global_config or GlobalConfig(), with_scale=with_scale)
     times: dict[str, float] = {}
     t0 = time.perf_counter()
-    g = register_global(src, tgt, gcfg)
+    try:
+        g = register_global(src, tgt, gcfg)
+    except RegistrationError as exc:
+        if init is None:
+            raise
+        log.warning("global registration failed (%s); refining the initial guess alone", exc)
+        g = None
     times["global_s"] = time.perf_counter() - t0
     fcfg = fine_config or FineConfig(method="gicp")
     fcfg = replace(fcfg, with_scale=with_scale and fcfg.method != "fgicp")
+    # the global stage's voxel, or the same rule (RMS radius / 30) when it did not run to the end
+    g_voxel = g.voxel_size_target if g is not None else float(
+        np.sqrt(np.mean(np.sum((tgt - tgt.mean(axis=0)) ** 2, axis=1)))) / 30.0
     if fcfg.voxel_size is None:
-        fcfg = replace(fcfg, voxel_size=g.voxel_size_target / 2.0)
+        fcfg = replace(fcfg, voxel_size=g_voxel / 2.0)
     if fcfg.max_correspondence_distance is None:
         # finest level; the pyramid widens it x2 per coarser level (4x at the top)
-        fcfg = replace(fcfg, max_correspondence_distance=1.0 * g.voxel_size_target)
+        fcfg = replace(fcfg, max_correspondence_distance=1.0 * g_voxel)
     if fcfg.pyramid_levels == 1:
         fcfg = replace(fcfg, pyramid_levels=3)
     if fcfg.kernel == "none":
         # parts seen by one robot only (roofs from the air, facades from the street) must not pull
-        fcfg = replace(fcfg, kernel="cauchy", kernel_scale=fcfg.kernel_scale or g.voxel_size_target / 2.0)
+        fcfg = replace(fcfg, kernel="cauchy", kernel_scale=fcfg.kernel_scale or g_voxel / 2.0)
 
-    starts = [("global", g.T_target_source)]
+    starts = [("global", g.T_target_source)] if g is not None else []
     if init is not None:
         starts.insert(0, ("initial_guess", np.asarray(init, float)))
     t1 = time.perf_counter()
