@@ -193,3 +193,12 @@ def test_near_flat_airborne_tile_is_never_confidently_wrong(data_dir):
         return
     err = tf.transform_errors(r.T_reference_moving, tf.invert(T_slam_world))
     assert err["scale_error"] < 0.01 and err["rotation_error_deg"] < 1.0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_demo_other_seeds(seed):
+    """Synthetic by design (the embedded scenario): every seed must reach the drift floor."""
+    sc = make_scenario(seed)
+    r = georeference(sc.reference_map, sc.moving_map, sc.moving_trajectory, sc.ground_truth, init=sc.init_guess)
+    assert r.metrics["trajectory"]["improvement"] >= 4.0
+    assert r.metrics["trajectory"]["corrected"]["rmse_m"] < 1.3 * sc.drift_floor_rmse_m

@@ -131,7 +131,7 @@ def _overlap(T, src_d, tgt_d, index_t, eps) -> tuple[float, float, float]:
     return float(within.mean()), float((d2_back <= eps * eps).mean()), rmse
 
 
-def _distinct(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:
+def distinct_poses(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:
     """Poses that differ by more than 10 deg, 10 inlier thresholds of translation or 10 % of scale."""
     e = tf.transform_errors(Ta, Tb)
     return e["rotation_error_deg"] > 10.0 or e["translation_error"] > 10.0 * eps or e["scale_error"] > 0.1
@@ -162,7 +162,7 @@ def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
         return best
     refined.sort(key=lambda x: (x[0], x[1]), reverse=True)
     score, _, T, cand = refined[0]
-    rivals = [x[0] for x in refined[1:] if _distinct(x[2], T, eps)]
+    rivals = [x[0] for x in refined[1:] if distinct_poses(x[2], T, eps)]
     best = dict(cand, T=T, ambiguity=float(rivals[0] / score) if rivals and score > 0 else 0.0)
     best["fitness"], best["coverage"], best["rmse"] = _overlap(T, cand["src_d"], tgt_d, index_t, eps)
     return best
@@ -238,7 +238,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     # verify the best few *different* poses, so that a look-alike rival, if any, gets compared
     chosen: list[dict] = []
     for cand in pool:
-        if all(_distinct(cand["T"], c["T"], eps) for c in chosen):
+        if all(distinct_poses(cand["T"], c["T"], eps) for c in chosen):
             chosen.append(cand)
         if len(chosen) == cfg.verify_candidates:
             break

@@ -17,7 +17,7 @@ from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import MapfuseError, RegistrationError
 from mapfuse.registration.config import FineConfig, GlobalConfig
 from mapfuse.registration.fine import register
-from mapfuse.registration.global_ import register_global
+from mapfuse.registration.global_ import distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, _jsonable
 
 log = logging.getLogger(__name__)
@@ -87,12 +87,14 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     t1 = time.perf_counter()
     best = None
     candidates = []
+    refined = {}
     for name, T0 in starts:
         try:
             r = register(src, tgt, init=T0, config=fcfg)
         except MapfuseError as exc:
             candidates.append({"start": name, "error": str(exc)})
             continue
+        refined[name] = r
         candidates.append({"start": name, "fitness": r.fitness, "inlier_rmse": r.inlier_rmse, "scale": r.scale})
         key = (round(r.fitness, 3), -r.inlier_rmse)
         if best is None or key > best[0]:
@@ -103,8 +105,13 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
                                 "; ".join(c.get("error", "") for c in candidates))
     _, chosen, fine = best
     trustworthy, reason = True, "fine fitness above threshold"
-    if chosen == "global" and not g.trustworthy:
+    # two independent starts that end in the same pose support each other
+    agree = len(refined) == 2 and not distinct_poses(refined["global"].T_target_source,
+                                                refined["initial_guess"].T_target_source, g_voxel)
+    if chosen == "global" and not g.trustworthy and not agree:
         trustworthy, reason = False, f"global registration unreliable: {g.reason}"
+    elif agree:
+        reason = "the global solution and the refined initial guess agree"
     if fine.fitness < min_fitness:
         trustworthy, reason = False, f"fine fitness {fine.fitness:.3f} below {min_fitness}"
     elif not fine.converged:
