@@ -160,3 +160,24 @@ def test_single_plane_reports_degenerate_directions(data_dir):
     span = free.T @ free
     for axis in (2, 3, 4):  # rz, tx, ty
         assert span[axis, axis] > 0.9
+
+
+def test_one_and_two_threads_agree(lidar_pair):
+    from mapfuse.registration.neighbors import NeighborIndex
+
+    src, tgt, _ = lidar_pair
+    a = NeighborIndex(tgt.points, num_threads=1).knn(src.points[::7], 5)
+    b = NeighborIndex(tgt.points, num_threads=2).knn(src.points[::7], 5)
+    assert np.array_equal(a[0], b[0]) and np.allclose(a[1], b[1])
+
+
+def test_registration_is_deterministic(bunny_pair):
+    from mapfuse.registration import register_global
+
+    src, tgt, T_gt = bunny_pair
+    r1 = register_global(src.points, tgt.points)
+    r2 = register_global(src.points, tgt.points)
+    assert np.array_equal(r1.T_target_source, r2.T_target_source)
+    f1 = register(src, tgt, "fgicp", init=T_gt, voxel_size=0.002, max_correspondence_distance=0.01)
+    f2 = register(src, tgt, "fgicp", init=T_gt, voxel_size=0.002, max_correspondence_distance=0.01)
+    assert np.array_equal(f1.T_target_source, f2.T_target_source)
