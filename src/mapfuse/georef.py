@@ -23,8 +23,9 @@ from mapfuse.errors import InputError, RegistrationError
 from mapfuse.eval.association import associate
 from mapfuse.eval.metrics import error_stats
 from mapfuse.registration.config import FineConfig, GlobalConfig, config_from_dict
+from mapfuse.registration.global_ import rms_radius
 from mapfuse.registration.pipeline import PipelineResult, register_coarse_to_fine
-from mapfuse.registration.result import _jsonable
+from mapfuse.registration.result import jsonable
 from mapfuse.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -74,7 +75,7 @@ def check_planarity(cloud: PointCloud, name: str, ratio: float = 1e-4) -> None:
 def check_trajectory_in_map(trajectory: Trajectory, cloud: PointCloud, name: str) -> None:
     """A trajectory expressed in another frame than its map lies far away from the map."""
     c = cloud.points.mean(axis=0)
-    radius = float(np.sqrt(np.mean(np.sum((cloud.points - c) ** 2, axis=1))))
+    radius = rms_radius(cloud.points)
     far = np.linalg.norm(trajectory.positions - c, axis=1) > 5.0 * radius + 1e-9
     if far.mean() > 0.5:
         raise InputError(f"{name} trajectory lies outside its map ({far.mean():.0%} of poses beyond 5 map radii): "
@@ -160,7 +161,7 @@ def georeference(reference: PointCloud, moving: PointCloud, trajectory: Trajecto
         }
         metrics["time_per_stage_s"]["evaluation_s"] = time.perf_counter() - t1
     metrics["time_per_stage_s"]["georef_total_s"] = t_reg
-    return GeorefResult(T, reg.scale, reg, corrected, uncorrected, moved, _jsonable(metrics), cfg, T_initial)
+    return GeorefResult(T, reg.scale, reg, corrected, uncorrected, moved, jsonable(metrics), cfg, T_initial)
 
 
 def fused_map(reference: PointCloud, moving_georeferenced: PointCloud) -> PointCloud:
@@ -190,7 +191,7 @@ def write_outputs(result: GeorefResult, reference: PointCloud, moving: PointClou
         write_transform(tmp / "T_reference_moving.txt", result.T_reference_moving)
         (tmp / "metrics.json").write_text(json.dumps(result.metrics, indent=2))
         config = {"georef": result.config.to_dict(), **(extra_config or {})}
-        (tmp / "config.json").write_text(json.dumps(_jsonable(config), indent=2))
+        (tmp / "config.json").write_text(json.dumps(jsonable(config), indent=2))
         georef_report(tmp, result, reference, moving, ground_truth)
         written = []
         for f in sorted(tmp.iterdir()):

@@ -9,11 +9,11 @@ from pathlib import Path
 
 from mapfuse.errors import InputError
 from mapfuse.io.atomic import write_text
-from mapfuse.registration.result import _jsonable
+from mapfuse.registration.result import jsonable
 
 
 def write_json(path: str | Path, data: dict) -> None:
-    write_text(path, json.dumps(_jsonable(data), indent=2) + "\n")
+    write_text(path, json.dumps(jsonable(data), indent=2) + "\n")
 
 
 def load_yaml(path: str | Path | None) -> dict:

@@ -12,7 +12,7 @@ from mapfuse import transforms as tf
 from mapfuse.errors import AssociationError, InputError
 from mapfuse.eval.alignment import alignment_transform
 from mapfuse.eval.association import associate, interpolate_poses
-from mapfuse.registration.result import _jsonable
+from mapfuse.registration.result import jsonable
 from mapfuse.trajectory import Trajectory
 
 
@@ -57,7 +57,7 @@ class ATEResult:
         return self.translation["rmse_m"]
 
     def to_dict(self) -> dict:
-        return _jsonable({
+        return jsonable({
             "ate": self.translation,
             "ate_rotation": self.rotation,
             "ate_horizontal": self.horizontal,
@@ -168,7 +168,7 @@ def repeated_runs(reference: Trajectory, runs: list[Trajectory], align: str = "s
     trueness = np.linalg.norm(pos.mean(axis=0) - gt, axis=1)
     spread = per_run_err.max(axis=0) - per_run_err.min(axis=0)
     run_rmse = [r.rmse_m for r in results]
-    return _jsonable({
+    return jsonable({
         "runs": len(runs),
         "common_stamps": int(mask.sum()),
         "accuracy": [r.translation for r in results],
@@ -203,5 +203,5 @@ def spline_distance(reference: Trajectory, estimate: Trajectory, window_s: float
     idx = np.minimum(start[:, None] + np.arange(w)[None, :], len(dense_t) - 1)
     d = np.linalg.norm(dense[idx] - xyz[:, None, :], axis=2)
     best = d.min(axis=1)
-    return _jsonable({"distance": error_stats(best), "evaluated": int(len(best)), "ignored": int((~inside).sum()),
+    return jsonable({"distance": error_stats(best), "evaluated": int(len(best)), "ignored": int((~inside).sum()),
                       "window_s": window_s})

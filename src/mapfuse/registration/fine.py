@@ -323,8 +323,6 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
         # the voxel is in target units; the source may be in other units (a monocular map)
         src_l, tgt_l = voxel_downsample(src_c, v / tf.sim3_decompose(T)[0]), voxel_downsample(tgt_c, v)
         need = cfg.k_neighbors if cfg.method != "p2p" else 1
-        if cfg.method == "plane2plane" or cfg.method in ("gicp", "fgicp"):
-            need = cfg.k_neighbors
         for name, pts in (("source", src_l), ("target", tgt_l)):
             if len(pts) < max(need, 3):
                 raise InputError(f"{name} cloud has {len(pts)} points after voxel {v:g}; "
@@ -358,8 +356,7 @@ def register(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray, m
     m = int(ok.sum())
     if m < max(cfg.min_correspondences, solver.dof):
         raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")
-    stats_cfg_method = "gicp" if cfg.method == "fgicp" else cfg.method
-    solver.method = stats_cfg_method if stats_cfg_method != "p2p" else "p2p"
+    solver.method = "gicp" if cfg.method == "fgicp" else cfg.method  # the covariance uses GICP's left perturbation
     H, _, chi2, nres = solver.normal_equations(T, q, idx, ok)
     sigma2 = chi2 / max(nres - solver.dof, 1)
     try:

@@ -42,8 +42,14 @@ def _downsample_to(points: np.ndarray, voxel: float, max_points: int, seed: int)
     return down, voxel
 
 
-def _rms_radius(points: np.ndarray) -> float:
+def rms_radius(points: np.ndarray) -> float:
+    """Root-mean-square distance of the points from their centroid."""
     return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
+
+
+def default_voxel(points: np.ndarray) -> float:
+    """The global stage's starting voxel: the cloud's RMS radius / 30."""
+    return rms_radius(points) / 30.0
 
 
 def greedy_cliques(adjacency: np.ndarray, seeds: int = 5) -> list[np.ndarray]:
@@ -179,12 +185,12 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             raise InputError(f"{name} cloud has {len(pts)} points; global registration needs at least 20")
     cs, ct = src_all.mean(axis=0), tgt_all.mean(axis=0)
     src_c, tgt_c = src_all - cs, tgt_all - ct
-    rs, rt = _rms_radius(src_c), _rms_radius(tgt_c)
+    rs, rt = rms_radius(src_c), rms_radius(tgt_c)
     if rs <= 0 or rt <= 0:
         raise InputError("a cloud has all its points at one location")
     prior = rt / rs if cfg.with_scale else 1.0
 
-    vt = cfg.voxel_size or rt / 30.0
+    vt = cfg.voxel_size or default_voxel(tgt_c)
     tgt_d, vt = _downsample_to(tgt_c, vt, cfg.max_points, cfg.seed)
     if len(tgt_d) < 20:
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")

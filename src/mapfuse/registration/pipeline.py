@@ -17,8 +17,8 @@ from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import MapfuseError, RegistrationError
 from mapfuse.registration.config import FineConfig, GlobalConfig
 from mapfuse.registration.fine import register
-from mapfuse.registration.global_ import distinct_poses, register_global
-from mapfuse.registration.result import GlobalResult, RegistrationResult, _jsonable
+from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
+from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ class PipelineResult:
     candidates: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return _jsonable({
+        return jsonable({
             "T_target_source": self.T_target_source,
             "scale": self.scale,
             "trustworthy": self.trustworthy,
@@ -68,8 +68,7 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     fcfg = fine_config or FineConfig(method="gicp")
     fcfg = replace(fcfg, with_scale=with_scale and fcfg.method != "fgicp")
     # the global stage's voxel, or the same rule (RMS radius / 30) when it did not run to the end
-    g_voxel = g.voxel_size_target if g is not None else float(
-        np.sqrt(np.mean(np.sum((tgt - tgt.mean(axis=0)) ** 2, axis=1)))) / 30.0
+    g_voxel = g.voxel_size_target if g is not None else default_voxel(tgt)
     if fcfg.voxel_size is None:
         fcfg = replace(fcfg, voxel_size=g_voxel / 2.0)
     if fcfg.max_correspondence_distance is None:

@@ -9,15 +9,16 @@ import numpy as np
 from mapfuse import transforms as tf
 
 
-def _jsonable(v):
+def jsonable(v):
+    """numpy arrays and scalars (also nested in dicts and lists) as plain JSON types."""
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
+        return {k: jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     return v
 
 
@@ -60,7 +61,7 @@ class RegistrationResult:
         return bool(self.degenerate_directions)
 
     def to_dict(self) -> dict:
-        return _jsonable({
+        return jsonable({
             "method": self.method,
             "T_target_source": self.T_target_source,
             "scale": self.scale,
@@ -102,7 +103,7 @@ class GlobalResult:
     scale_hypotheses: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return _jsonable({
+        return jsonable({
             "T_target_source": self.T_target_source,
             "scale": self.scale,
             "consensus": self.consensus,
