@@ -71,6 +71,17 @@ def test_register_non_overlapping_refuses(tmp_path, data_dir, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
+def test_register_with_viewpoints_refuses_free_space_contradiction(tmp_path, data_dir, capsys):
+    """top2 -> bun000 (8 % overlap): with the scanners' positions the found pose is refused as contradicting
+    what bun000's scanner saw, with a non-zero exit and no result file."""
+    d = data_dir / "stanford_bunny_scans/data"
+    rc = main(["register", str(d / "top2.ply"), str(d / "bun000.ply"), "--global", "--scale",
+               "--source-viewpoint", "0", "0", "1", "--target-viewpoint", "0", "0", "1", "-o", str(tmp_path / "x.json")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 3 and "empty space" in err[-1]
+    assert not (tmp_path / "x.json").exists()
+
+
 def test_register_degenerate_plane_refuses(tmp_path, data_dir, capsys):
     c = read_cloud(data_dir / "lidar_urban_las_pdal/4_6_crop.las")
     pts = c.points - c.points.mean(axis=0)

@@ -30,6 +30,10 @@ def add_parser(sub) -> None:
     p.add_argument("--kernel", choices=KERNELS, default="none")
     p.add_argument("--kernel-scale", type=float)
     p.add_argument("--pyramid", type=int, default=1, help="coarse-to-fine voxel pyramid levels")
+    for who in ("source", "target"):
+        p.add_argument(f"--{who}-viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                       help=f"sensor position in the {who} cloud's frame (a single scan); orients normals and, "
+                            "with --global, rejects alignments that put points where a sensor saw empty space")
     p.add_argument("--format", choices=CLOUD_FORMATS, help="input format when the extension does not tell")
     p.add_argument("--output-cloud", help="write the transformed source here")
     p.add_argument("-o", "--output", help="write the result as JSON")
@@ -43,9 +47,11 @@ def run(args: argparse.Namespace) -> int:
     init = read_transform(args.init) if args.init else None
     fine = FineConfig(method=args.method, with_scale=args.scale, voxel_size=args.voxel,
                       max_correspondence_distance=args.max_distance, max_iterations=args.max_iterations,
-                      kernel=args.kernel, kernel_scale=args.kernel_scale, pyramid_levels=args.pyramid).validate()
+                      kernel=args.kernel, kernel_scale=args.kernel_scale, pyramid_levels=args.pyramid,
+                      source_viewpoint=args.source_viewpoint, target_viewpoint=args.target_viewpoint).validate()
     if args.use_global:
-        res = register_coarse_to_fine(src, tgt, init=init, with_scale=args.scale, global_config=GlobalConfig(),
+        res = register_coarse_to_fine(src, tgt, init=init, with_scale=args.scale, global_config=GlobalConfig(
+            source_viewpoint=args.source_viewpoint, target_viewpoint=args.target_viewpoint),
                                       fine_config=fine)
         out = res.to_dict()
         fine_res = res.fine_result

@@ -74,6 +74,11 @@ class GlobalConfig:
     clique_seeds: int = 5  # greedy cliques grown per scale hypothesis
     verify_candidates: int = 5  # candidates refined by ICP before choosing
     max_ambiguity: float = 0.6  # a distinct rival pose scoring above this fraction of the winner: untrusted
+    # sensor positions in each cloud's own frame (single scans: LiDAR sweep, range scan, depth frame).
+    # Given, an alignment that puts points where the other sensor saw empty space is rejected.
+    source_viewpoint: tuple[float, float, float] | None = None
+    target_viewpoint: tuple[float, float, float] | None = None
+    max_free_space_violation: float = 0.08  # measured: true poses <= 0.064, wrong ones >= 0.10 (bunny, LiDAR)
     seed: int = 0
 
 

@@ -30,6 +30,7 @@ from mapfuse.registration.features import fpfh, match_features
 from mapfuse.registration.fine import voxel_downsample
 from mapfuse.registration.neighbors import NeighborIndex
 from mapfuse.registration.result import GlobalResult
+from mapfuse.registration.visibility import alignment_violation, as_viewpoint
 
 log = logging.getLogger(__name__)
 
@@ -143,10 +144,12 @@ def distinct_poses(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:
     return e["rotation_error_deg"] > 10.0 or e["translation_error"] > 10.0 * eps or e["scale_error"] > 0.1
 
 
-def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
+def _verify(pool: list[dict], tgt_d, index_t, eps, cfg, viewpoints) -> dict:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
     at a tight threshold: coarse consensus alone cannot separate look-alike poses. When a clearly
-    different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1)."""
+    different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1).
+    With viewpoints, candidates that contradict what a sensor saw as empty space rank last and are no
+    rivals: a pose that the observations rule out is not an alternative."""
     from mapfuse.registration.fine import register
 
     refined = []
@@ -162,15 +165,20 @@ def _verify(pool: list[dict], tgt_d, index_t, eps, cfg) -> dict:
         except MapfuseError:  # a candidate that cannot be refined is simply not chosen
             continue
         fitness, coverage, _ = _overlap(r.T_target_source, cand["src_d"], tgt_d, index_t, eps / 3.0)
-        refined.append((np.sqrt(fitness * coverage), cand["key"], r.T_target_source, cand))
+        viol = alignment_violation(r.T_target_source, cand["src_d"], tgt_d, *viewpoints, tolerance=eps)
+        plausible = viol is None or viol <= cfg.max_free_space_violation
+        refined.append((plausible, np.sqrt(fitness * coverage), cand["key"], r.T_target_source, cand, viol))
     if not refined:
         best = dict(pool[0], ambiguity=0.0)
+        best["free_space_violation"] = alignment_violation(best["T"], best["src_d"], tgt_d, *viewpoints,
+                                                           tolerance=eps)
         return best
-    refined.sort(key=lambda x: (x[0], x[1]), reverse=True)
-    score, _, T, cand = refined[0]
-    rivals = [x[0] for x in refined[1:] if distinct_poses(x[2], T, eps)]
+    refined.sort(key=lambda x: (x[0], x[1], x[2]), reverse=True)
+    _, score, _, T, cand, viol = refined[0]
+    rivals = [x[1] for x in refined[1:] if x[0] and distinct_poses(x[3], T, eps)]
     best = dict(cand, T=T, ambiguity=float(rivals[0] / score) if rivals and score > 0 else 0.0)
     best["fitness"], best["coverage"], best["rmse"] = _overlap(T, cand["src_d"], tgt_d, index_t, eps)
+    best["free_space_violation"] = viol
     return best
 
 
@@ -185,6 +193,9 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             raise InputError(f"{name} cloud has {len(pts)} points; global registration needs at least 20")
     cs, ct = src_all.mean(axis=0), tgt_all.mean(axis=0)
     src_c, tgt_c = src_all - cs, tgt_all - ct
+    # the clouds are centred here, so are the sensor positions
+    viewpoints = tuple(None if v is None else as_viewpoint(v, name) - c for v, name, c in
+                       ((cfg.source_viewpoint, "source", cs), (cfg.target_viewpoint, "target", ct)))
     rs, rt = rms_radius(src_c), rms_radius(tgt_c)
     if rs <= 0 or rt <= 0:
         raise InputError("a cloud has all its points at one location")
@@ -248,7 +259,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             chosen.append(cand)
         if len(chosen) == cfg.verify_candidates:
             break
-    best = _verify(chosen, tgt_d, index_t, eps, cfg)
+    best = _verify(chosen, tgt_d, index_t, eps, cfg, viewpoints)
     T_c, inl = best["T"], best["inliers"]
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
@@ -256,6 +267,9 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     trustworthy, reason = True, "consensus and overlap above thresholds"
     if len(inl) < cfg.min_consensus:
         trustworthy, reason = False, f"consensus {len(inl)} below {cfg.min_consensus}"
+    elif best["free_space_violation"] is not None and best["free_space_violation"] > cfg.max_free_space_violation:
+        trustworthy, reason = False, (f"{best['free_space_violation']:.0%} of the aligned points lie where a sensor "
+                                      f"saw empty space (max {cfg.max_free_space_violation:.0%})")
     elif best["fitness"] < cfg.min_fitness:
         trustworthy, reason = False, f"fitness {best['fitness']:.3f} below {cfg.min_fitness}"
     elif best["coverage"] < cfg.min_coverage:
@@ -271,6 +285,6 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=int(len(inl)), num_correspondences=int(best["matches"]),
         fitness=best["fitness"], coverage=best["coverage"], inlier_rmse=best["rmse"], trustworthy=trustworthy,
-        ambiguity=best["ambiguity"],
+        ambiguity=best["ambiguity"], free_space_violation=best["free_space_violation"],
         reason=reason, time_s=time.perf_counter() - t0, voxel_size_target=float(vt), scale_hypotheses=report,
     )

@@ -16,9 +16,10 @@ import numpy as np
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import MapfuseError, RegistrationError
 from mapfuse.registration.config import FineConfig, GlobalConfig
-from mapfuse.registration.fine import register
+from mapfuse.registration.fine import register, voxel_downsample
 from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
+from mapfuse.registration.visibility import alignment_violation
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +35,7 @@ class PipelineResult:
     fine_result: RegistrationResult
     time_per_stage_s: dict[str, float] = field(default_factory=dict)
     candidates: list[dict] = field(default_factory=list)
+    free_space_violation: float | None = None  # at the final pose; None when no viewpoint was given
 
     def to_dict(self) -> dict:
         return jsonable({
@@ -46,6 +48,7 @@ class PipelineResult:
             "fine": self.fine_result.to_dict(),
             "time_per_stage_s": self.time_per_stage_s,
             "candidates": self.candidates,
+            "free_space_violation": self.free_space_violation,
         })
 
 
@@ -66,6 +69,8 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         g = None
     times["global_s"] = time.perf_counter() - t0
     fcfg = fine_config or FineConfig(method="gicp")
+    if fcfg.source_viewpoint is None and fcfg.target_viewpoint is None:  # known sensors orient the normals
+        fcfg = replace(fcfg, source_viewpoint=gcfg.source_viewpoint, target_viewpoint=gcfg.target_viewpoint)
     fcfg = replace(fcfg, with_scale=with_scale and fcfg.method != "fgicp")
     # the global stage's voxel, or the same rule (RMS radius / 30) when it did not run to the end
     g_voxel = g.voxel_size_target if g is not None else default_voxel(tgt)
@@ -103,25 +108,40 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         raise RegistrationError("fine registration failed from every start: " +
                                 "; ".join(c.get("error", "") for c in candidates))
     _, chosen, fine = best
-    trustworthy, reason = True, "fine fitness above threshold"
+    # the final pose answers to the sensors' observations too (the user's guess never met them)
+    violation = None
+    if gcfg.source_viewpoint is not None or gcfg.target_viewpoint is not None:
+        violation = alignment_violation(fine.T_target_source, voxel_downsample(src, g_voxel),
+                                        voxel_downsample(tgt, g_voxel), gcfg.source_viewpoint,
+                                        gcfg.target_viewpoint, tolerance=1.5 * g_voxel)
     # two independent starts that end in the same pose support each other
     agree = len(refined) == 2 and not distinct_poses(refined["global"].T_target_source,
                                                 refined["initial_guess"].T_target_source, g_voxel)
+    problems = []  # every failed check is reported, the global stage's first
     if chosen == "global" and not g.trustworthy and not agree:
-        trustworthy, reason = False, f"global registration unreliable: {g.reason}"
+        problems.append(f"global registration unreliable: {g.reason}")
+    if fine.fitness < min_fitness:
+        problems.append(f"fine fitness {fine.fitness:.3f} below {min_fitness}")
+    if not fine.converged:
+        problems.append(f"fine registration did not converge ({fine.reason})")
+    if fine.degenerate:
+        problems.append(f"geometry leaves {len(fine.degenerate_directions)} direction(s) unconstrained")
+    if chosen == "global" and with_scale and abs(fine.scale / g.scale - 1.0) > 0.2:
+        # the data pin the scale down poorly when refinement moves it this far from the global solution
+        problems.append(f"scale unstable: global {g.scale:.4g}, refined {fine.scale:.4g}")
+    if violation is not None and violation > gcfg.max_free_space_violation:
+        problems.append(f"{violation:.0%} of the aligned points lie where a sensor saw empty space "
+                        f"(max {gcfg.max_free_space_violation:.0%})")
+    trustworthy = not problems
+    if problems:
+        reason = "; ".join(problems)
     elif agree:
         reason = "the global solution and the refined initial guess agree"
-    if fine.fitness < min_fitness:
-        trustworthy, reason = False, f"fine fitness {fine.fitness:.3f} below {min_fitness}"
-    elif not fine.converged:
-        trustworthy, reason = False, f"fine registration did not converge ({fine.reason})"
-    elif fine.degenerate:
-        trustworthy, reason = False, f"geometry leaves {len(fine.degenerate_directions)} direction(s) unconstrained"
-    elif chosen == "global" and with_scale and abs(fine.scale / g.scale - 1.0) > 0.2:
-        # the data pin the scale down poorly when refinement moves it this far from the global solution
-        trustworthy, reason = False, f"scale unstable: global {g.scale:.4g}, refined {fine.scale:.4g}"
+    else:
+        reason = "fine fitness above threshold"
     times["total_s"] = time.perf_counter() - t0
-    return PipelineResult(fine.T_target_source, fine.scale, trustworthy, reason, chosen, g, fine, times, candidates)
+    return PipelineResult(fine.T_target_source, fine.scale, trustworthy, reason, chosen, g, fine, times, candidates,
+                          violation)
 
 
 __all__ = ["register_coarse_to_fine", "PipelineResult"]

@@ -100,6 +100,7 @@ class GlobalResult:
     time_s: float
     voxel_size_target: float
     ambiguity: float = 0.0  # best distinct rival's verified score / the winner's (1: indistinguishable)
+    free_space_violation: float | None = None  # None: no viewpoint given, not tested
     scale_hypotheses: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -116,5 +117,6 @@ class GlobalResult:
             "time_s": self.time_s,
             "voxel_size_target": self.voxel_size_target,
             "ambiguity": self.ambiguity,
+            "free_space_violation": self.free_space_violation,
             "scale_hypotheses": self.scale_hypotheses,
         })

@@ -1,0 +1,92 @@
+"""Free-space consistency on real scans: true alignments agree with what each sensor saw, wrong ones do not."""
+
+import numpy as np
+import pytest
+from conftest import bunny_gt
+
+from mapfuse import transforms as tf
+from mapfuse.errors import InputError
+from mapfuse.io import read_cloud
+from mapfuse.registration import GlobalConfig, register_coarse_to_fine, register_global
+from mapfuse.registration.fine import voxel_downsample
+from mapfuse.registration.visibility import RangeImage, alignment_violation
+from mapfuse.simulate import random_similarity
+
+# the Cyberware scanner looks along -z from +z in every scan's own frame (checked: normals oriented to
+# +z agree between overlapping scans for >= 99 % of their shared points)
+SCANNER = (0.0, 0.0, 1.0)
+
+
+def _bunny(data_dir, name):
+    return read_cloud(data_dir / "stanford_bunny_scans/data" / name).points
+
+
+@pytest.mark.parametrize("name", ["bun045.ply", "bun090.ply", "top2.ply", "top3.ply"])
+def test_true_bunny_alignments_respect_free_space(data_dir, name):
+    src, tgt = voxel_downsample(_bunny(data_dir, name), 0.002), voxel_downsample(_bunny(data_dir, "bun000.ply"), 0.002)
+    v = alignment_violation(bunny_gt(data_dir, name, "bun000.ply"), src, tgt, SCANNER, SCANNER, tolerance=0.004)
+    assert v < 0.04, v
+
+
+def test_wrong_low_overlap_poses_contradict_free_space(data_dir):
+    """The poses the overlap-only search finds for top2 -> bun000 lay the top view through space that
+    bun000's scanner saw as empty; they fit more points than the truth, so only this tells them apart."""
+    src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    sd, td = voxel_downsample(src, 0.002), voxel_downsample(tgt, 0.002)
+    rng = np.random.default_rng(4)
+    for _ in range(2):
+        P = random_similarity(rng, np.pi, 0.3, (0.1, 10.0))
+        T = register_global(tf.apply(P, src), tgt).T_target_source @ P  # no viewpoints: overlap only
+        assert tf.transform_errors(T, T_gt)["rotation_error_deg"] > 10.0  # the search is wrong here ...
+        assert alignment_violation(T, sd, td, SCANNER, SCANNER, tolerance=0.004) > 0.10  # ... and this shows it
+
+
+def test_lidar_sweep_free_space(lidar_pair):
+    """The sensor is the origin of each sweep; 'no return' zeros are ignored, not counted as seen."""
+    src, tgt, T = lidar_pair
+    sd, td = voxel_downsample(src.points, 0.25), voxel_downsample(tgt.points, 0.25)
+    good = alignment_violation(T, sd, td, (0, 0, 0), (0, 0, 0), tolerance=0.5)
+    for wrong in (tf.make_transform(tf.so3_exp([0, 0, np.radians(10)]), [0, 0, 0]) @ T,
+                  tf.make_transform(np.eye(3), [2.0, 0, 0]) @ T):
+        assert alignment_violation(wrong, sd, td, (0, 0, 0), (0, 0, 0), tolerance=0.5) > 2.5 * good
+    assert good < 0.06
+
+
+def test_low_overlap_pair_refused_by_free_space(data_dir):
+    """With the scanners' positions known, top2 -> bun000 is refused because the observations rule the
+    found pose out, not only because a rival pose scores nearly as well."""
+    src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
+    P = random_similarity(np.random.default_rng(7), np.pi, 0.3, (0.1, 10.0))
+    moved = tf.apply(P, src)
+    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])  # the viewpoint moves with its cloud
+    g = register_global(moved, tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
+    assert not g.trustworthy
+    assert g.free_space_violation > 0.08 and "empty space" in g.reason
+
+
+def test_viewpoints_keep_true_solutions(data_dir, lidar_pair):
+    src, tgt = _bunny(data_dir, "bun045.ply"), _bunny(data_dir, "bun000.ply")
+    T_gt = bunny_gt(data_dir, "bun045.ply", "bun000.ply")
+    P = random_similarity(np.random.default_rng(8), np.pi, 0.3, (0.05, 20.0))
+    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
+    res = register_coarse_to_fine(tf.apply(P, src), tgt, global_config=GlobalConfig(source_viewpoint=vp,
+                                                                                   target_viewpoint=SCANNER))
+    e = tf.transform_errors(res.T_target_source @ P, T_gt)
+    assert res.trustworthy, res.reason
+    assert e["rotation_error_deg"] < 0.5 and e["translation_error"] < 0.002 and e["scale_error"] < 0.01
+    assert res.free_space_violation < 0.04
+
+    s, t, T = lidar_pair
+    g = register_global(s, t, with_scale=False, source_viewpoint=(0, 0, 0), target_viewpoint=(0, 0, 0))
+    assert g.trustworthy and tf.transform_errors(g.T_target_source, T)["rotation_error_deg"] < 5.0
+
+
+def test_bad_viewpoints():
+    pts = np.random.default_rng(0).normal(size=(200, 3))
+    with pytest.raises(InputError, match="3 finite numbers"):
+        alignment_violation(np.eye(4), pts, pts, (0.0, 1.0), None)
+    with pytest.raises(InputError, match="3 finite numbers"):
+        register_global(pts, pts, target_viewpoint=(0.0, np.nan, 1.0))
+    with pytest.raises(InputError, match="at the viewpoint"):
+        RangeImage(np.zeros((10, 3)), (0.0, 0.0, 0.0))
