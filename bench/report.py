@@ -29,8 +29,9 @@ def fine_table(rows):
 
 
 def global_table(rows):
-    out = ["| data | method | success rate | poses | median time [s] | time / Open3D RANSAC | note |",
-           "|---|---|---|---|---|---|---|"]
+    out = ["| data | method | success rate | trusted (wrong and trusted) | poses | median time [s] | "
+           "time / Open3D RANSAC | note |",
+           "|---|---|---|---|---|---|---|---|"]
     by = defaultdict(list)
     for r in rows:
         by[r["data"]].append(r)
@@ -38,12 +39,13 @@ def global_table(rows):
         ref = next((r["median_time_s"] for r in rs if r["method"] == "open3d FPFH+RANSAC"), None)
         for r in rs:
             if "success_rate" not in r:
-                out.append(f"| {data} | {r['method']} | - | - | - | - | {r.get('error', '')} |")
+                out.append(f"| {data} | {r['method']} | - | - | - | - | - | {r.get('error', '')} |")
                 continue
             note = "source also scaled by a random factor in [0.05, 20]; the peers cannot estimate scale" \
                 if r.get("unknown_scale") else (r.get("error") or "")
             ratio = r["median_time_s"] / ref if ref else None
-            out.append(f"| {data} | {r['method']} | {r['success_rate']:.0%} | {r['poses']} | {r['median_time_s']:.3f} | "
+            trust = f"{r['trusted_rate']:.0%} ({r['trusted_wrong']})" if "trusted_rate" in r else "not reported"
+            out.append(f"| {data} | {r['method']} | {r['success_rate']:.0%} | {trust} | {r['poses']} | {r['median_time_s']:.3f} | "
                        f"{_f(ratio, '{:.2f}x')} | {note} |")
     return out
 

@@ -49,8 +49,17 @@ def pairs():
                                  T0 @ bunny_pose("bun045.ply"), 0.002, 0.01),
         "bunny top2->bun000": (read_cloud(b / "top2.ply").points, read_cloud(b / "bun000.ply").points,
                                T0 @ bunny_pose("top2.ply"), 0.002, 0.01),
+        "bunny top3->bun000": (read_cloud(b / "top3.ply").points, read_cloud(b / "bun000.ply").points,
+                               T0 @ bunny_pose("top3.ply"), 0.002, 0.01),
         "bunny top2->side scans": (read_cloud(b / "top2.ply").points, union, T0 @ bunny_pose("top2.ply"), 0.002, 0.01),
     }
+
+
+# sensor positions (source, target) in each cloud's own frame: the LiDAR at its origin, the bunny's
+# scanner on +z; the fused side scans have no single viewpoint
+SCANNER = (0.0, 0.0, 1.0)
+VIEWPOINTS = {"lidar": ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), "bunny bun045->bun000": (SCANNER, SCANNER),
+              "bunny top2->bun000": (SCANNER, SCANNER), "bunny top3->bun000": (SCANNER, SCANNER)}
 
 
 def errors(T, T_gt):
@@ -99,17 +108,17 @@ def case_global(poses: int) -> list[dict]:
     rows = []
     rng = np.random.default_rng(2026)
     for name, (src, tgt, T_gt, voxel, _) in pairs().items():
-        if name == "bunny top2->bun000":
-            continue  # 8 % overlap: reported in the notes, see BENCHMARKS.md
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         gvoxel = float(np.sqrt(np.mean(np.sum((tgt - tgt.mean(0)) ** 2, axis=1)))) / 30.0
         methods = {"mapfuse (unknown scale)": "scale", "mapfuse (rigid)": "rigid"}
+        if name in VIEWPOINTS:
+            methods["mapfuse (unknown scale, viewpoints)"] = "scale+viewpoints"
         if peers.available("open3d"):
             methods.update({"open3d FPFH+RANSAC": peers.open3d_global("ransac", gvoxel),
                             "open3d FPFH+FGR": peers.open3d_global("fgr", gvoxel)})
         if peers.available("kiss_matcher"):
             methods["KISS-Matcher"] = peers.kiss_matcher_global(gvoxel)
-        stats = {m: {"ok": 0, "times": [], "n": 0, "error": None} for m in methods}
+        stats = {m: {"ok": 0, "times": [], "n": 0, "error": None, "trusted": 0, "trusted_wrong": 0} for m in methods}
         for _ in range(poses):
             P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
             s = float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))
@@ -117,13 +126,20 @@ def case_global(poses: int) -> list[dict]:
             moved_scaled = moved_rigid * s  # scale about the origin of the moved frame
             S = tf.make_transform(scale=s)
             for m, fn in methods.items():  # interleaved: every method sees the same pose in turn
-                scaled = fn == "scale"
+                scaled = fn in ("scale", "scale+viewpoints")
+                trusted = None  # the peers do not say
                 t0 = time.perf_counter()
                 try:
                     if fn == "scale":
-                        T = register_global(moved_scaled, tgt).T_target_source
+                        g = register_global(moved_scaled, tgt)
+                    elif fn == "scale+viewpoints":
+                        vs, vt = VIEWPOINTS[name]
+                        g = register_global(moved_scaled, tgt, source_viewpoint=tuple(tf.apply(S @ P, np.array([vs]))[0]),
+                                            target_viewpoint=vt)
                     elif fn == "rigid":
-                        T = register_global(moved_rigid, tgt, with_scale=False).T_target_source
+                        g = register_global(moved_rigid, tgt, with_scale=False)
+                    if isinstance(fn, str):
+                        T, trusted = g.T_target_source, g.trustworthy
                     else:
                         T = fn(moved_rigid, tgt)
                 except Exception as exc:  # counted as a failure, the reason kept
@@ -133,12 +149,17 @@ def case_global(poses: int) -> list[dict]:
                 e = tf.transform_errors(T @ (S @ P if scaled else P), T_gt)
                 ok = e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent
                 stats[m]["ok"] += int(ok)
+                if trusted is not None:
+                    stats[m]["trusted"] += int(trusted)
+                    stats[m]["trusted_wrong"] += int(trusted and not ok)
                 stats[m]["n"] += 1
                 stats[m]["times"].append(dt)
         for m, st in stats.items():
             rows.append({"case": "global", "data": name, "method": m, "success_rate": st["ok"] / st["n"],
                          "poses": st["n"], "median_time_s": float(np.median(st["times"])),
-                         "unknown_scale": m == "mapfuse (unknown scale)", "error": st["error"]})
+                         "unknown_scale": m.startswith("mapfuse (unknown scale"), "error": st["error"],
+                         **({"trusted_rate": st["trusted"] / st["n"], "trusted_wrong": st["trusted_wrong"]}
+                            if m.startswith("mapfuse") else {})})
         for missing in ("open3d", "kiss_matcher"):
             if not peers.available(missing):
                 rows.append({"case": "global", "data": name, "method": missing, "error": "missing"})
@@ -301,9 +322,12 @@ def main() -> int:
     ap.add_argument("--cases", default="fine,global,filters,eval,georef")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--poses", type=int, default=20)
+    ap.add_argument("--merge", action="store_true", help="keep the other cases' rows already in --json")
     args = ap.parse_args()
-    rows = []
     cases = args.cases.split(",")
+    rows = []
+    if args.merge and Path(args.json).exists():
+        rows = [r for r in json.loads(Path(args.json).read_text())["rows"] if r["case"] not in cases]
     if "fine" in cases:
         rows += case_fine(args.repeats)
     if "global" in cases:

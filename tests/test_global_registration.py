@@ -49,6 +49,18 @@ def test_aerial_view_against_side_map(data_dir, bunny_side_union):
     _check_pair(src, bunny_side_union.points, T_gt, seed=12, trials=3, fine_rot_deg=0.5, fine_trans=0.002)
 
 
+def test_second_aerial_view_against_one_side_scan(data_dir):
+    """top3, another view from above, against the single front scan bun000 (61 % of top3 within 1 mm of it)."""
+    from conftest import bunny_gt
+
+    from mapfuse.io import read_cloud
+
+    d = data_dir / "stanford_bunny_scans/data"
+    src, tgt = read_cloud(d / "top3.ply").points, read_cloud(d / "bun000.ply").points
+    T_gt = bunny_gt(data_dir, "top3.ply", "bun000.ply")
+    _check_pair(src, tgt, T_gt, seed=21, trials=3, fine_rot_deg=0.5, fine_trans=0.002)
+
+
 def test_lidar_pair_unknown_pose_and_scale(lidar_pair):
     src, tgt, T_gt = lidar_pair
     # the reference T itself is ~1.5 cm / 0.2 deg uncertain
