@@ -101,9 +101,10 @@ def test_too_small_input():
 
 
 def test_aerial_view_against_one_side_scan_is_never_confidently_wrong(data_dir):
-    """top2 -> bun000 alone: only ~8 % of top2 lies within 2 mm of bun000, and a wrong pose fits the
-    coarse geometry better than the true one (measured: ICP fitness 0.52 vs 0.47 at 4 mm). mapfuse
-    must then either find the pose or say that it cannot, never return a trusted wrong pose."""
+    """top2 -> bun000 alone: only ~8 % of top2 lies within 2 mm of bun000, and wrong poses fit the
+    coarse geometry better than the true one. mapfuse must then either find the pose or say that it
+    cannot, never return a trusted wrong pose - with an unknown scale (where a shrunken source covering
+    part of the target is the typical wrong answer) and rigidly."""
     from conftest import bunny_gt
 
     from mapfuse.io import read_cloud
@@ -112,11 +113,11 @@ def test_aerial_view_against_one_side_scan_is_never_confidently_wrong(data_dir):
     src, tgt = read_cloud(d / "top2.ply").points, read_cloud(d / "bun000.ply").points
     T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
     rng = np.random.default_rng(4)
-    for _ in range(3):
-        P = random_similarity(rng, np.pi, 0.3, (0.1, 10.0))
-        g = register_global(tf.apply(P, src), tgt)
+    for k in range(8):
+        P = random_similarity(rng, np.pi, 0.3, (0.05, 20.0) if k < 6 else (1.0, 1.0))
+        g = register_global(tf.apply(P, src), tgt, with_scale=k < 6)
         rot, _, _ = _errors_in_source_frame(g.T_target_source, P, T_gt)
-        assert rot < 5.0 or not g.trustworthy, (rot, g.reason)
+        assert rot < 5.0 or not g.trustworthy, (k, rot, g.reason)
 
 
 def test_initial_guess_alone_when_global_finds_nothing(lidar_pair, monkeypatch):
