@@ -87,9 +87,9 @@ def _pairwise_distances(p: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(d2, 0.0))
 
 
-def _consistency(src: np.ndarray, tgt: np.ndarray, scale_lo: float, scale_hi: float, eps: float) -> np.ndarray:
-    """Pairwise scale-consistency: |p_i - p_j| in the target within [lo, hi] x the source distance (+- eps)."""
-    ls, lt = _pairwise_distances(src), _pairwise_distances(tgt)
+def _consistency(ls: np.ndarray, lt: np.ndarray, scale_lo: float, scale_hi: float, eps: float) -> np.ndarray:
+    """Pairwise scale-consistency from the source and target distance matrices: |p_i - p_j| in the
+    target within [lo, hi] x the source distance (+- eps)."""
     ok = (lt >= scale_lo * ls - eps) & (lt <= scale_hi * ls + eps)
     np.fill_diagonal(ok, False)
     return ok
@@ -114,13 +114,14 @@ def robust_similarity(src: np.ndarray, tgt: np.ndarray, scale_guess: float, scal
     if len(src) < 3:
         return []
     lo, hi = (scale_guess / scale_band, scale_guess * scale_band) if with_scale else (1.0, 1.0)
+    ls, lt = _pairwise_distances(src), _pairwise_distances(tgt)  # shared by every pass below
     out = []
-    for clique in greedy_cliques(_consistency(src, tgt, lo, hi, 2 * eps), seeds):
+    for clique in greedy_cliques(_consistency(ls, lt, lo, hi, 2 * eps), seeds):
         if len(clique) < 3:
             continue
         if with_scale:  # tighter second pass with the clique's own scale
             sc = tf.sim3_decompose(umeyama(src[clique], tgt[clique], with_scale=True))[0]
-            tight = greedy_cliques(_consistency(src, tgt, sc, sc, 2 * eps), 1)
+            tight = greedy_cliques(_consistency(ls, lt, sc, sc, 2 * eps), 1)
             if tight and len(tight[0]) >= max(3, 0.8 * len(clique)):
                 clique = tight[0]
         out.append(_fit_clique(src, tgt, clique, eps, with_scale))
