@@ -69,7 +69,7 @@ class GlobalConfig:
     min_fitness: float = 0.25  # fraction of source points near the target after alignment
     min_coverage: float = 0.05  # fraction of target points near the aligned source
     min_overlap: float = 0.45  # geometric mean of fitness and coverage. Measured over random poses and scales
-    #                            (bench pairs, demo seeds 0-7): true poses >= 0.69; wrong poses of top2 -> bun000
+    #                            (bench pairs, demo seeds 0-5 and 7): true poses >= 0.69; wrong poses of top2 -> bun000
     #                            (8 % overlap) up to 0.37, which 0.25 let through 2-6 times in 20
     max_points: int = 4000  # per cloud after downsampling (features are O(n k))
     clique_seeds: int = 5  # greedy cliques grown per scale hypothesis
