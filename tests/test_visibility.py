@@ -90,3 +90,12 @@ def test_bad_viewpoints():
         register_global(pts, pts, target_viewpoint=(0.0, np.nan, 1.0))
     with pytest.raises(InputError, match="at the viewpoint"):
         RangeImage(np.zeros((10, 3)), (0.0, 0.0, 0.0))
+
+
+def test_no_return_zeros_are_not_contradictions(lidar_pair):
+    """Zeros written for 'no return' lie at the sensor; moved by the alignment they must not count."""
+    src, tgt, T = lidar_pair
+    sd, td = voxel_downsample(src.points, 0.25), voxel_downsample(tgt.points, 0.25)
+    base = alignment_violation(T, sd, td, (0, 0, 0), (0, 0, 0), tolerance=0.5)
+    with_zeros = np.vstack([sd, np.zeros((len(sd) // 10, 3))])  # 10 % no-return points
+    assert alignment_violation(T, with_zeros, td, (0, 0, 0), (0, 0, 0), tolerance=0.5) == pytest.approx(base)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapfuse import transforms as tf
 from mapfuse.errors import InputError
 from mapfuse.registration.neighbors import mean_spacing
 
@@ -76,7 +77,7 @@ class RangeImage:
         """Points that lie more than ``tolerance`` in front of the nearest observed surface on their ray."""
         az, el, r = _spherical(np.asarray(points, float), self.viewpoint)
         key = self._key(az, el)
-        key[r <= MIN_RANGE] = -1  # source 'no return' zeros carried along by the alignment
+        key[r <= MIN_RANGE] = -1  # a point at the sensor itself has no direction
         pos = np.clip(np.searchsorted(self.keys, key), 0, len(self.keys) - 1)
         seen = self.keys[pos] == key
         return seen & (r < self.nearest[pos] - tolerance)
@@ -93,11 +94,15 @@ def alignment_violation(T_target_source: np.ndarray, source: np.ndarray, target:
                         source_viewpoint=None, target_viewpoint=None, tolerance: float = 0.0) -> float | None:
     """The larger of: the aligned source in the target sensor's empty space, and the target (moved into
     the source frame) in the source sensor's. ``tolerance`` is in target units. None: no viewpoint given."""
-    from mapfuse import transforms as tf
-
     vs, vt = as_viewpoint(source_viewpoint, "source"), as_viewpoint(target_viewpoint, "target")
     if vs is None and vt is None:
         return None
+    # 'no return' zeros sit at their own sensor; moved into the other cloud's frame they would land in
+    # that sensor's free space and count as contradictions they are not
+    if vs is not None:
+        source = source[np.linalg.norm(source - vs, axis=1) > MIN_RANGE]
+    if vt is not None:
+        target = target[np.linalg.norm(target - vt, axis=1) > MIN_RANGE]
     out = 0.0
     if vt is not None:
         out = max(out, free_space_violation(tf.apply(T_target_source, source), RangeImage(target, vt), tolerance))
