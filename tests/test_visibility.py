@@ -7,7 +7,7 @@ from conftest import bunny_gt
 from mapfuse import transforms as tf
 from mapfuse.errors import InputError
 from mapfuse.io import read_cloud
-from mapfuse.registration import GlobalConfig, register_coarse_to_fine, register_global
+from mapfuse.registration import FineConfig, GlobalConfig, register_coarse_to_fine, register_global
 from mapfuse.registration.fine import voxel_downsample
 from mapfuse.registration.visibility import RangeImage, alignment_violation
 from mapfuse.simulate import random_similarity
@@ -88,6 +88,8 @@ def test_bad_viewpoints():
         alignment_violation(np.eye(4), pts, pts, (0.0, 1.0), None)
     with pytest.raises(InputError, match="3 finite numbers"):
         register_global(pts, pts, target_viewpoint=(0.0, np.nan, 1.0))
+    with pytest.raises(InputError, match="3 finite numbers"):
+        FineConfig(source_viewpoint=(0.0, 0.0, np.inf)).validate()
     with pytest.raises(InputError, match="at the viewpoint"):
         RangeImage(np.zeros((10, 3)), (0.0, 0.0, 0.0))
 

@@ -46,6 +46,10 @@ class FineConfig:
             raise InputError(f"voxel_size must be >= 0, got {self.voxel_size}")
         if self.max_iterations < 1 or self.pyramid_levels < 1 or self.k_neighbors < 3:
             raise InputError("max_iterations and pyramid_levels must be >= 1, k_neighbors >= 3")
+        from mapfuse.registration.visibility import as_viewpoint
+
+        as_viewpoint(self.source_viewpoint, "source")
+        as_viewpoint(self.target_viewpoint, "target")
         return self
 
     def to_dict(self) -> dict:
