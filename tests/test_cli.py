@@ -71,15 +71,20 @@ def test_register_non_overlapping_refuses(tmp_path, data_dir, capsys):
     assert not (tmp_path / "x.json").exists()
 
 
-def test_register_with_viewpoints_refuses_free_space_contradiction(tmp_path, data_dir, capsys):
-    """top2 -> bun000 (8 % overlap): with the scanners' positions the found pose is refused as contradicting
-    what bun000's scanner saw, with a non-zero exit and no result file."""
+def test_register_low_overlap_pair_with_viewpoints(tmp_path, data_dir):
+    """top2 -> bun000 (8 % overlap), no guess: solved once the scanners' positions are given (without them
+    every method in the benchmark fails on this pair)."""
+    from conftest import bunny_gt
+
     d = data_dir / "stanford_bunny_scans/data"
-    rc = main(["register", str(d / "top2.ply"), str(d / "bun000.ply"), "--global", "--scale",
-               "--source-viewpoint", "0", "0", "1", "--target-viewpoint", "0", "0", "1", "-o", str(tmp_path / "x.json")])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == 3 and "empty space" in err[-1]
-    assert not (tmp_path / "x.json").exists()
+    out = tmp_path / "r.json"
+    rc = main(["register", str(d / "top2.ply"), str(d / "bun000.ply"), "--global",
+               "--source-viewpoint", "0", "0", "1", "--target-viewpoint", "0", "0", "1", "-o", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    e = tf.transform_errors(np.array(res["T_target_source"]), bunny_gt(data_dir, "top2.ply", "bun000.ply"))
+    assert e["rotation_error_deg"] < 1.0 and e["translation_error"] < 0.002 and e["scale_error"] < 0.01
+    assert res["free_space_violation"] < 0.03
 
 
 def test_register_degenerate_plane_refuses(tmp_path, data_dir, capsys):

@@ -7,7 +7,12 @@ from conftest import bunny_gt
 from mapfuse import transforms as tf
 from mapfuse.errors import InputError
 from mapfuse.io import read_cloud
-from mapfuse.registration import FineConfig, GlobalConfig, register_coarse_to_fine, register_global
+from mapfuse.registration import (
+    FineConfig,
+    GlobalConfig,
+    register_coarse_to_fine,
+    register_global,
+)
 from mapfuse.registration.fine import voxel_downsample
 from mapfuse.registration.visibility import RangeImage, alignment_violation
 from mapfuse.simulate import random_similarity
@@ -53,16 +58,40 @@ def test_lidar_sweep_free_space(lidar_pair):
     assert good < 0.06
 
 
-def test_low_overlap_pair_refused_by_free_space(data_dir):
-    """With the scanners' positions known, top2 -> bun000 is refused because the observations rule the
-    found pose out, not only because a rival pose scores nearly as well."""
+def test_low_overlap_pair_with_scanner_positions_rigid(data_dir):
+    """top2 -> bun000 (8 % overlap) with both scanners known and the scale known: oriented pair
+    hypotheses put the true pose among the candidates and free space picks it (measured 12 of 12)."""
     src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
-    P = random_similarity(np.random.default_rng(7), np.pi, 0.3, (0.1, 10.0))
-    moved = tf.apply(P, src)
-    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])  # the viewpoint moves with its cloud
-    g = register_global(moved, tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
-    assert not g.trustworthy
-    assert g.free_space_violation > 0.08 and "empty space" in g.reason
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        P = random_similarity(rng, np.pi, 0.3, (1.0, 1.0))
+        vp = tuple(tf.apply(P, np.array([SCANNER]))[0])  # the viewpoint moves with its cloud
+        g = register_global(tf.apply(P, src), tgt, with_scale=False, source_viewpoint=vp, target_viewpoint=SCANNER)
+        e = tf.transform_errors(g.T_target_source @ P, T_gt)
+        assert g.trustworthy, g.reason
+        assert e["rotation_error_deg"] < 1.0 and e["translation_error"] < 0.002, e
+
+
+def test_low_overlap_pair_with_scanner_positions_unknown_scale(data_dir):
+    """The same pair with an unknown scale in [0.05, 20]: a shrunken source then fits better than the
+    truth (fitness 0.62 vs 0.20), so not every pose is found (measured 4 of 6); what matters is that a
+    found pose is accurate after the fine stage and a missed one is refused, never trusted wrong."""
+    src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
+    rng = np.random.default_rng(5)
+    found = 0
+    for _ in range(6):
+        P = random_similarity(rng, np.pi, extent, (0.05, 20.0))
+        vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
+        r = register_coarse_to_fine(tf.apply(P, src), tgt,
+                                    global_config=GlobalConfig(source_viewpoint=vp, target_viewpoint=SCANNER))
+        e = tf.transform_errors(r.T_target_source @ P, T_gt)
+        right = e["rotation_error_deg"] < 1.0 and e["translation_error"] < 0.002 and e["scale_error"] < 0.01
+        assert right or not r.trustworthy, (e, r.reason)
+        found += right and r.trustworthy
+    assert found >= 3
 
 
 def test_viewpoints_keep_true_solutions(data_dir, lidar_pair):

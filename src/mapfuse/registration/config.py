@@ -84,6 +84,15 @@ class GlobalConfig:
     source_viewpoint: tuple[float, float, float] | None = None
     target_viewpoint: tuple[float, float, float] | None = None
     max_free_space_violation: float = 0.08  # measured: true poses <= 0.064, wrong ones >= 0.10 (bunny, LiDAR)
+    # with both viewpoints: oriented features, pair hypotheses, tight refinement, contradiction-weighted score
+    free_space_weight: float = 5.0  # score = min(fitness, coverage) - weight x violation
+    verify_per_hypothesis: int = 12  # with viewpoints: distinct candidates screened per scale hypothesis
+    screen_points: int = 1000  # source points the screening refinement uses (the best verify_candidates get all)
+    pair_samples: int = 40_000  # oriented correspondence pairs drawn per scale hypothesis
+    pair_candidates: int = 12  # distinct poses kept from them
+    min_fitness_with_viewpoints: float = 0.15
+    min_fine_fitness_with_viewpoints: float = 0.1  # the pipeline's fine stage (top2 -> bun000, true: 0.135-0.144)
+    min_overlap_with_viewpoints: float = 0.15
     seed: int = 0
 
 

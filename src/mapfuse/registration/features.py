@@ -24,8 +24,11 @@ def _hist(values: np.ndarray, owner: np.ndarray, n: int, lo: float, hi: float) -
 
 
 def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
-         normals: np.ndarray | None = None) -> np.ndarray:
-    """(N, 33) features for ``points`` with neighbours inside ``radius``."""
+         normals: np.ndarray | None = None, signed: bool = False) -> np.ndarray:
+    """(N, 33) features for ``points`` with neighbours inside ``radius``.
+
+    ``signed``: the given normals are oriented consistently (toward a known sensor), so their sign is
+    information and the classic FPFH angles are kept instead of the sign-invariant ones."""
     points = np.asarray(points, float)
     n = len(points)
     if n < 5:
@@ -45,8 +48,11 @@ def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
     keep = d > 1e-12
     i, j, dp, d = i[keep], j[keep], dp[keep], d[keep]
     dpn = dp / d[:, None]
-    u = normals[i] * np.sign(np.einsum("ij,ij->i", normals[i], dpn) + 1e-12)[:, None]
-    nj = normals[j] * np.sign(np.einsum("ij,ij->i", normals[j], u) + 1e-12)[:, None]
+    if signed:
+        u, nj = normals[i], normals[j]
+    else:
+        u = normals[i] * np.sign(np.einsum("ij,ij->i", normals[i], dpn) + 1e-12)[:, None]
+        nj = normals[j] * np.sign(np.einsum("ij,ij->i", normals[j], u) + 1e-12)[:, None]
     v = np.cross(dpn, u)
     vn = np.linalg.norm(v, axis=1)
     v = v / np.maximum(vn, 1e-12)[:, None]
@@ -55,9 +61,9 @@ def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
     phi = np.einsum("ij,ij->i", v, nj)
     theta = np.einsum("ij,ij->i", u, dpn)
     spfh = np.hstack([
-        _hist(alpha, i, n, -np.pi / 2, np.pi / 2),
+        _hist(alpha, i, n, -np.pi if signed else -np.pi / 2, np.pi if signed else np.pi / 2),
         _hist(phi, i, n, -1.0, 1.0),
-        _hist(theta, i, n, 0.0, 1.0),
+        _hist(theta, i, n, -1.0 if signed else 0.0, 1.0),
     ])
     counts = np.bincount(i, minlength=n).astype(float)
     spfh /= np.maximum(counts, 1.0)[:, None]

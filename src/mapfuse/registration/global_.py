@@ -28,7 +28,13 @@ from mapfuse.errors import InputError, MapfuseError, RegistrationError
 from mapfuse.registration.config import GlobalConfig
 from mapfuse.registration.features import fpfh, match_features
 from mapfuse.registration.fine import voxel_downsample
-from mapfuse.registration.neighbors import NeighborIndex
+from mapfuse.registration.hypotheses import pair_hypotheses
+from mapfuse.registration.neighbors import (
+    NeighborIndex,
+    local_covariances,
+    normals_from_covariances,
+    orient_normals,
+)
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.visibility import alignment_violation, as_viewpoint
 
@@ -129,6 +135,29 @@ def robust_similarity(src: np.ndarray, tgt: np.ndarray, scale_guess: float, scal
     return out
 
 
+def _oriented_normals(points: np.ndarray, radius: float, viewpoint: np.ndarray) -> np.ndarray:
+    normals, _ = normals_from_covariances(local_covariances(points, radius=radius))
+    return orient_normals(points, normals, viewpoint)
+
+
+def _nearest_both_ways(f_s: np.ndarray, f_t: np.ndarray, tree_t: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """Every source point's nearest target feature and every target point's nearest source feature:
+    no mutual or ratio filter, which would drop the few true matches of a grazing overlap."""
+    _, st = tree_t.query(f_s, k=1, workers=2)
+    _, ts = cKDTree(f_s).query(f_t, k=1, workers=2)
+    pairs = np.unique(np.concatenate([np.c_[np.arange(len(f_s)), st], np.c_[ts, np.arange(len(f_t))]]), axis=0)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def _pair_candidates(src, n_src, tgt, n_tgt, s_h, band, eps, voxel, cfg, rng) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Poses from oriented correspondence pairs with the matches they explain. Not re-fitted on those:
+    a true pose explains only the few true matches, and a least-squares fit over them and the
+    outliers that happen to lie near would pull it away."""
+    Ts = pair_hypotheses(src, n_src, tgt, n_tgt, eps, s_h / band, s_h * band, min_length=2.5 * voxel, rng=rng,
+                         with_scale=cfg.with_scale, samples=cfg.pair_samples, keep=cfg.pair_candidates)
+    return [(T, np.nonzero(np.linalg.norm(tf.apply(T, src) - tgt, axis=1) <= eps)[0]) for T in Ts]
+
+
 def _overlap(T, src_d, tgt_d, index_t, eps) -> tuple[float, float, float]:
     """(fitness, coverage, rmse): source fraction near the target, target fraction near the moved source."""
     moved = tf.apply(T, src_d)
@@ -145,30 +174,79 @@ def distinct_poses(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:
     return e["rotation_error_deg"] > 10.0 or e["translation_error"] > 10.0 * eps or e["scale_error"] > 0.1
 
 
-def _verify(pool: list[dict], tgt_d, index_t, eps, cfg, viewpoints) -> dict:
+def _refine_wide(src_d, tgt_d, T0, eps, with_scale):
+    """Short point-to-plane ICP in a window of 2 eps, with the scale when asked for."""
+    from mapfuse.registration.fine import register
+
+    kw = {"voxel_size": 0.0, "max_correspondence_distance": 2 * eps, "max_iterations": 15, "k_neighbors": 10}
+    r = register(src_d, tgt_d, "p2plane", init=T0, with_scale=with_scale, **kw)
+    if with_scale and abs(r.scale / tf.sim3_decompose(T0)[0] - 1.0) > 0.15:
+        # a scale that runs away during refinement lets the source shrink into whatever it overlaps
+        # (near-flat terrain does this); score such a candidate rigidly at its own scale instead
+        r = register(src_d, tgt_d, "p2plane", init=T0, with_scale=False, **kw)
+    return r
+
+
+def _refine_tight(src_d, tgt_d, T0, eps, with_scale):
+    """Short point-to-plane ICP, wide and rigid first, then narrower windows that may adjust the scale.
+
+    For low overlap (with viewpoints): points beyond a small overlap drag the pose off the truth in a
+    wide window (top2 -> bun000: 2.9 deg off at 2 eps, 0.4 deg at eps / 2), and on a sliver of overlap
+    the scale would absorb the misalignment if it moved before the rigid pose settled."""
+    from mapfuse.registration.fine import register
+
+    kw = {"voxel_size": 0.0, "max_iterations": 15, "k_neighbors": 10}
+    r = register(src_d, tgt_d, "p2plane", init=T0, with_scale=False, max_correspondence_distance=2 * eps, **kw)
+    T_rigid = r.T_target_source
+    if with_scale:
+        for f in (1.0, 0.5):
+            r = register(src_d, tgt_d, "p2plane", init=r.T_target_source, with_scale=True,
+                         max_correspondence_distance=f * eps, **kw)
+        if abs(r.scale / tf.sim3_decompose(T0)[0] - 1.0) <= 0.15:
+            return r
+    return register(src_d, tgt_d, "p2plane", init=T_rigid, with_scale=False, max_correspondence_distance=0.5 * eps, **kw)
+
+
+def _verify(pool: list[dict], tgt_d, index_t, eps, cfg, viewpoints, oriented: bool = False) -> dict:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
     at a tight threshold: coarse consensus alone cannot separate look-alike poses. When a clearly
     different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1).
     With viewpoints, candidates that contradict what a sensor saw as empty space rank last and are no
-    rivals: a pose that the observations rule out is not an alternative."""
-    from mapfuse.registration.fine import register
-
-    refined = []
-    for cand in pool:
-        kw = dict(voxel_size=0.0, max_correspondence_distance=2 * eps, max_iterations=15, k_neighbors=10)
-        try:
-            r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], with_scale=cfg.with_scale, **kw)
-            s0 = tf.sim3_decompose(cand["T"])[0]
-            if cfg.with_scale and abs(r.scale / s0 - 1.0) > 0.15:
-                # a scale that runs away during refinement lets the source shrink into whatever it overlaps
-                # (near-flat terrain does this); score such a candidate rigidly at its own scale instead
-                r = register(cand["src_d"], tgt_d, "p2plane", init=cand["T"], with_scale=False, **kw)
-        except MapfuseError:  # a candidate that cannot be refined is simply not chosen
-            continue
+    rivals: a pose that the observations rule out is not an alternative. With both viewpoints
+    (``oriented``) the refinement closes its window and the score subtracts the contradictions, since
+    the overlaps compared there can be small."""
+    def judge(cand, T0, src_fit):
+        r = (_refine_tight if oriented else _refine_wide)(src_fit, tgt_d, T0, eps, cfg.with_scale)
         fitness, coverage, _ = _overlap(r.T_target_source, cand["src_d"], tgt_d, index_t, eps / 3.0)
         viol = alignment_violation(r.T_target_source, cand["src_d"], tgt_d, *viewpoints, tolerance=eps)
         plausible = viol is None or viol <= cfg.max_free_space_violation
-        refined.append((plausible, np.sqrt(fitness * coverage), cand["key"], r.T_target_source, cand, viol))
+        if oriented:
+            # min, not the geometric mean: shrinking the source raises its fitness but never the coverage
+            score = min(fitness, coverage) - cfg.free_space_weight * viol
+        else:
+            score = np.sqrt(fitness * coverage)
+        return (plausible, score, cand["key"], r.T_target_source, cand, viol)
+
+    refined = []
+    rng = np.random.default_rng(cfg.seed)
+    for cand in pool:
+        src_fit = cand["src_d"]
+        if oriented and len(src_fit) > cfg.screen_points:
+            # many candidates with viewpoints: screened on a subsample, the best few refined in full below
+            src_fit = src_fit[rng.choice(len(src_fit), cfg.screen_points, replace=False)]
+        try:
+            refined.append(judge(cand, cand["T"], src_fit))
+        except MapfuseError:  # a candidate that cannot be refined is simply not chosen
+            continue
+    if oriented:
+        refined.sort(key=lambda x: (x[0], x[1], x[2]), reverse=True)
+        full = []
+        for x in refined[:cfg.verify_candidates]:
+            try:
+                full.append(judge(x[4], x[3], x[4]["src_d"]))
+            except MapfuseError:
+                continue
+        refined = full + refined[cfg.verify_candidates:]
     if not refined:
         best = dict(pool[0], ambiguity=0.0)
         best["free_space_violation"] = alignment_violation(best["T"], best["src_d"], tgt_d, *viewpoints,
@@ -176,10 +254,10 @@ def _verify(pool: list[dict], tgt_d, index_t, eps, cfg, viewpoints) -> dict:
         return best
     refined.sort(key=lambda x: (x[0], x[1], x[2]), reverse=True)
     _, score, _, T, cand, viol = refined[0]
-    rivals = [x[1] for x in refined[1:] if x[0] and distinct_poses(x[3], T, eps)]
+    rivals = [max(x[1], 0.0) for x in refined[1:] if x[0] and distinct_poses(x[3], T, eps)]
     best = dict(cand, T=T, ambiguity=float(rivals[0] / score) if rivals and score > 0 else 0.0)
     best["fitness"], best["coverage"], best["rmse"] = _overlap(T, cand["src_d"], tgt_d, index_t, eps)
-    best["free_space_violation"] = viol
+    best["free_space_violation"], best["score"] = viol, score
     return best
 
 
@@ -206,7 +284,10 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     tgt_d, vt = _downsample_to(tgt_c, vt, cfg.max_points, cfg.seed)
     if len(tgt_d) < 20:
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
-    f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt)
+    # both sensors known: normals get their true sign, features keep it, and oriented pairs propose poses
+    oriented = viewpoints[0] is not None and viewpoints[1] is not None
+    n_t = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
+    f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt, normals=n_t, signed=oriented)
     index_t = NeighborIndex(tgt_d)
     tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
     eps = cfg.inlier_factor * vt
@@ -223,19 +304,26 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
 
     pool: list[dict] = []
     report: list[dict] = []
+    rng = np.random.default_rng(cfg.seed)
     for s_h in hyps:
         try:
             src_d, _ = _downsample_to(src_c, vt / s_h, cfg.max_points, cfg.seed)
             if len(src_d) < 20:
                 continue
-            f_s = fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h)
+            n_s = _oriented_normals(src_d, cfg.normal_radius_factor * vt / s_h, viewpoints[0]) if oriented else None
+            f_s = fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h,
+                       normals=n_s, signed=oriented)
         except InputError as exc:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
             continue
         si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
         if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
             si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
-        for T, inl in robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds):
+        found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
+        if oriented:
+            wi, wj = _nearest_both_ways(f_s, f_t, tree_t)
+            found += _pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
+        for T, inl in found:
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
             scale = tf.sim3_decompose(T)[0]
@@ -253,31 +341,43 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     if not pool:
         raise RegistrationError("global registration found no consistent correspondences at any scale")
     pool.sort(key=lambda c: c["key"], reverse=True)
-    # verify the best few *different* poses, so that a look-alike rival, if any, gets compared
+    # verify the best few *different* poses, so that a look-alike rival, if any, gets compared; with
+    # viewpoints every scale hypothesis gets its own share, so that well-fitting wrong scales (a shrunken
+    # source fits anywhere) cannot crowd out the hypothesis that holds the truth
+    groups = [[c for c in pool if c["hyp"] == h] for h in dict.fromkeys(c["hyp"] for c in pool)] if oriented else [pool]
+    per_group = cfg.verify_per_hypothesis if oriented else cfg.verify_candidates
     chosen: list[dict] = []
-    for cand in pool:
-        if all(distinct_poses(cand["T"], c["T"], eps) for c in chosen):
-            chosen.append(cand)
-        if len(chosen) == cfg.verify_candidates:
-            break
-    best = _verify(chosen, tgt_d, index_t, eps, cfg, viewpoints)
+    for group in groups:
+        taken: list[dict] = []
+        for cand in group:
+            if all(distinct_poses(cand["T"], c["T"], eps) for c in taken):
+                taken.append(cand)
+            if len(taken) == per_group:
+                break
+        chosen += taken
+    best = _verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented)
     T_c, inl = best["T"], best["inliers"]
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
     trustworthy, reason = True, "consensus and overlap above thresholds"
+    # free space checked in both directions can vouch for a smaller overlap than fitness alone
+    min_fitness = cfg.min_fitness_with_viewpoints if oriented else cfg.min_fitness
+    min_overlap = cfg.min_overlap_with_viewpoints if oriented else cfg.min_overlap
     if len(inl) < cfg.min_consensus:
         trustworthy, reason = False, f"consensus {len(inl)} below {cfg.min_consensus}"
     elif best["free_space_violation"] is not None and best["free_space_violation"] > cfg.max_free_space_violation:
         trustworthy, reason = False, (f"{best['free_space_violation']:.0%} of the aligned points lie where a sensor "
                                       f"saw empty space (max {cfg.max_free_space_violation:.0%})")
-    elif best["fitness"] < cfg.min_fitness:
-        trustworthy, reason = False, f"fitness {best['fitness']:.3f} below {cfg.min_fitness}"
+    elif oriented and best.get("score", 1.0) <= 0.0:
+        trustworthy, reason = False, "the points in a sensor's empty space outweigh the overlap"
+    elif best["fitness"] < min_fitness:
+        trustworthy, reason = False, f"fitness {best['fitness']:.3f} below {min_fitness}"
     elif best["coverage"] < cfg.min_coverage:
         trustworthy, reason = False, f"the source explains only {best['coverage']:.3f} of the target (min {cfg.min_coverage})"
-    elif np.sqrt(best["fitness"] * best["coverage"]) < cfg.min_overlap:
+    elif np.sqrt(best["fitness"] * best["coverage"]) < min_overlap:
         trustworthy, reason = False, (f"overlap sqrt(fitness x coverage) = {np.sqrt(best['fitness'] * best['coverage']):.3f} "
-                                      f"below {cfg.min_overlap}")
+                                      f"below {min_overlap}")
     elif cfg.with_scale and not (cfg.scale_range[0] <= scale <= cfg.scale_range[1]):
         trustworthy, reason = False, f"scale {scale:.4g} outside {cfg.scale_range}"
     elif best["ambiguity"] > cfg.max_ambiguity:

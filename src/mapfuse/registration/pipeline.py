@@ -79,8 +79,13 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     if fcfg.max_correspondence_distance is None:
         # finest level; the pyramid widens it x2 per coarser level (4x at the top)
         fcfg = replace(fcfg, max_correspondence_distance=1.0 * g_voxel)
-    if fcfg.pyramid_levels == 1:
+    # with both sensors known the global stage has already refined in a closing window; a coarse
+    # pyramid level would let the points beyond a small overlap drag the pose off again
+    oriented = gcfg.source_viewpoint is not None and gcfg.target_viewpoint is not None
+    if fcfg.pyramid_levels == 1 and not oriented:
         fcfg = replace(fcfg, pyramid_levels=3)
+    if oriented:  # free space checked both ways vouches for a smaller overlap
+        min_fitness = min(min_fitness, gcfg.min_fine_fitness_with_viewpoints)
     if fcfg.kernel == "none":
         # parts seen by one robot only (roofs from the air, facades from the street) must not pull
         fcfg = replace(fcfg, kernel="cauchy", kernel_scale=fcfg.kernel_scale or g_voxel / 2.0)

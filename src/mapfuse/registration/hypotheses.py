@@ -1,0 +1,102 @@
+"""Pose hypotheses from pairs of oriented correspondences, for clouds with sensor-oriented normals.
+
+Why next to the consistency cliques: where two scans share only a sliver (a top view against a side
+scan), the true feature matches are ~1 % of all matches and the largest consistent sets belong to
+wrong poses that lay one surface over another. Free space (visibility.py) tells those apart, but only
+if the true pose is among the candidates. Two correspondences with oriented normals fix a whole
+similarity (the frame of the connecting line and the first normal, the scale from the two lengths),
+so a candidate needs two true matches, not a majority. Partners are drawn among the spatial
+neighbours of the first match, and a hypothesis is first scored on that neighbourhood only: true
+matches cluster inside the overlap, so locally they are ten times denser than over the whole cloud.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def _angles(p, n, i, j):
+    d = p[j] - p[i]
+    length = np.linalg.norm(d, axis=1)
+    dn = d / np.maximum(length, 1e-300)[:, None]
+
+    def angle(a, b):
+        return np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0))
+
+    return length, dn, angle(n[i], dn), angle(n[j], dn), angle(n[i], n[j])
+
+
+def _frames(dn, n_first):
+    """Rotations with columns (line direction, first normal made orthogonal to it, their cross)."""
+    e2 = n_first - np.einsum("ij,ij->i", n_first, dn)[:, None] * dn
+    e2 /= np.maximum(np.linalg.norm(e2, axis=1), 1e-12)[:, None]
+    return np.stack([dn, e2, np.cross(dn, e2)], axis=2)
+
+
+def _inliers(sR, t, src, tgt, eps):
+    """(H,) inlier counts of H similarities (sR, t) over matched rows src[h, m] <-> tgt[h, m]."""
+    moved = np.einsum("hab,hmb->hma", sR, src) + t[:, None, :]
+    return (np.sum((moved - tgt) ** 2, axis=2) <= eps * eps).sum(axis=1)
+
+
+def _distinct(sR: np.ndarray, t: np.ndarray, order: np.ndarray, keep: int, rot_deg: float, trans: float) -> list[int]:
+    """Up to ``keep`` indices from ``order`` whose poses differ from every earlier kept one."""
+    R = sR / np.cbrt(np.linalg.det(sR))[:, None, None]
+    cos_lim = np.cos(np.radians(rot_deg))
+    kept: list[int] = []
+    for k in order:
+        if kept:
+            cos = (np.einsum("ab,kab->k", R[k], R[kept]) - 1.0) / 2.0
+            if np.any((cos > cos_lim) & (np.linalg.norm(t[kept] - t[k], axis=1) < trans)):
+                continue
+        kept.append(int(k))
+        if len(kept) == keep:
+            break
+    return kept
+
+
+def pair_hypotheses(src: np.ndarray, src_normals: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray,
+                    eps: float, scale_lo: float, scale_hi: float, min_length: float, rng: np.random.Generator,
+                    with_scale: bool = True, samples: int = 40_000, neighbours: int = 48,
+                    angle_tol_deg: float = 20.0, rescore: int = 300, keep: int = 10) -> np.ndarray:
+    """Distinct candidate similarities T_tgt_src, (<= keep, 4, 4), best supported first.
+
+    ``src[k] <-> tgt[k]`` are putative correspondences (mostly wrong), normals oriented toward each
+    cloud's sensor; ``eps`` and ``min_length`` in target units."""
+    n = len(src)
+    if n < 3:
+        return np.zeros((0, 4, 4))
+    k = min(neighbours, n - 1)
+    _, nb = cKDTree(src).query(src, k=k + 1)
+    i = rng.integers(0, n, samples)
+    j = nb[i, rng.integers(1, k + 1, samples)]
+    ls, ds, a1s, a2s, a3s = _angles(src, src_normals, i, j)
+    lt, dt, a1t, a2t, a3t = _angles(tgt, tgt_normals, i, j)
+    # lengths agree within the inlier threshold at some scale of the band (short pairs are noisy)
+    # lengths agree within the inlier threshold at the band's own scale (one pair's ratio is too noisy
+    # to propose a scale of its own; the refinement adjusts it)
+    s = np.full(len(i), np.sqrt(scale_lo * scale_hi) if with_scale else 1.0)
+    lengths_ok = np.abs(lt - s * ls) <= 2 * eps
+    tol = np.radians(angle_tol_deg)
+    # the pair's own geometry (a point pair feature) must agree before it may propose a pose
+    # a first normal along the line leaves the frame undefined
+    framed = (np.abs(np.sin(a1s)) > 0.2) & (np.abs(np.sin(a1t)) > 0.2)
+    # (two matches of one source point have no source line at all)
+    ok = ((lt >= min_length) & (ls > 1e-9 * lt) & lengths_ok & framed & (np.abs(a1s - a1t) < tol) & (np.abs(a2s - a2t) < tol)
+          & (np.abs(a3s - a3t) < tol))
+    if not ok.any():
+        return np.zeros((0, 4, 4))
+    i, j, s, ds, dt = i[ok], j[ok], s[ok], ds[ok], dt[ok]
+    sR = s[:, None, None] * (_frames(dt, tgt_normals[i]) @ np.transpose(_frames(ds, src_normals[i]), (0, 2, 1)))
+    t = (tgt[i] + tgt[j]) / 2.0 - np.einsum("kab,kb->ka", sR, (src[i] + src[j]) / 2.0)
+    # local support first (cheap, and where the true matches are dense), then all matches for the best
+    local = np.concatenate([_inliers(sR[a:a + 2048], t[a:a + 2048], src[nb[i[a:a + 2048]]], tgt[nb[i[a:a + 2048]]], eps)
+                            for a in range(0, len(i), 2048)])
+    top = np.argsort(-local, kind="stable")[:rescore]
+    full = np.array([_inliers(sR[[h]], t[[h]], src[None], tgt[None], eps)[0] for h in top])
+    order = top[np.argsort(-full, kind="stable")]
+    kept = _distinct(sR, t, order, keep, 10.0, 10.0 * eps)
+    out = np.tile(np.eye(4), (len(kept), 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = sR[kept], t[kept]
+    return out
