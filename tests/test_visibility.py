@@ -60,7 +60,8 @@ def test_lidar_sweep_free_space(lidar_pair):
 
 def test_low_overlap_pair_with_scanner_positions_rigid(data_dir):
     """top2 -> bun000 (8 % overlap) with both scanners known and the scale known: oriented pair
-    hypotheses put the true pose among the candidates and free space picks it (measured 12 of 12)."""
+    hypotheses put the true pose among the candidates and free space picks it (measured on the bench's
+    20 poses: found in all, 15 trusted, the rest refused as ambiguous; these 3 are all trusted)."""
     src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
     T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
     rng = np.random.default_rng(1)
