@@ -4,8 +4,9 @@ Why next to the consistency cliques: where two scans share only a sliver (a top 
 scan), the true feature matches are ~1 % of all matches and the largest consistent sets belong to
 wrong poses that lay one surface over another. Free space (visibility.py) tells those apart, but only
 if the true pose is among the candidates. Two correspondences with oriented normals fix a whole
-similarity (the frame of the connecting line and the first normal, the scale from the two lengths),
-so a candidate needs two true matches, not a majority. Partners are drawn among the spatial
+rotation and translation (the frame of the connecting line and the first normal; the scale is the
+hypothesis band's, since one pair's length ratio is too noisy), so a candidate needs two true
+matches, not a majority. Partners are drawn among the spatial
 neighbours of the first match, and a hypothesis is first scored on that neighbourhood only: true
 matches cluster inside the overlap, so locally they are ten times denser than over the whole cloud.
 """
@@ -34,10 +35,16 @@ def _frames(dn, n_first):
     return np.stack([dn, e2, np.cross(dn, e2)], axis=2)
 
 
-def _inliers(sR, t, src, tgt, eps):
-    """(H,) inlier counts of H similarities (sR, t) over matched rows src[h, m] <-> tgt[h, m]."""
-    moved = np.einsum("hab,hmb->hma", sR, src) + t[:, None, :]
-    return (np.sum((moved - tgt) ** 2, axis=2) <= eps * eps).sum(axis=1)
+def _inliers(sR, t, src, tgt, eps, chunk):
+    """(H,) inlier counts of H similarities (sR, t) over matched rows src <-> tgt, either per hypothesis
+    (H, M, 3) or shared by all (M, 3); ``chunk`` hypotheses at a time bound the memory."""
+    out = np.empty(len(sR), np.int64)
+    for a in range(0, len(sR), chunk):
+        b = slice(a, a + chunk)
+        s_b, t_b = (src[b], tgt[b]) if src.ndim == 3 else (src, tgt)
+        moved = s_b @ np.transpose(sR[b], (0, 2, 1)) + t[b, None, :]
+        out[b] = (np.sum((moved - t_b) ** 2, axis=2) <= eps * eps).sum(axis=1)
+    return out
 
 
 def _distinct(sR: np.ndarray, t: np.ndarray, order: np.ndarray, keep: int, rot_deg: float, trans: float) -> list[int]:
@@ -73,28 +80,24 @@ def pair_hypotheses(src: np.ndarray, src_normals: np.ndarray, tgt: np.ndarray, t
     j = nb[i, rng.integers(1, k + 1, samples)]
     ls, ds, a1s, a2s, a3s = _angles(src, src_normals, i, j)
     lt, dt, a1t, a2t, a3t = _angles(tgt, tgt_normals, i, j)
-    # lengths agree within the inlier threshold at some scale of the band (short pairs are noisy)
     # lengths agree within the inlier threshold at the band's own scale (one pair's ratio is too noisy
     # to propose a scale of its own; the refinement adjusts it)
-    s = np.full(len(i), np.sqrt(scale_lo * scale_hi) if with_scale else 1.0)
-    lengths_ok = np.abs(lt - s * ls) <= 2 * eps
+    s = np.sqrt(scale_lo * scale_hi) if with_scale else 1.0
     tol = np.radians(angle_tol_deg)
-    # the pair's own geometry (a point pair feature) must agree before it may propose a pose
-    # a first normal along the line leaves the frame undefined
+    # the pair's own geometry (a point pair feature) must agree before it may propose a pose; a first
+    # normal along the line leaves the frame undefined, and two matches of one source point have no line
     framed = (np.abs(np.sin(a1s)) > 0.2) & (np.abs(np.sin(a1t)) > 0.2)
-    # (two matches of one source point have no source line at all)
-    ok = ((lt >= min_length) & (ls > 1e-9 * lt) & lengths_ok & framed & (np.abs(a1s - a1t) < tol) & (np.abs(a2s - a2t) < tol)
-          & (np.abs(a3s - a3t) < tol))
+    ok = ((lt >= min_length) & (ls > 1e-9 * lt) & (np.abs(lt - s * ls) <= 2 * eps) & framed
+          & (np.abs(a1s - a1t) < tol) & (np.abs(a2s - a2t) < tol) & (np.abs(a3s - a3t) < tol))
     if not ok.any():
         return np.zeros((0, 4, 4))
-    i, j, s, ds, dt = i[ok], j[ok], s[ok], ds[ok], dt[ok]
-    sR = s[:, None, None] * (_frames(dt, tgt_normals[i]) @ np.transpose(_frames(ds, src_normals[i]), (0, 2, 1)))
+    i, j, ds, dt = i[ok], j[ok], ds[ok], dt[ok]
+    sR = s * (_frames(dt, tgt_normals[i]) @ np.transpose(_frames(ds, src_normals[i]), (0, 2, 1)))
     t = (tgt[i] + tgt[j]) / 2.0 - np.einsum("kab,kb->ka", sR, (src[i] + src[j]) / 2.0)
     # local support first (cheap, and where the true matches are dense), then all matches for the best
-    local = np.concatenate([_inliers(sR[a:a + 2048], t[a:a + 2048], src[nb[i[a:a + 2048]]], tgt[nb[i[a:a + 2048]]], eps)
-                            for a in range(0, len(i), 2048)])
+    local = _inliers(sR, t, src[nb[i]], tgt[nb[i]], eps, chunk=2048)
     top = np.argsort(-local, kind="stable")[:rescore]
-    full = np.array([_inliers(sR[[h]], t[[h]], src[None], tgt[None], eps)[0] for h in top])
+    full = _inliers(sR[top], t[top], src, tgt, eps, chunk=32)
     order = top[np.argsort(-full, kind="stable")]
     kept = _distinct(sR, t, order, keep, 10.0, 10.0 * eps)
     out = np.tile(np.eye(4), (len(kept), 1, 1))
