@@ -116,7 +116,8 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     # the final pose answers to the sensors' observations too (the user's guess never met them)
     violation = None
     if gcfg.source_viewpoint is not None or gcfg.target_viewpoint is not None:
-        violation = alignment_violation(fine.T_target_source, voxel_downsample(src, g_voxel),
+        # the voxel is in target units; the source may be in other units (a monocular map)
+        violation = alignment_violation(fine.T_target_source, voxel_downsample(src, g_voxel / fine.scale),
                                         voxel_downsample(tgt, g_voxel), gcfg.source_viewpoint,
                                         gcfg.target_viewpoint, tolerance=1.5 * g_voxel)
     # two independent starts that end in the same pose support each other
