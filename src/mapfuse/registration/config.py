@@ -96,6 +96,12 @@ class GlobalConfig:
     seed: int = 0
 
 
+def both_viewpoints(cfg: GlobalConfig) -> bool:
+    """Both sensors known: the global stage orients normals and searches oriented pairs, the pipeline
+    keeps its fine stage at the finest level."""
+    return cfg.source_viewpoint is not None and cfg.target_viewpoint is not None
+
+
 def config_from_dict(cls, data: dict):
     """Build a config from a YAML/JSON dict, naming any unknown key."""
     if data is None:

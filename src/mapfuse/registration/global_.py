@@ -25,7 +25,7 @@ from mapfuse import transforms as tf
 from mapfuse.alignment import umeyama
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import InputError, MapfuseError, RegistrationError
-from mapfuse.registration.config import GlobalConfig
+from mapfuse.registration.config import GlobalConfig, both_viewpoints
 from mapfuse.registration.features import fpfh, match_features
 from mapfuse.registration.fine import voxel_downsample
 from mapfuse.registration.hypotheses import pair_hypotheses
@@ -285,7 +285,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     if len(tgt_d) < 20:
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
     # both sensors known: normals get their true sign, features keep it, and oriented pairs propose poses
-    oriented = viewpoints[0] is not None and viewpoints[1] is not None
+    oriented = both_viewpoints(cfg)
     n_t = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
     f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt, normals=n_t, signed=oriented)
     index_t = NeighborIndex(tgt_d)

@@ -15,7 +15,7 @@ import numpy as np
 
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import MapfuseError, RegistrationError
-from mapfuse.registration.config import FineConfig, GlobalConfig
+from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoints
 from mapfuse.registration.fine import register, voxel_downsample
 from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
@@ -81,7 +81,7 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         fcfg = replace(fcfg, max_correspondence_distance=1.0 * g_voxel)
     # with both sensors known the global stage has already refined in a closing window; a coarse
     # pyramid level would let the points beyond a small overlap drag the pose off again
-    oriented = gcfg.source_viewpoint is not None and gcfg.target_viewpoint is not None
+    oriented = both_viewpoints(gcfg)
     if fcfg.pyramid_levels == 1 and not oriented:
         fcfg = replace(fcfg, pyramid_levels=3)
     if oriented:  # free space checked both ways vouches for a smaller overlap
