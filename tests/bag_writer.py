@@ -35,18 +35,25 @@ def _odometry(ts, t: float, pose):
     return m["nav_msgs/msg/Odometry"](header=_header(ts, t, "odom"), child_frame_id="base", pose=pc, twist=tw)
 
 
-def write_bag(path, kind: str, scans, traj):
-    """kind: ros1 (.bag), sqlite3 or mcap (ROS 2 folders)."""
+def write_bag(path, kind: str, scans, traj, compression: str | None = None):
+    """kind: ros1 (.bag), sqlite3 or mcap (ROS 2 folders); compression: ros1 bz2 / lz4 chunks, or "storage"
+    for MCAP (zstd chunks)."""
     ros1 = kind == "ros1"
     ts = _typestore(ros1)
     if ros1:
         from rosbags.rosbag1 import Writer
 
         writer = Writer(path)
+        if compression:
+            writer.set_compression(Writer.CompressionFormat[compression.upper()])
     else:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         writer = Writer(path, version=9, storage_plugin=StoragePlugin[kind.upper()])
+        if compression:
+            from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
     with writer as w:
         cpts = w.add_connection("/velodyne_points", "sensor_msgs/msg/PointCloud2", typestore=ts)

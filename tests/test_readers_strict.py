@@ -108,6 +108,15 @@ def test_pcd_binary_compressed_round_trip_and_viewpoint(tmp_path, data_dir):
     out.write_bytes(cut)  # a stream that ends early: the decoder must say so, not return short columns
     with pytest.raises(FileFormatError, match="corrupt LZF"):
         read_cloud(out)
+    # POINTS / WIDTH and the unpacked-size word raised together to 10^8 points (3.2 GB): consistent, but more
+    # than 88x the LZF bytes: refused before the output buffer is allocated
+    head = raw[:body].decode("ascii")
+    n = len(cloud)
+    head = head.replace(f"WIDTH {n}\n", "WIDTH 100000000\n").replace(f"POINTS {n}\n", "POINTS 100000000\n")
+    huge = 100_000_000 * (usize // n)
+    out.write_bytes(head.encode() + struct.pack("<II", csize, huge) + raw[body + 8:])
+    with pytest.raises(FileFormatError, match="more than its .* LZF bytes can unpack to"):
+        read_cloud(out)
 
 
 # ---------------------------------------------------------------- NPY / KITTI bin

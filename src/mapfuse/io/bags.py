@@ -3,17 +3,22 @@
 PoseWithCovarianceStamped topics as trajectories (stamps from the message headers).
 
 A PointCloud2 is checked before it is viewed as an array: its data length against height x row_step, its
-row_step against width x point_step, and every field against the point step.
+row_step against width x point_step, and every field against the point step. Every compressed chunk
+(ROS 1 bz2 / lz4, MCAP lz4 / zstd) is checked against its declared uncompressed size before rosbags reads
+it (``ReaderLimits.max_bag_expansion``) and decompressed with a decoder that stops at that size.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import FileFormatError, InputError
+from mapfuse.io.bounded import COMPRESSIONS, ChunkSizeError, decompress_exact
+from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 from mapfuse.trajectory import Trajectory
 
 CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
@@ -27,14 +32,44 @@ def is_bag(path: str | Path) -> bool:
     return p.suffix.lower() == ".bag" or (p.is_dir() and (p / "metadata.yaml").is_file())
 
 
-def check_record_lengths(path: Path) -> None:
-    """Walk the top-level records of a ROS 1 bag or an MCAP file: every length must fit in the file.
+def _ros1_fields(raw: bytes) -> dict[str, bytes]:
+    """The name=value fields of a ROS 1 record header."""
+    import struct
+
+    fields, pos = {}, 0
+    while pos + 4 <= len(raw):
+        (n,) = struct.unpack_from("<I", raw, pos)
+        name, eq, value = raw[pos + 4:pos + 4 + n].partition(b"=")
+        if not eq or pos + 4 + n > len(raw):
+            break
+        fields[name.decode("latin-1")] = value
+        pos += 4 + n
+    return fields
+
+
+def _check_declared(path: Path, where: str, compression: str, declared: int, stored: int,
+                    limits: ReaderLimits) -> None:
+    if compression not in COMPRESSIONS:
+        raise FileFormatError(f"{path}: {where} uses compression {compression!r} (bz2, lz4, zstd or none)")
+    if compression in ("none", ""):
+        if declared != stored:
+            raise FileFormatError(f"{path}: uncompressed {where} declares {declared} bytes but holds {stored}")
+    elif declared > limits.max_bag_expansion * stored + limits.bag_chunk_slack_bytes:
+        raise FileFormatError(f"{path}: {where} declares {declared} bytes from {stored} compressed ones (more "
+                              f"than x{limits.max_bag_expansion:g}: the header lies)")
+
+
+def check_record_lengths(path: Path, limits: ReaderLimits = DEFAULT_LIMITS) -> dict[int, tuple[str, int]]:
+    """Walk the top-level records of a ROS 1 bag or an MCAP file: every length must fit in the file, and
+    every chunk's declared uncompressed size must be plausible for its compressed bytes.
 
     rosbags reads a record by its length field; a corrupt length (up to 2^32 or 2^64) would make it allocate
-    that much before noticing the file is shorter."""
+    that much before noticing the file is shorter. Returns the ROS 1 chunks by record position:
+    (compression, declared uncompressed size), so decompression can be bounded by it."""
     import struct
 
     size = path.stat().st_size
+    chunks: dict[int, tuple[str, int]] = {}
     with open(path, "rb") as fh:
         magic = fh.read(13)
         if magic.startswith(b"#ROSBAG V2.0\n"):
@@ -47,11 +82,19 @@ def check_record_lengths(path: Path) -> None:
                 (hlen,) = struct.unpack("<I", raw)
                 if pos + 8 + hlen > size:
                     raise FileFormatError(f"{path}: bag record header at byte {pos} ({hlen} bytes) runs past the end")
-                fh.seek(pos + 4 + hlen)
+                header = fh.read(hlen)
                 (dlen,) = struct.unpack("<I", fh.read(4))
-                pos += 8 + hlen + dlen
-                if pos > size:
+                if pos + 8 + hlen + dlen > size:
                     raise FileFormatError(f"{path}: bag record data ({dlen} bytes) runs past the end of the file")
+                fields = _ros1_fields(header)
+                if fields.get("op") == b"\x05":  # a chunk: compression and uncompressed size in its header
+                    if len(fields.get("size", b"")) != 4:
+                        raise FileFormatError(f"{path}: bag chunk at byte {pos} has no 4-byte size field")
+                    compression = fields.get("compression", b"").decode("latin-1")
+                    (declared,) = struct.unpack("<I", fields["size"])
+                    _check_declared(path, f"bag chunk at byte {pos}", compression, declared, dlen, limits)
+                    chunks[pos] = (compression, declared)
+                pos += 8 + hlen + dlen
         elif magic.startswith(b"\x89MCAP0\r\n"):
             pos = 8
             while pos < size - 8:
@@ -60,28 +103,93 @@ def check_record_lengths(path: Path) -> None:
                 if len(raw) < 9:
                     raise FileFormatError(f"{path}: MCAP record at byte {pos} is truncated")
                 opcode, length = struct.unpack("<BQ", raw)
-                pos += 9 + length
-                if pos > size:
+                if pos + 9 + length > size:
                     raise FileFormatError(f"{path}: MCAP record (opcode {opcode}, {length} bytes) runs past the end")
+                if opcode == 0x06:  # chunk: start, end time, uncompressed size, crc, compression, compressed size
+                    _check_mcap_chunk(path, pos, fh.read(min(length, 1 << 16)), length, limits)
+                pos += 9 + length
                 if opcode == 0x02:  # footer: the closing magic follows
                     break
         elif path.suffix.lower() == ".bag":
             raise FileFormatError(f"{path}: not a ROS 1 bag (no '#ROSBAG V2.0' magic)")
+    return chunks
 
 
-def _open(path: Path):
+def _check_mcap_chunk(path: Path, pos: int, head: bytes, length: int, limits: ReaderLimits) -> None:
+    import struct
+
+    where = f"MCAP chunk at byte {pos}"
+    if len(head) < 32:
+        raise FileFormatError(f"{path}: {where} is shorter than its fixed fields")
+    declared, = struct.unpack_from("<Q", head, 16)
+    (n,) = struct.unpack_from("<I", head, 28)
+    if 32 + n + 8 > len(head):
+        raise FileFormatError(f"{path}: {where} has a compression name of {n} bytes")
+    compression = head[32:32 + n].decode("latin-1")
+    (stored,) = struct.unpack_from("<Q", head, 32 + n)
+    if 40 + n + stored > length:
+        raise FileFormatError(f"{path}: {where} holds {stored} compressed bytes in a {length}-byte record")
+    _check_declared(path, where, compression, declared, stored, limits)
+
+
+def _mcap_codec(compression: str):
+    def codec(data, size: int) -> bytes:
+        # rosbags hands the size from the summary's chunk index, which check_record_lengths did not see
+        if size > DEFAULT_LIMITS.max_bag_expansion * len(data) + DEFAULT_LIMITS.bag_chunk_slack_bytes:
+            raise ChunkSizeError(f"MCAP chunk index declares {size} bytes for a {compression} chunk of "
+                                 f"{len(data)} (more than x{DEFAULT_LIMITS.max_bag_expansion:g}: it lies)")
+        return decompress_exact(data, compression, size, "MCAP chunk")
+    codec.bounded = True
+    return codec
+
+
+def _bound_mcap_decompression() -> None:
+    """rosbags' MCAP storage decompresses a chunk whole and compares sizes afterwards; its codec table is
+    keyed by name and already handed the declared size, so a bounded codec drops in for every name."""
+    from rosbags.rosbag2 import storage_mcap
+
+    table = storage_mcap.DECOMPRESSORS
+    for name in ("lz4", "zstd"):
+        if not getattr(table.get(name), "bounded", False):
+            table[name] = _mcap_codec(name)
+
+
+def _bound_ros1_decompression(reader, path: Path, chunks: dict[int, tuple[str, int]]) -> None:
+    """rosbags' ROS 1 reader keeps one decompressor per chunk and ignores the chunk's declared size: give
+    each chunk one that stops at that size."""
+    for sub in getattr(reader, "readers", []):
+        table = getattr(sub, "chunks", None)
+        if not isinstance(table, dict):
+            continue
+        for pos, chunk in list(table.items()):
+            if pos not in chunks:
+                raise FileFormatError(f"{path}: the bag index names a chunk at byte {pos} that is not a chunk record")
+            compression, declared = chunks[pos]
+            table[pos] = chunk._replace(decompressor=lambda data, c=compression, n=declared, p=pos:
+                                        decompress_exact(data, c, n, f"bag chunk at byte {p}"))
+
+
+@contextmanager
+def _open(path: Path, limits: ReaderLimits = DEFAULT_LIMITS):
     from rosbags.highlevel import AnyReader
 
     if not path.exists():
         raise FileFormatError(f"{path}: no such bag")
+    chunks: dict[int, tuple[str, int]] = {}
     if path.is_dir():
         if not (path / "metadata.yaml").is_file():
             raise FileFormatError(f"{path}: a ROS 2 bag folder needs its metadata.yaml")
         for f in sorted(path.glob("*.mcap")):
-            check_record_lengths(f)
+            check_record_lengths(f, limits)
+        _bound_mcap_decompression()
     else:
-        check_record_lengths(path)
-    return AnyReader([path])
+        chunks = check_record_lengths(path, limits)
+    with AnyReader([path]) as reader:
+        _bound_ros1_decompression(reader, path, chunks)
+        try:
+            yield reader
+        except ChunkSizeError as exc:
+            raise FileFormatError(f"{path}: {exc}") from None
 
 
 def _pick(reader, path: Path, topic: str | None, types: tuple[str, ...]):

@@ -155,6 +155,11 @@ def _ascii_body(h: PcdHeader, body: bytes) -> np.ndarray:
     return arr
 
 
+# LZF's densest code is a 3-byte back-reference of 264 bytes: no stream unpacks to more than 88x its size,
+# so a header needing more is refused before the output buffer is allocated
+_LZF_MAX_EXPANSION = 88
+
+
 def _compressed_body(h: PcdHeader, body: memoryview) -> np.ndarray:
     if len(body) < 8:
         raise FileFormatError(f"{h.path}: PCD binary_compressed body truncated (no size words)")
@@ -165,6 +170,9 @@ def _compressed_body(h: PcdHeader, body: memoryview) -> np.ndarray:
     if len(body) - 8 != int(csize):
         word = "truncated" if len(body) - 8 < csize else "longer than declared"
         raise FileFormatError(f"{h.path}: PCD binary_compressed body {word} ({len(body) - 8} of {csize} bytes)")
+    if need > _LZF_MAX_EXPANSION * int(csize):
+        raise FileFormatError(f"{h.path}: PCD binary_compressed header claims {need} bytes, more than its {csize} "
+                              f"LZF bytes can unpack to (x{_LZF_MAX_EXPANSION} at most)")
     from mapfuse.io.lzf import lzf_decompress  # numba: only loaded for compressed files
 
     flat = lzf_decompress(np.frombuffer(body, np.uint8, count=int(csize), offset=8), need, str(h.path))
