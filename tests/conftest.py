@@ -66,3 +66,20 @@ def bunny_side_union(data_dir):
     T0 = tf.invert(bunny_pose(data_dir, "bun000.ply"))
     names = ["bun000.ply", "bun045.ply", "bun090.ply", "bun180.ply", "bun270.ply", "bun315.ply"]
     return PointCloud(np.vstack([tf.apply(T0 @ bunny_pose(data_dir, n), read_cloud(d / n).points) for n in names]))
+
+
+@pytest.fixture(scope="session")
+def demo_output(tmp_path_factory) -> tuple[Path, str]:
+    """`mapfuse demo -o DIR` run once per session (synthetic by design: the demo needs no data): the output
+    folder and what the command printed."""
+    import contextlib
+    import io
+
+    from mapfuse.cli.main import main
+
+    out = tmp_path_factory.mktemp("demo") / "demo"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["demo", "-o", str(out)])
+    assert rc == 0
+    return out, buf.getvalue()

@@ -105,10 +105,10 @@ def test_console_script_help():
     assert r.returncode == 0 and "georef" in r.stdout and "register" in r.stdout
 
 
-def test_demo_command(tmp_path, capsys):
-    # synthetic by design: the embedded demo needs no data
-    rc = main(["demo", "-o", str(tmp_path / "demo")])
-    assert rc == 0
-    m = json.loads((tmp_path / "demo/metrics.json").read_text())
+def test_demo_command(demo_output):
+    # synthetic by design: the embedded demo needs no data (run once per session: tests/test_reports.py
+    # renders the same report.html in a browser)
+    out, printed = demo_output
+    m = json.loads((out / "metrics.json").read_text())
     assert m["trajectory"]["improvement"] >= 4
-    assert "Uncorrected" in capsys.readouterr().out
+    assert "Uncorrected" in printed

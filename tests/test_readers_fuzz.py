@@ -39,6 +39,8 @@ def seeds(tmp_path_factory, data_dir):
     write_cloud(d / "c.e57", small)
     traj_short = read_trajectory(data_dir / "evo_trajectories/freiburg1_xyz-rgbdslam_drift_short.txt")
     write_bag(d / "r.bag", "ros1", [(100.0, small)], traj_short)
+    for comp in ("bz2", "lz4"):  # compressed chunks: the bounded decoders see the mutations
+        write_bag(d / f"r_{comp}.bag", "ros1", [(100.0, small)], traj_short, comp)
     traj = data_dir / "evo_trajectories"
     (d / "k.kitti").write_text("".join((traj / "KITTI_00_gt.txt").read_text().splitlines(True)[:100]))
     (d / "e.csv").write_text("".join((traj / "V102_groundtruth.csv").read_text().splitlines(True)[:200]))
@@ -65,12 +67,15 @@ def seeds(tmp_path_factory, data_dir):
         "e57": (read_cloud, d / "c.e57", 0, False),
         "ros1_bag": (read_cloud, d / "r.bag", 0, False),
         "ros1_bag_poses": (read_trajectory, d / "r.bag", 0, False),
+        "ros1_bag_bz2": (read_cloud, d / "r_bz2.bag", 0, False),
+        "ros1_bag_lz4": (read_trajectory, d / "r_lz4.bag", 0, False),
     }
 
 
 @pytest.mark.parametrize("name", ["ply_binary", "ply_ascii", "pcd_binary", "pcd_ascii", "pcd_binary_compressed",
                                   "npy", "las", "kitti_bin", "xyz", "tum", "kitti_poses", "euroc_csv", "transform",
-                                  "yaml", "calibration", "ros1_bag", "ros1_bag_poses"])
+                                  "yaml", "calibration", "ros1_bag", "ros1_bag_poses",
+                                  "ros1_bag_bz2", "ros1_bag_lz4"])
 def test_reader_survives_mutations(seeds, tmp_path, name):
     reader, seed, header_len, text_header = seeds[name]
     assert reader(seed) is not None  # the unmutated file reads

@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 MAX_PLOT_POINTS = 60000
 MAX_ASPECT = 2.5  # a top view wider (or taller) than this is drawn with unequal axes, and says so
+_SHORT_UNITS = {"metre": "m", "meter": "m", "US survey foot": "US ft", "foot": "ft"}
 _UNITS = (("_deg", "deg"), ("_px", "px"), ("_m", "m"), ("_s", "s"))
 
 
@@ -40,14 +41,28 @@ def _set_top_view_aspect(ax, xy: np.ndarray) -> str:
     return f" (axes not to scale: {ratio:.0f}:1 extent)"
 
 
-def top_view(path: Path, reference: np.ndarray, moving: np.ndarray, title: str, origin: np.ndarray) -> None:
+def ground_axes(xyz: np.ndarray) -> tuple[int, int]:
+    """The two axes a top view should show: those of the largest extent, in axis order (x-y for geo and
+    world frames, x-z for a KITTI camera frame, where y is the small height axis)."""
+    span = np.ptp(np.asarray(xyz)[:, :3], axis=0)
+    a, b = sorted(np.argsort(span)[-2:].tolist())
+    return a, b
+
+
+def offset_label(axis: str, origin: float, unit: str) -> str:
+    """``x [m]`` or ``x - 512,031 [m]`` (coordinates drawn relative to a rounded origin)."""
+    return f"{axis} [{unit}]" if origin == 0 else f"{axis} - {origin:,.0f} [{unit}]"
+
+
+def top_view(path: Path, reference: np.ndarray, moving: np.ndarray, title: str, origin: np.ndarray,
+             unit: str = "m") -> None:
     fig, ax = plt.subplots(figsize=(8, 6))
     r, m = _thin(reference) - origin, _thin(moving) - origin
     ax.scatter(r[:, 0], r[:, 1], s=0.3, c="tab:blue", alpha=0.4, label="reference map", rasterized=True)
     ax.scatter(m[:, 0], m[:, 1], s=0.6, c="tab:red", alpha=0.6, label="moving map", rasterized=True)
     note = _set_top_view_aspect(ax, np.vstack([r[:, :2], m[:, :2]]))
-    ax.set_xlabel(f"x - {origin[0]:.1f}")
-    ax.set_ylabel(f"y - {origin[1]:.1f}")
+    ax.set_xlabel(offset_label("x", origin[0], unit))
+    ax.set_ylabel(offset_label("y", origin[1], unit))
     ax.set_title(title + note)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), markerscale=10, frameon=False)
     fig.tight_layout()
@@ -57,7 +72,7 @@ def top_view(path: Path, reference: np.ndarray, moving: np.ndarray, title: str, 
 
 def trajectories_plot(path: Path, series: dict[str, np.ndarray], origin: np.ndarray, title: str,
                       errors: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
-                      axis_errors: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                      axis_errors: tuple[np.ndarray, np.ndarray] | None = None, unit: str = "m") -> None:
     """Top view; with ``errors`` ({name: (t, |e|)}) the error over time, with ``axis_errors`` (t, (N, 3)) the
     per-axis error of the corrected trajectory."""
     rows = 1 + (errors is not None) + (axis_errors is not None)
@@ -73,8 +88,8 @@ def trajectories_plot(path: Path, series: dict[str, np.ndarray], origin: np.ndar
         allxy.append(xyz[:, :2])
         ax.plot(xyz[:, 0], xyz[:, 1], label=name, **styles.get(name, {}))
     note = _set_top_view_aspect(ax, np.vstack(allxy))
-    ax.set_xlabel(f"x - {origin[0]:.1f}")
-    ax.set_ylabel(f"y - {origin[1]:.1f}")
+    ax.set_xlabel(offset_label("x", origin[0], unit))
+    ax.set_ylabel(offset_label("y", origin[1], unit))
     ax.set_title(title + note)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     row = 1
@@ -174,10 +189,15 @@ def _trajectory_errors(ground_truth, trajectory, units_per_metre: float, max_dt:
 
 def georef_report(outdir: Path, result, reference, moving, ground_truth=None) -> None:
     origin = np.floor(reference.points.mean(axis=0))
+    m = result.metrics
+    # the maps are drawn in the reference's own units (US survey feet for some CRSs), the errors in metres
+    unit = _SHORT_UNITS.get(m["crs"]["unit"], m["crs"]["unit"]) if "crs" in m else \
+        ("m" if result.config.units_per_metre == 1 else "reference units")
     before = moving.transformed(result.T_initial).points
-    top_view(outdir / "top_view_before.png", reference.points, before, "before: moving map at the initial guess", origin)
+    top_view(outdir / "top_view_before.png", reference.points, before, "before: moving map at the initial guess", origin,
+             unit)
     top_view(outdir / "top_view_after.png", reference.points, result.moving_georeferenced.points,
-             "after: moving map geo-referenced", origin)
+             "after: moving map geo-referenced", origin, unit)
     series = {"uncorrected": result.trajectory_uncorrected.positions, "corrected": result.trajectory.positions}
     errors = axis_errors = None
     if ground_truth is not None:
@@ -188,8 +208,7 @@ def georef_report(outdir: Path, result, reference, moving, ground_truth=None) ->
         errors = {"uncorrected": (tu, eu), "corrected": (tc, ec)}
         axis_errors = (tc, dc)
     trajectories_plot(outdir / "trajectories.png", series, origin, "moving robot trajectory (top view)", errors,
-                      axis_errors)
-    m = result.metrics
+                      axis_errors, unit)
     reg = m["registration"]
     lines = [f"scale {m['scale']:.5g}, fitness {reg['fitness']:.3f}, inlier RMSE {reg['inlier_rmse']:.3g} m"]
     tables = {}

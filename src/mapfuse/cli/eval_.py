@@ -113,7 +113,7 @@ def _read_times(path: str):
 
 
 def _write_outputs(outdir: Path, args, out: dict, key: str, buf, results, ests) -> None:
-    from mapfuse.eval.plots import box_plot, error_over_time_plot, trajectory_error_plot
+    from mapfuse.eval.plots import axis_error_plot, box_plot, error_over_time_plot, trajectory_error_plot
 
     write_json(outdir / "metrics.json", {**out, "headline": key})
     write_json(outdir / "config.json", {k: v for k, v in vars(args).items() if k != "func"})
@@ -121,6 +121,7 @@ def _write_outputs(outdir: Path, args, out: dict, key: str, buf, results, ests) 
     p0, r0 = results[0]
     trajectory_error_plot(outdir / "trajectory_top_view.png", r0.reference_xyz, r0.estimate_xyz, r0.errors_m,
                           Path(p0).name)
+    axis_error_plot(outdir / "error_per_axis.png", r0.timestamps, r0.reference_xyz, r0.estimate_xyz, Path(p0).name)
     error_over_time_plot(outdir / "error_over_time.png",
                          {Path(p).name: (r.timestamps, r.errors_m) for p, r in results})
     box_plot(outdir / "error_box_plot.png", {Path(p).name: r.errors_m for p, r in results})
@@ -136,7 +137,7 @@ def _write_outputs(outdir: Path, args, out: dict, key: str, buf, results, ests) 
     headline = [f"{Path(p).name}: ATE RMSE {r.translation['rmse_m']:.4g} m over {r.matched_poses} poses"
                 for p, r in results]
     html_page(outdir / "report.html", f"mapfuse eval ({args.align} alignment)", tables,
-              ["trajectory_top_view.png", "error_over_time.png", "error_box_plot.png"], headline=headline)
+              ["trajectory_top_view.png", "error_over_time.png", "error_per_axis.png", "error_box_plot.png"], headline=headline)
 
 
 def run_relations(args: argparse.Namespace) -> int:

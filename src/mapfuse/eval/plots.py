@@ -13,17 +13,40 @@ import numpy as np  # noqa: E402
 
 def trajectory_error_plot(path: Path, reference_xyz: np.ndarray, estimate_xyz: np.ndarray, errors: np.ndarray,
                           title: str) -> None:
-    fig, ax = plt.subplots(figsize=(7, 6))
-    ax.plot(reference_xyz[:, 0], reference_xyz[:, 1], "k--", lw=1, label="reference")
-    sc = ax.scatter(estimate_xyz[:, 0], estimate_xyz[:, 1], c=errors, s=4, cmap="viridis", label="estimate")
-    fig.colorbar(sc, ax=ax, label="translation error [m]")
-    from mapfuse.report import _set_top_view_aspect
+    """Top view on the two axes of largest extent (x-z for KITTI's camera frame), coloured by the error."""
+    from mapfuse.report import _set_top_view_aspect, ground_axes
 
-    note = _set_top_view_aspect(ax, np.vstack([reference_xyz[:, :2], estimate_xyz[:, :2]]))
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    a, b = ground_axes(np.vstack([reference_xyz, estimate_xyz]))
+    fig, ax = plt.subplots(figsize=(8, 6))
+    ax.plot(reference_xyz[:, a], reference_xyz[:, b], "k--", lw=1, label="reference", zorder=3)
+    sc = ax.scatter(estimate_xyz[:, a], estimate_xyz[:, b], c=errors, s=4, cmap="viridis", label="estimate (colour: "
+                    "error)", zorder=2)
+    fig.colorbar(sc, ax=ax, label="translation error [m]", pad=0.02)
+    note = _set_top_view_aspect(ax, np.column_stack([np.r_[reference_xyz[:, a], estimate_xyz[:, a]],
+                                                     np.r_[reference_xyz[:, b], estimate_xyz[:, b]]]))
+    ax.set_xlabel(f"{'xyz'[a]} [m]")
+    ax.set_ylabel(f"{'xyz'[b]} [m]")
     ax.set_title(title + note)
-    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.06), ncol=2, frameon=False)
+    # legend under the axes: the colour bar holds the right side
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2, frameon=False, markerscale=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def axis_error_plot(path: Path, timestamps: np.ndarray, reference_xyz: np.ndarray, estimate_xyz: np.ndarray,
+                    title: str) -> None:
+    """Estimate minus reference per axis over time (after the alignment), as evo's xyz view shows it."""
+    d = estimate_xyz - reference_xyz
+    t = timestamps - timestamps[0]
+    fig, axes = plt.subplots(3, 1, figsize=(9, 6), sharex=True)
+    for k, (ax, color) in enumerate(zip(axes, ("tab:red", "tab:green", "tab:blue"))):
+        ax.plot(t, d[:, k], color=color, lw=1)
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_ylabel(f"{'xyz'[k]} error [m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"{title}: error per axis (estimate - reference)")
+    axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

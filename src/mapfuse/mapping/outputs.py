@@ -78,26 +78,34 @@ def write_results_2d(outdir: Path, result, log_, config: dict, map_format: str =
 
 
 def report_2d(outdir: Path, result, cloud: PointCloud, metrics: dict) -> None:
-    from mapfuse.report import html_page, plt, _thin
+    from mapfuse.report import _set_top_view_aspect, _thin, html_page, plt
 
-    fig, ax = plt.subplots(figsize=(7, 6))
-    ax.plot(result.odometry_poses[:, 0], result.odometry_poses[:, 1], lw=1, label="odometry only")
-    ax.plot(result.poses[:, 0], result.poses[:, 1], lw=1, label="after loop closure")
-    for c in result.loops:
-        if c.accepted:
-            a, b = result.poses[c.candidate], result.poses[c.query]
-            ax.plot([a[0], b[0]], [a[1], b[1]], "r-", lw=0.5)
-    ax.set_aspect("equal")
-    ax.legend()
-    ax.set_title("trajectory before / after loop closure (red: loops)")
+    # poses and map are in the log's metric world frame; legends sit outside the axes so no path is hidden
+    fig, ax = plt.subplots(figsize=(9, 6.5))
+    ax.plot(result.odometry_poses[:, 0], result.odometry_poses[:, 1], lw=1, color="tab:orange", label="odometry only")
+    ax.plot(result.poses[:, 0], result.poses[:, 1], lw=1.2, color="tab:blue", label="after loop closure")
+    loops = [c for c in result.loops if c.accepted]
+    for k, c in enumerate(loops):
+        a, b = result.poses[c.candidate], result.poses[c.query]
+        ax.plot([a[0], b[0]], [a[1], b[1]], "r-", lw=0.5, label=f"loop closures ({len(loops)})" if k == 0 else None)
+    note = _set_top_view_aspect(ax, np.vstack([result.odometry_poses[:, :2], result.poses[:, :2]]))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("trajectory before / after loop closure" + note)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(outdir / "trajectory.png", dpi=110)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(8, 7))
+    fig, ax = plt.subplots(figsize=(9, 7))
     p = _thin(cloud.points, 200000)
-    ax.scatter(p[:, 0], p[:, 1], s=0.05, c="k")
-    ax.set_aspect("equal")
-    ax.set_title("map (top view)")
+    ax.scatter(p[:, 0], p[:, 1], s=0.05, c="k", rasterized=True, label=f"map points ({len(cloud):,})")
+    ax.plot(result.poses[:, 0], result.poses[:, 1], lw=0.8, color="tab:blue", alpha=0.7, label="trajectory")
+    note = _set_top_view_aspect(ax, p[:, :2])
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("map (top view)" + note)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, markerscale=40)
     fig.tight_layout()
     fig.savefig(outdir / "map_top_view.png", dpi=130)
     plt.close(fig)
