@@ -83,3 +83,25 @@ def demo_output(tmp_path_factory) -> tuple[Path, str]:
         rc = main(["demo", "-o", str(out)])
     assert rc == 0
     return out, buf.getvalue()
+
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update"]
+
+
+@pytest.fixture(scope="session")
+def chromium_browser():
+    """One headless Debian Chromium (Playwright, WebGL2 on SwiftShader) per session: Playwright's sync API
+    drives one at a time. Skips where chromium is not installed, fails under CI=true."""
+    if not os.path.exists(CHROMIUM):
+        msg = f"{CHROMIUM} missing (apt-get install -y chromium)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()

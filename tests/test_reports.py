@@ -6,7 +6,6 @@ nothing wider than the window."""
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
@@ -14,9 +13,6 @@ import pytest
 
 from mapfuse.cli.main import main
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update"]
 WIDTH, HEIGHT = 1280, 800
 NUMBER = re.compile(r"\d[\d,]*(?:\.\d+)?")
 
@@ -35,19 +31,10 @@ def unrounded(text: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def page():
-    if not os.path.exists(CHROMIUM):
-        msg = f"{CHROMIUM} missing (apt-get install -y chromium)"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        pg = browser.new_page(viewport={"width": WIDTH, "height": HEIGHT})
-        yield pg
-        browser.close()
+def page(chromium_browser):
+    pg = chromium_browser.new_page(viewport={"width": WIDTH, "height": HEIGHT})
+    yield pg
+    pg.close()
 
 
 def _seen(page, report: Path, shot: Path) -> dict:
