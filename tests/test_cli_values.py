@@ -72,3 +72,22 @@ def test_internal_errors_are_one_line_with_exit_1(monkeypatch, data_dir, tmp_pat
     rc = main(["filter", str(data_dir / BUNNY), str(tmp_path / "o.ply"), "--config", str(tmp_path / "f.yaml")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 1 and len(err) == 1 and "internal error: ZeroDivisionError" in err[0]
+
+
+def test_help_shows_defaults_of_zero(capsys):
+    """0 == False in Python: a membership test against (None, False) hid every default of 0 or 0.0."""
+    import argparse
+
+    from mapfuse.cli.common import CliParser
+
+    p = CliParser(prog="x")
+    p.add_argument("--radius", type=float, default=0.0, help="search radius")
+    p.add_argument("--count", type=int, default=0, help="how many")
+    p.add_argument("--flag", action="store_true", help="a switch")
+    p.add_argument("--name", help="no default")
+    p.add_argument("--hidden", default=argparse.SUPPRESS, help="suppressed")
+    text = p.format_help()
+    assert "search radius (default: 0.0)" in text and "how many (default: 0)" in text
+    assert "a switch (default" not in text and "no default (default" not in text and "suppressed (default" not in text
+    assert main(["localize", "--help"]) == 0
+    assert "(default: 0.0)" in capsys.readouterr().out  # --search-radius

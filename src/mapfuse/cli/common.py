@@ -64,8 +64,10 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
-        if "%(default)" not in text and "default" not in text and action.option_strings \
-                and default not in (None, False, argparse.SUPPRESS) and not isinstance(default, bool):
+        # by identity and type, not `in (None, False)`: 0 == False would hide every default of 0 or 0.0
+        meaningless = default is None or isinstance(default, bool) or isinstance(action, argparse._CountAction) \
+            or (isinstance(default, str) and default == argparse.SUPPRESS)
+        if "%(default)" not in text and "default" not in text and action.option_strings and not meaningless:
             text += " (default: %(default)s)"
         return text
 
