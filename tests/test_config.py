@@ -119,3 +119,34 @@ def test_numpy_scalars_are_accepted_where_python_ones_are():
     assert cfg.max_iterations == 30 and cfg.with_scale is True and cfg.voxel_size == 0.25
     with pytest.raises(InputError, match="FineConfig.k_neighbors: expected an integer"):
         FineConfig(k_neighbors=10.5)
+
+
+@pytest.mark.parametrize("branch,bad,says", [
+    ("lod", {"node_budgt": 3}, "unknown key 'node_budgt'"),
+    ("lod", {"node_budget": 0}, "cfg.yaml.lod.node_budget: Input should be greater than or equal to 1"),
+    ("lod", {"gapfill_grid_bits": 9}, "gapfill_grid_bits (9) <= voxel_grid_bits (7)"),
+    ("obstacles", {"resolution": 0}, "cfg.yaml.obstacles.resolution: Input should be greater than 0"),
+    ("obstacles", {"up": "z"}, "cfg.yaml.obstacles.up: unknown up 'z'"),
+    ("obstacles", {"tile_size": "500"}, "cfg.yaml.obstacles.tile_size: expected an integer"),
+    ("obstacles", {"min_depth": 9.0}, "need min_depth < max_depth"),
+    ("obstacles", {"stripe": [0.5, -0.5]}, "stripe must be [lo, hi] with lo < hi"),
+])
+def test_lod_and_obstacle_branches_load_through_the_one_loader(branch, bad, says):
+    """The LOD and obstacle configs are pydantic branches of the tree: a bad key or value in a YAML file is
+    one line naming it, from the same loader as every other branch (they had loaders of their own)."""
+    with pytest.raises(InputError) as err:
+        load_config({branch: bad}, "cfg.yaml")
+    line = str(err.value)
+    assert says in line and "\n" not in line
+
+
+def test_lod_and_obstacle_flat_files_and_flags_use_the_same_checks():
+    from mapfuse.lod.config import LodConfig
+    from mapfuse.maps.config import ObstacleConfig
+
+    assert ObstacleConfig.from_dict({"resolution": 10}, tile_size=200).tile_size == 200
+    assert LodConfig.from_dict({"voxel_grid_bits": 6}, node_budget=5000).node_budget == 5000
+    with pytest.raises(InputError, match="^obst.yaml: unknown key 'resolutoin'"):
+        ObstacleConfig.from_dict({"resolutoin": 10}, "obst.yaml")
+    with pytest.raises(InputError, match="lod.yaml.node_budget"):
+        LodConfig.from_dict({}, "lod.yaml", node_budget=-1)

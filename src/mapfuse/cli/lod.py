@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
 from pathlib import Path
 
 from mapfuse.cli.common import load_yaml, status
-from mapfuse.errors import InputError
 
 EXAMPLES = """examples:
   mapfuse lod fused_map.ply -o map_lod                      # Potree 2.0 folder
@@ -35,14 +33,7 @@ def add_lod_options(p: argparse.ArgumentParser) -> None:
 def lod_config_from_args(args: argparse.Namespace):
     from mapfuse.lod import LodConfig
 
-    data = load_yaml(args.lod_config)
-    known = {f.name for f in fields(LodConfig)}
-    for key in data:
-        if key not in known:
-            raise InputError(f"{args.lod_config}: unknown key {key!r}; known: {', '.join(sorted(known))}")
-    if args.budget is not None:
-        data["node_budget"] = args.budget
-    return LodConfig(**data).validate()
+    return LodConfig.from_dict(load_yaml(args.lod_config), args.lod_config or "LodConfig", node_budget=args.budget)
 
 
 class ProgressBars:

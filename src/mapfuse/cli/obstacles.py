@@ -62,7 +62,7 @@ def _config(args: argparse.Namespace):
     from mapfuse.maps import ObstacleConfig
 
     return ObstacleConfig.from_dict(
-        load_yaml(args.config), level_spacing=args.level_spacing, resolution=args.resolution,
+        load_yaml(args.config), args.config or "ObstacleConfig", level_spacing=args.level_spacing, resolution=args.resolution,
         tile_size=args.tile_size, up=args.up, stripe=tuple(args.stripe) if args.stripe else None,
         min_depth=args.min_depth, max_depth=args.max_depth, scale=args.scale, voxel_size=args.voxel, crs=args.crs)
 

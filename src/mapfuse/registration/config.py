@@ -187,13 +187,18 @@ def both_viewpoints(cfg: GlobalConfig) -> bool:
     return cfg.source_viewpoint is not None and cfg.target_viewpoint is not None
 
 
-def config_from_dict(cls, data: dict | None, prefix: str | None = None):
-    """Build a config from a YAML/JSON dict; a bad key or value raises one InputError line naming it."""
+def config_from_dict(cls, data: dict | None, prefix: str | None = None, overrides: dict | None = None):
+    """Build a config from a YAML/JSON dict; a bad key or value raises one InputError line naming it.
+
+    ``overrides``: values that replace the file's (CLI flags); None entries are flags not given."""
     name = prefix or cls.__name__
-    if data is None:
+    if data is None and not overrides:
         return cls()
+    data = {} if data is None else data
     if not isinstance(data, dict):
         raise InputError(f"{name}: expected a mapping, got {type(data).__name__}")
+    if overrides:
+        data = {**data, **{k: v for k, v in overrides.items() if v is not None}}
     known = {f.name for f in fields(cls)}
     for key in data:
         if key not in known:
