@@ -32,10 +32,6 @@ def is_bag(path: str | Path) -> bool:
     return p.suffix.lower() == ".bag" or (p.is_dir() and (p / "metadata.yaml").is_file())
 
 
-# a record header is a few name=value fields; a connection's message definition (the largest) is kilobytes
-_MAX_RECORD_HEADER = 16 << 20
-
-
 def _ros1_fields(raw: bytes) -> dict[str, bytes]:
     """The name=value fields of a ROS 1 record header."""
     import struct
@@ -86,7 +82,7 @@ def check_record_lengths(path: Path, limits: ReaderLimits = DEFAULT_LIMITS) -> d
                 (hlen,) = struct.unpack("<I", raw)
                 if pos + 8 + hlen > size:
                     raise FileFormatError(f"{path}: bag record header at byte {pos} ({hlen} bytes) runs past the end")
-                if hlen > _MAX_RECORD_HEADER:
+                if hlen > limits.max_bag_record_header_bytes:
                     raise FileFormatError(f"{path}: bag record header at byte {pos} claims {hlen} bytes (corrupt)")
                 header = fh.read(hlen)
                 (dlen,) = struct.unpack("<I", fh.read(4))

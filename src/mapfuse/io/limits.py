@@ -15,6 +15,9 @@ class ReaderLimits:
     # compresses 1.5-10x. Decompression itself is cut off at the declared size either way.
     max_bag_expansion: float = 250.0
     bag_chunk_slack_bytes: int = 1 << 20
+    # a ROS 1 record header is a few name=value fields; a connection's message definition (the largest) is
+    # kilobytes: a header claiming more than this is corrupt and is not read
+    max_bag_record_header_bytes: int = 16 << 20
     # |norm(q) - 1| above this is a corrupt pose, not rounding; normalising it would hide the corruption
     quaternion_norm_tolerance: float = 0.01
     # configs are small hand-written files: a megabyte or 64 nesting levels is already far more than any needs
