@@ -96,3 +96,17 @@ def test_eval_report_reads_headline_first(page, data_dir, tmp_path):
     seen = _seen(page, out / "report.html", tmp_path / "eval.png")
     _assert_readable(seen, 4)
     assert re.search(r"ATE RMSE 1\.\d{1,3} m over 4,?541 poses", seen["verdict"]["text"])
+
+
+def test_map_report_reads_headline_first(page, data_dir, tmp_path):
+    """The real aces log, its first 300 scans with the hand-verified relations: the page opens with what was
+    mapped, how many loops held and the relation error, then the two figures."""
+    d = data_dir / "laser2d_radish_freiburg_slam_eval"
+    out = tmp_path / "map"
+    assert main(["-q", "map", str(d / "aces.clf.bz2"), "--relations", str(d / "aces.relations"), "--max-scans", "300",
+                 "--no-progress", "-o", str(out)]) == 0
+    seen = _seen(page, out / "report.html", tmp_path / "map.png")
+    _assert_readable(seen, 2)
+    v = seen["verdict"]["text"]
+    assert v.startswith("300 scans") and "loop closures accepted" in v
+    assert re.search(r"relation error [0-9.]+ m, [0-9.]+ deg mean over [0-9,]+ relations", v)

@@ -117,4 +117,26 @@ def report_2d(outdir: Path, result, cloud: PointCloud, metrics: dict) -> None:
     if metrics.get("relations"):
         for name, r in metrics["relations"].items():
             tables[f"relations: {name}"] = {**r["translation"], **r["rotation"]}
-    html_page(outdir / "report.html", "mapfuse map report", tables, ["trajectory.png", "map_top_view.png"])
+    html_page(outdir / "report.html", "mapfuse map report", tables, ["trajectory.png", "map_top_view.png"],
+              headline=_headline_2d(metrics))
+
+
+def _headline_2d(metrics: dict) -> list[str]:
+    """What a reader wants first: how much was mapped, how many loops held, and the error where measured."""
+    loops = metrics["loops"]
+    lines = [f"{metrics['scans']:,} scans, {metrics['keyframes']:,} keyframes; {loops['accepted']} of "
+             f"{loops['candidates']} loop closures accepted"]
+    rel = metrics.get("relations") or {}
+    best = rel.get("loop_closure") or rel.get("odometry_only")
+    if best:
+        line = (f"relation error {best['translation']['mean_m']:.3g} m, {best['rotation']['mean_deg']:.3g} deg mean "
+                f"over {best['matched']:,} relations")
+        if "loop_closure" in rel and "odometry_only" in rel:
+            odo = rel["odometry_only"]
+            line += (f" (odometry only: {odo['translation']['mean_m']:.3g} m, "
+                     f"{odo['rotation']['mean_deg']:.3g} deg)")
+        lines.append(line)
+    ate = metrics.get("ate")
+    if ate:
+        lines.append(f"ATE RMSE {ate['ate']['rmse_m']:.3g} m over {ate['matched_poses']:,} poses")
+    return lines
