@@ -122,7 +122,7 @@ def test_numpy_scalars_are_accepted_where_python_ones_are():
 
 
 @pytest.mark.parametrize("branch,bad,says", [
-    ("lod", {"node_budgt": 3}, "unknown key 'node_budgt'"),
+    ("lod", {"node_budgt": 3}, "cfg.yaml.lod: unknown key 'node_budgt'"),
     ("lod", {"node_budget": 0}, "cfg.yaml.lod.node_budget: Input should be greater than or equal to 1"),
     ("lod", {"gapfill_grid_bits": 9}, "gapfill_grid_bits (9) <= voxel_grid_bits (7)"),
     ("obstacles", {"resolution": 0}, "cfg.yaml.obstacles.resolution: Input should be greater than 0"),

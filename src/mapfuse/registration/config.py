@@ -76,7 +76,8 @@ def error_line(exc: ValidationError, prefix: str) -> str:
     key = loc.split(".")[-1] if loc else ""
     where = f"{prefix}.{loc}" if loc else prefix
     if err["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
-        return f"{prefix}: unknown key {key!r}"
+        parent = loc.rpartition(".")[0]  # the branch that holds the bad key (lod, obstacles, ...)
+        return f"{prefix}.{parent}: unknown key {key!r}" if parent else f"{prefix}: unknown key {key!r}"
     if err["type"] == "literal_error":
         expected = err.get("ctx", {}).get("expected", "")
         return f"{where}: unknown {key} {err.get('input')!r}; use one of {expected}"
