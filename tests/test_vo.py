@@ -98,8 +98,8 @@ def test_relpose_consecutive_kitti06(data_dir, tmp_path, a, b):
                  "--calib", str(d / "KITTI04-12.yaml"), "-o", str(out)]) == 0
     r = json.loads(out.read_text())
     T, T_gt = np.array(r["T_b_a"]), _rel_gt(gt, a, b)
-    assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1
-    assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0
+    assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1  # measured 0.027 / 0.000 deg
+    assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0  # measured 0.47 / 0.42 deg
     assert r["model"] == "essential" and r["inliers"] > 200
 
 
@@ -112,15 +112,17 @@ def test_relpose_stereo_metric_step(data_dir, tmp_path):
     r = json.loads(out.read_text())
     T, T_gt = np.array(r["T_b_a"]), _rel_gt(gt, 12, 13)
     assert r["metric"]
-    assert abs(np.linalg.norm(T[:3, 3]) / np.linalg.norm(T_gt[:3, 3]) - 1) < 0.02  # measured 1.1 %
+    assert abs(np.linalg.norm(T[:3, 3]) / np.linalg.norm(T_gt[:3, 3]) - 1) < 0.02  # measured 1.2 %
     assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1
     assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0
 
 
 def test_relpose_on_the_rectified_stereo_pair(data_dir):
     """Left vs right image of frame 12: ground truth R = I, t along -x. The direction is within 3 deg;
-    the rotation is NOT within the issue's 0.1 deg: a yaw of ~0.48 deg fits the matches better than the
-    identity (Sampson RMS 0.41 vs 0.51 px) - with a purely sideways baseline yaw and depth trade off."""
+    the rotation is NOT within the issue's 0.1 deg: the sub-pixel matches of this pair carry a vertical
+    disparity dy ~ theta * x * y / f (a yaw signature; a fit with theta = 0.57 deg takes their RMS dy from
+    0.55 to 0.21 px, bench/relpose_stereo_pair.py), which every estimator (RANSAC, MAGSAC, LMedS, two-view
+    BA) follows: the rectified pixels, not the estimator, disagree with the identity here."""
     from mapfuse.vo.images import load_calibration, read_image
     from mapfuse.vo.relpose import relpose_pair
 
@@ -128,7 +130,9 @@ def test_relpose_on_the_rectified_stereo_pair(data_dir):
     calib = load_calibration(d / "KITTI04-12.yaml")
     r = relpose_pair(read_image(d / "kitti06-12.png"), read_image(d / "kitti06-12-R.png"), calib)
     assert _direction_error_deg(r.T_b_a[:3, 3], calib.T_right_left[:3, 3]) < 3.0
-    assert tf.rotation_error_deg(r.T_b_a[:3, :3], np.eye(3)) < 0.6
+    rotvec = np.degrees(tf.so3_log(r.T_b_a[:3, :3]))
+    assert abs(rotvec[0]) < 0.1 and abs(rotvec[2]) < 0.1  # pitch and roll are observable and near zero
+    assert abs(rotvec[1]) < 0.7  # the yaw follows the data's 0.57 deg signature (measured 0.58)
 
 
 def test_stereo_vo_stationary_euroc_does_not_drift(data_dir, tmp_path):

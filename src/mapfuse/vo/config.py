@@ -26,6 +26,11 @@ class FeatureConfig:
     fb_map_tracks_skip: bool = True  # tracks of map points skip the check (PnP's reprojection test vets them)
     orb_features: int = 3000  # ORB for image pairs (relpose): descriptors, ratio + mutual checks
     ratio: float = 0.8
+    refine_matches: bool = True  # KLT sub-pixel refinement of the ORB matches (relpose)
+    refine_window: int = 11
+    refine_levels: int = 1  # the descriptor match is already within a few px
+    refine_fb_px: float = 0.3  # forward-backward error that rejects a refined match
+    refine_max_shift_px: float = 3.0  # farther from the ORB match than this: KLT slid to other structure
 
 
 @dataclass

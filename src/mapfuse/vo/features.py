@@ -133,6 +133,30 @@ def orb_bucketed(gray: np.ndarray, cfg: FeatureConfig) -> tuple[np.ndarray, np.n
     return np.array([k.pt for k in kps], np.float32), desc
 
 
+def refine_matches_klt(gray_a: np.ndarray, gray_b: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray,
+                       cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel positions in b for matched ORB keypoints: KLT from a's keypoint, started at the matched
+    keypoint in b. ORB positions are quantised by the pyramid level they were found on (up to a few px at
+    the coarse levels), which is the dominant error of a two-view fit. Returns (refined uv_b, ok mask):
+    a match is kept when KLT converges, returns to a's keypoint (forward-backward) and stays near the
+    descriptor match (no jump to a neighbouring structure)."""
+    if len(uv_a) == 0:
+        return np.empty((0, 2)), np.zeros(0, bool)
+    win = cfg.refine_window
+    params = dict(winSize=(win, win), maxLevel=cfg.refine_levels,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 0.001))
+    p0 = np.ascontiguousarray(uv_a, np.float32).reshape(-1, 1, 2)
+    p1 = np.ascontiguousarray(uv_b, np.float32).reshape(-1, 1, 2).copy()
+    q, st, _ = cv2.calcOpticalFlowPyrLK(gray_a, gray_b, p0, p1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **params)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(gray_b, gray_a, q, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                            **params)
+    q = q.reshape(-1, 2).astype(np.float64)
+    fb = np.linalg.norm(back.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.refine_fb_px)
+    ok &= np.linalg.norm(q - np.asarray(uv_b, np.float64), axis=1) < cfg.refine_max_shift_px
+    return q, ok
+
+
 def match_hamming(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
     """(M, 2) index pairs that pass Lowe's ratio test and are mutual nearest neighbours."""
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)

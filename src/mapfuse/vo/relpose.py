@@ -13,7 +13,7 @@ from mapfuse.errors import InputError, RegistrationError
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import rectify_pair, sgbm_disparity
 from mapfuse.vo.config import VOConfig
-from mapfuse.vo.features import match_hamming, orb_bucketed, to_gray
+from mapfuse.vo.features import match_hamming, orb_bucketed, refine_matches_klt, to_gray
 from mapfuse.vo.twoview import relative_pose
 
 
@@ -53,19 +53,30 @@ def _undistort_pts(pts: np.ndarray, calib: StereoCalibration) -> np.ndarray:
     return cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), K, calib.left.dist, P=K).reshape(-1, 2)
 
 
+def matched_points(gray_a: np.ndarray, gray_b: np.ndarray, cfg: VOConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """Matched pixel positions (uv_a, uv_b) of two grey images and the number of descriptor matches:
+    bucketed ORB, Hamming ratio + mutual checks, then (by default) KLT sub-pixel refinement in b."""
+    pa, da = orb_bucketed(gray_a, cfg.features)
+    pb, db = orb_bucketed(gray_b, cfg.features)
+    m = match_hamming(da, db, cfg.features.ratio)
+    ua, ub = pa[m[:, 0]].astype(np.float64), pb[m[:, 1]].astype(np.float64)
+    if cfg.features.refine_matches and len(m):
+        ub, ok = refine_matches_klt(gray_a, gray_b, ua, ub, cfg.features)
+        ua, ub = ua[ok], ub[ok]
+    return ua, ub, len(m)
+
+
 def relpose_pair(img_a: np.ndarray, img_b: np.ndarray, calib: StereoCalibration,
                  config: VOConfig | None = None) -> RelPoseResult:
     cfg = config or VOConfig()
     a, b = to_gray(img_a), to_gray(img_b)
     _check(a, b, calib)
-    pa, da = orb_bucketed(a, cfg.features)
-    pb, db = orb_bucketed(b, cfg.features)
-    m = match_hamming(da, db, cfg.features.ratio)
-    if len(m) < cfg.two_view.min_inliers:
-        raise RegistrationError(f"only {len(m)} feature matches between the images; need {cfg.two_view.min_inliers}")
-    ua, ub = _undistort_pts(pa[m[:, 0]], calib), _undistort_pts(pb[m[:, 1]], calib)
+    ua, ub, n_matches = matched_points(a, b, cfg)
+    if len(ua) < cfg.two_view.min_inliers:
+        raise RegistrationError(f"only {len(ua)} feature matches between the images; need {cfg.two_view.min_inliers}")
+    ua, ub = _undistort_pts(ua, calib), _undistort_pts(ub, calib)
     tv = relative_pose(ua, ub, calib.left.K, cfg.two_view, cfg.triangulation)
-    return RelPoseResult(tv.T_b_a, False, tv.model, len(m), tv.inlier_count, tv.score_ratio_h)
+    return RelPoseResult(tv.T_b_a, False, tv.model, n_matches, tv.inlier_count, tv.score_ratio_h)
 
 
 def relpose_stereo(left_a: np.ndarray, right_a: np.ndarray, img_b: np.ndarray, calib: StereoCalibration,
@@ -78,18 +89,16 @@ def relpose_stereo(left_a: np.ndarray, right_a: np.ndarray, img_b: np.ndarray, c
     b_r = rectify_pair(b, b, calib)[0]  # same remap for the left camera (b's right image is not needed)
     K = P1[:3, :3]
     disp = sgbm_disparity(l_r, r_r)
-    pa, da = orb_bucketed(l_r, cfg.features)
-    pb, db = orb_bucketed(b_r, cfg.features)
-    m = match_hamming(da, db, cfg.features.ratio)
-    px = np.clip(np.round(pa[m[:, 0]]).astype(int), 0, [l_r.shape[1] - 1, l_r.shape[0] - 1])
+    ua, ub, n_matches = matched_points(l_r, b_r, cfg)
+    px = np.clip(np.round(ua).astype(int), 0, [l_r.shape[1] - 1, l_r.shape[0] - 1])
     d = disp[px[:, 1], px[:, 0]]
     ok = np.isfinite(d) & (d >= cfg.stereo.min_disparity_px)
     if ok.sum() < cfg.tracking.min_pnp_inliers:
         raise RegistrationError(f"only {int(ok.sum())} matches with a stereo depth; need {cfg.tracking.min_pnp_inliers}")
     baseline = 1.0 / abs(Q[3, 2])
-    uv, z = pa[m[ok, 0]].astype(float), K[0, 0] * baseline / d[ok]
+    uv, z = ua[ok], K[0, 0] * baseline / d[ok]
     X = np.column_stack([(uv[:, 0] - K[0, 2]) * z / K[0, 0], (uv[:, 1] - K[1, 2]) * z / K[1, 1], z])
-    ub = pb[m[ok, 1]].astype(np.float64)
+    ub = ub[ok]
     good, rvec, tvec, inl = cv2.solvePnPRansac(X, ub, K, None, iterationsCount=200,
                                                reprojectionError=cfg.tracking.pnp_reprojection_px,
                                                confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
@@ -99,4 +108,4 @@ def relpose_stereo(left_a: np.ndarray, right_a: np.ndarray, img_b: np.ndarray, c
     rvec, tvec = cv2.solvePnPRefineLM(X[inl], ub[inl], K, None, rvec, tvec)
     T_rect = tf.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
     S = tf.make_transform(R1)
-    return RelPoseResult(tf.invert(S) @ T_rect @ S, True, "stereo-pnp", len(m), len(inl), float("nan"))
+    return RelPoseResult(tf.invert(S) @ T_rect @ S, True, "stereo-pnp", n_matches, len(inl), float("nan"))
