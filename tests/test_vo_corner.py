@@ -102,36 +102,29 @@ def test_stereo_cloud_icp_recovers_the_blurred_turn(blurred_turn):
 
 
 def test_planar_mode_on_the_aces_corridor_turns(data_dir):
-    """Real ACES laser log: wheel odometry is the primary motion, the count is how many laser points the
-    odometry motion lays onto the previous scan (it collapses where odometry slips in a turn), laser ICP
-    (point-to-line, a private test helper) is the fallback. Relation errors (Freiburg metric, the
-    hand-verified aces.relations) over 60 scans around each 90 deg turn that has relations."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from laser2d_helpers import icp2d_line, overlap_count, read_flaser, se2
+    """Real ACES laser log (mapping's CARMEN reader): wheel odometry is the primary motion, the count is how
+    many laser points the odometry motion lays onto the previous scan (it collapses where odometry slips in
+    a turn), mapping's point-to-line ICP (odometry translation as its prior) the fallback. Relation errors
+    (Freiburg metric, the hand-verified aces.relations) over 60 scans around each 90 deg turn."""
+    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.vo.planar_corner import planar_corner_recovery
 
     d = data_dir / "laser2d_radish_freiburg_slam_eval"
-    stamps, odom, scans = read_flaser(d / "aces.clf.bz2")
+    log = read_carmen(d / "aces.clf.bz2")
     rel = np.loadtxt(d / "aces.relations")
-    index = {round(s, 6): i for i, s in enumerate(stamps)}
-    heading = np.unwrap(odom[:, 2])
+    index = {round(s, 6): i for i, s in enumerate(log.stamps)}
+    heading = np.unwrap(log.odometry[:, 2])
     turn_idx = np.flatnonzero(np.abs(heading[20:] - heading[:-20]) > np.radians(80))
     turns = [i for k, i in enumerate(turn_idx) if k == 0 or i - turn_idx[k - 1] > 100]
     assert len(turns) >= 10  # the README's "about twelve 90 deg corridor turns"
     errs = {"odometry": ([], []), "corrected": ([], [])}
-    flagged_total = 0
+    flagged_total = used_icp = 0
     for t0 in turns:
         lo, hi = t0 - 10, t0 + 50
-        motions = [np.eye(3)] + [np.linalg.inv(se2(*odom[i - 1])) @ se2(*odom[i]) for i in range(lo + 1, hi)]
-        counts = [len(scans[lo])] + [overlap_count(scans[i - 1], scans[i], motions[i - lo]) for i in range(lo + 1, hi)]
-        flags = collapse_flags(counts)
-        fallback = [icp2d_line(scans[i - 1], scans[i], motions[i - lo]) if flags[i - lo] else None
-                    for i in range(lo, hi)]
-        decision = choose_motions(counts, motions, fallback)
-        flagged_total += int(decision.flagged.sum())
-        for name, poses in (("odometry", chain(motions)), ("corrected", chain(decision.motions))):
+        res = planar_corner_recovery(log, lo, hi)
+        flagged_total += int(res.decision.flagged.sum())
+        used_icp += res.decision.source.count("fallback")
+        for name, poses in (("odometry", res.odometry_poses), ("corrected", res.corrected_poses)):
             for t1, t2, x, y, _, _, _, yaw in rel:
                 i, j = index.get(round(t1, 6)), index.get(round(t2, 6))
                 if i is None or j is None or not (lo <= i < hi and lo <= j < hi):
@@ -140,10 +133,19 @@ def test_planar_mode_on_the_aces_corridor_turns(data_dir):
                 errs[name][0].append(np.hypot(E[0, 2], E[1, 2]))
                 errs[name][1].append(abs(np.degrees(np.arctan2(E[1, 0], E[0, 0]))))
     n = len(errs["odometry"][0])
-    assert n > 100 and flagged_total > 50
+    assert n > 100 and flagged_total > 100 and used_icp > 0.75 * flagged_total  # 236 of 290: the rest failed ICP, kept odometry
     t_odo, r_odo = np.mean(errs["odometry"][0]), np.mean(errs["odometry"][1])
     t_fix, r_fix = np.mean(errs["corrected"][0]), np.mean(errs["corrected"][1])
-    # measured over 183 relations: rotation 1.69 -> 0.89 deg; translation 3.7 -> 3.9 cm (not lower: the
-    # corridor ICP is weak along the corridor, the odometry's translation was already good)
-    assert r_fix < 0.7 * r_odo
-    assert t_fix < 1.15 * t_odo
+    # measured over 140 relations around 16 turns (290 of 960 scans flagged): rotation 1.56 -> 1.02 deg,
+    # translation 3.43 -> 3.15 cm
+    assert r_fix < 0.75 * r_odo
+    assert t_fix < 0.95 * t_odo
+
+
+def test_planar_corner_rejects_a_range_outside_the_log(data_dir):
+    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.vo.planar_corner import planar_corner_recovery
+
+    log = read_carmen(data_dir / "laser2d_radish_freiburg_slam_eval/aces.clf.bz2").subset(slice(0, 20))
+    with pytest.raises(InputError, match="not inside the log"):
+        planar_corner_recovery(log, 10, 30)

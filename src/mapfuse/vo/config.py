@@ -101,6 +101,21 @@ class CornerConfig:
 
 
 @dataclass
+class PlanarCornerConfig:
+    """The corner rule in the planar mode (wheel odometry + 2D laser, vo.planar_corner)."""
+
+    overlap_radius_m: float = 0.05  # a scan point within this of the previous scan is explained by the motion
+    icp_max_distance_m: float = 0.5  # correspondence gate of the scan-to-scan ICP at a flagged scan
+    # the odometry translation enters the ICP as a prior with this sigma per scan step: wheels slip in yaw at
+    # a turn, but their translation holds (scan-to-scan ICP translation on ACES is worse: 4.8 vs 3.4 cm
+    # relation error) and fills the corridor axis the walls leave open; so the ICP contributes the yaw
+    prior_translation_sigma_m: float = 0.001
+    # the overlap count is noisier than a feature count: it already drops to 70 % of its median in a turn
+    # (ACES: the share of flagged scans at 0.5 / 0.7 / 0.8 is 15 / 30 / 43 %, relation error falls with it)
+    corner: CornerConfig = field(default_factory=lambda: CornerConfig(collapse_ratio=0.7))
+
+
+@dataclass
 class VOConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
