@@ -78,6 +78,25 @@ def test_mono_outputs(mono_runs):
     assert all(t > 0 for t in pf["time_s"])
     assert "mapfuse vo report" in (vo / "report.html").read_text()
     assert not [p for p in vo.iterdir() if p.name.startswith(".")]  # no temporary left behind
+    from mapfuse.io.outputs import verify_manifest
+
+    assert {f["name"] for f in verify_manifest(vo)["files"]} >= {"trajectory.tum", "map.ply", "metrics.json"}
+
+
+def test_vo_output_set_refuses_an_earlier_run_unless_overwrite(mono_runs, capsys):
+    """The VO folder is a mapfuse output set: a second run into it is refused (nothing changes) unless
+    --overwrite, which replaces the whole set."""
+    d, root = mono_runs[1]
+    vo = root / "vo"
+    before = (vo / "trajectory.tum").read_bytes()
+    args = ["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--max-frames", "12", "-o", str(vo)]
+    assert main(args) == InputError.exit_code
+    assert "pass --overwrite" in capsys.readouterr().err and (vo / "trajectory.tum").read_bytes() == before
+    assert main(args + ["--overwrite"]) == 0
+    assert len(read_trajectory(vo / "trajectory.tum")) == 12
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]  # no temporary beside it either
+    assert main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "-o", str(d)]) == InputError.exit_code
+    assert "holds the input" in capsys.readouterr().err
 
 
 def _rel_gt(gt, a, b):

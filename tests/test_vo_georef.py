@@ -29,6 +29,10 @@ def test_demo_from_images_improves_the_trajectory(demo_run):
     vo = json.loads((demo_run / "vo/metrics.json").read_text())
     assert vo["posed_frames"] == 40 and vo["map_points"] > 500
     assert len(list((demo_run / "inputs/images").glob("*.png"))) == 40
+    from mapfuse.io.outputs import verify_manifest
+
+    names = {f["name"] for f in verify_manifest(demo_run)["files"]}  # VO folder and inputs in the one set
+    assert {"vo/trajectory.tum", "vo/map.ply", "inputs/calib.yaml"} <= names
 
 
 def test_georef_from_moving_images(demo_run, tmp_path, capsys):

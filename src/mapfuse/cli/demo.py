@@ -71,7 +71,7 @@ def run_from_images(args: argparse.Namespace) -> int:
     from mapfuse.io import write_cloud, write_trajectory
     from mapfuse.io.transforms import write_transform
     from mapfuse.sensors.calibration import PinholeCamera, StereoCalibration, write_calibration
-    from mapfuse.vo.output import write_vo_outputs
+    from mapfuse.vo.output import write_vo_files
     from mapfuse.vo.pipeline import run_mono_frames
 
     if args.frames < 10:
@@ -92,10 +92,9 @@ def run_from_images(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output else Path(tempfile.mkdtemp(prefix="mapfuse-demo-images-"))
     res = georeference(sc.reference_map, vo.map, vo.trajectory, sc.ground_truth, init, GeorefConfig())
     res.metrics["demo"] = {"seed": args.seed, "from_images": True, "frames": args.frames}
-    write_outputs(res, sc.reference_map, vo.map, out, sc.ground_truth, {"demo_seed": args.seed, "from_images": True})
-    write_vo_outputs(vo, out / "vo", {"demo_seed": args.seed})
-    if args.save_inputs:
-        inp = out / "inputs"
+
+    def save_inputs(tmp):
+        inp = tmp / "inputs"
         (inp / "images").mkdir(parents=True, exist_ok=True)
         for i, (_, img) in enumerate(sc.frames):
             cv2.imwrite(str(inp / "images" / f"{i:06d}.png"), img)
@@ -103,6 +102,13 @@ def run_from_images(args: argparse.Namespace) -> int:
         write_cloud(inp / "reference_map.ply", sc.reference_map)
         write_trajectory(inp / "drone_ground_truth.tum", sc.ground_truth)
         write_transform(inp / "init_guess.txt", init)
+
+    # the VO folder and the saved inputs belong to the same output set (one manifest, one swap)
+    extras = [lambda tmp: write_vo_files(vo, tmp / "vo", {"demo_seed": args.seed})]
+    if args.save_inputs:
+        extras.append(save_inputs)
+    write_outputs(res, sc.reference_map, vo.map, out, sc.ground_truth, {"demo_seed": args.seed, "from_images": True},
+                  extra_writers=extras)
     print_summary(res.metrics)
     status(f"results in {out} ({time.perf_counter() - t0:.1f} s)")
     return 0

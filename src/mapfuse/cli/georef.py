@@ -70,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.geo_outputs import resolve_geo
     from mapfuse.io.outputs import OutputSet
 
-    inputs = [args.reference, args.moving, args.trajectory, args.ground_truth, args.init, args.config]
+    inputs = [args.reference, args.moving, args.trajectory, args.ground_truth, args.init, args.config,
+              args.moving_images, args.right_images, args.calib]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     cfg = config_from_args(args)
     geo = resolve_geo(args.reference, args.crs)
@@ -138,9 +139,9 @@ def moving_from_images(args: argparse.Namespace):
 
 
 def write_vo_folder(args: argparse.Namespace, vo, folder: Path) -> None:
-    from mapfuse.vo.output import write_vo_outputs
+    from mapfuse.vo.output import write_vo_files
 
-    write_vo_outputs(vo, folder, {"moving_images": args.moving_images, "calib": args.calib,
+    write_vo_files(vo, folder, {"moving_images": args.moving_images, "calib": args.calib,
                                   "right_images": args.right_images})
 
 

@@ -32,6 +32,7 @@ def add_parser(sub) -> None:
                    "or VO fails, take the motion of an ICP between consecutive SGBM clouds (flags in metrics.json)")
     p.add_argument("--config", help="YAML with VOConfig keys (features, two_view, keyframes, bundle, ...)")
     p.add_argument("-o", "--output", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
     p.set_defaults(func=run)
 
 
@@ -42,10 +43,13 @@ def vo_config(path):
 
 
 def run(args: argparse.Namespace) -> int:
+    from mapfuse.io.outputs import OutputSet
     from mapfuse.vo.images import load_calibration
     from mapfuse.vo.output import write_vo_outputs
     from mapfuse.vo.pipeline import run_vo
 
+    inputs = [args.images, args.right, args.calib, args.right_calib, args.times, args.config]
+    OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     cfg = vo_config(args.config)
     calib = load_calibration(args.calib, args.right_calib, monocular=not args.right)
     t0 = time.perf_counter()
@@ -73,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
         res = run_vo(args.images, calib, args.right, cfg, args.times, args.fps, args.max_frames, progress)
         m = res.metrics()
     written = write_vo_outputs(res, args.output, {"vo": cfg.to_dict(), "command": {k: v for k, v in vars(args).items()
-                                                                                   if k != "func"}}, extra)
+                                                                                   if k != "func"}}, extra,
+                               overwrite=args.overwrite, inputs=inputs)
     print(f"{'stereo' if args.right else 'mono'} VO: {m['posed_frames']}/{m['frames']} frames posed, "
           f"{m['keyframes']} keyframes, {m['map_points']} map points, {m['fps']:.1f} frames/s, "
           f"path length {res.trajectory.path_length():.3f} {'m' if args.right else '(map units)'}")

@@ -1,13 +1,11 @@
 """The VO results folder: trajectory.tum/.kitti (every posed frame), keyframes.tum, map.ply (sparse points
-with grey level and observation count), metrics.json, config.json and report.html, written into a hidden
-temporary folder first so a failed run leaves nothing half-written."""
+with grey level and observation count), metrics.json, config.json and report.html, written as one output set
+(mapfuse.io.outputs.OutputSet: manifest, stale-folder sweep, --overwrite rules), or into a folder of a
+larger set (georef's and the demo's OUTPUT/vo)."""
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -63,37 +61,42 @@ def _plots(tmp: Path, result: VOResult) -> list[str]:
     return ["trajectory.png", "features.png"]
 
 
-def write_vo_outputs(result: VOResult, outdir: str | Path, config: dict, extra_metrics: dict | None = None) -> list[Path]:
+def write_vo_files(result: VOResult, folder: str | Path, config: dict, extra_metrics: dict | None = None) -> list[Path]:
+    """The VO files written straight into ``folder`` (a temporary folder of an output set)."""
     from mapfuse.io import write_trajectory
     from mapfuse.report import html_page
 
+    tmp = Path(folder)
+    tmp.mkdir(parents=True, exist_ok=True)
+    write_trajectory(tmp / "trajectory.tum", result.trajectory, "tum")
+    write_trajectory(tmp / "trajectory.kitti", result.trajectory, "kitti")
+    write_trajectory(tmp / "keyframes.tum", result.keyframes, "tum")
+    if getattr(result, "trajectory_vo", None) is not None:  # corner recovery: the uncorrected VO too
+        write_trajectory(tmp / "trajectory_vo.tum", result.trajectory_vo, "tum")
+    write_map_ply(tmp / "map.ply", result)
+    metrics = {**result.metrics(), **(extra_metrics or {})}
+    (tmp / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2))
+    (tmp / "config.json").write_text(json.dumps(jsonable(config), indent=2))
+    images = _plots(tmp, result)
+    reproj = [f.reprojection_px for f in result.frames if np.isfinite(f.reprojection_px)]
+    summary = {"frames": metrics["frames"], "posed frames": metrics["posed_frames"],
+               "keyframes": metrics["keyframes"], "map points": metrics["map_points"],
+               "median reprojection error [px]": float(np.median(reproj)) if reproj else None,
+               "mean time per frame [s]": metrics["mean_time_per_frame_s"], "events": metrics["events"]}
+    tables = {"summary": summary}
+    if "corner_recovery" in metrics:
+        tables["corner recovery"] = {"flagged frames": metrics["corner_recovery"]["flagged_frames"]}
+    html_page(tmp / "report.html", "mapfuse vo report", tables, images)
+    return sorted(tmp.iterdir())
+
+
+def write_vo_outputs(result: VOResult, outdir: str | Path, config: dict, extra_metrics: dict | None = None,
+                     overwrite: bool = True, inputs=()) -> list[Path]:
+    """The VO results as a whole output set replacing ``outdir`` in one step (``overwrite`` False: an
+    earlier run there is refused); returns the files, manifest included."""
+    from mapfuse.io.outputs import MANIFEST, OutputSet
+
     outdir = Path(outdir)
-    outdir.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".vo-", dir=outdir))
-    try:
-        write_trajectory(tmp / "trajectory.tum", result.trajectory, "tum")
-        write_trajectory(tmp / "trajectory.kitti", result.trajectory, "kitti")
-        write_trajectory(tmp / "keyframes.tum", result.keyframes, "tum")
-        if getattr(result, "trajectory_vo", None) is not None:  # corner recovery: the uncorrected VO too
-            write_trajectory(tmp / "trajectory_vo.tum", result.trajectory_vo, "tum")
-        write_map_ply(tmp / "map.ply", result)
-        metrics = {**result.metrics(), **(extra_metrics or {})}
-        (tmp / "metrics.json").write_text(json.dumps(jsonable(metrics), indent=2))
-        (tmp / "config.json").write_text(json.dumps(jsonable(config), indent=2))
-        images = _plots(tmp, result)
-        reproj = [f.reprojection_px for f in result.frames if np.isfinite(f.reprojection_px)]
-        summary = {"frames": metrics["frames"], "posed frames": metrics["posed_frames"],
-                   "keyframes": metrics["keyframes"], "map points": metrics["map_points"],
-                   "median reprojection error [px]": float(np.median(reproj)) if reproj else None,
-                   "mean time per frame [s]": metrics["mean_time_per_frame_s"], "events": metrics["events"]}
-        tables = {"summary": summary}
-        if "corner_recovery" in metrics:
-            tables["corner recovery"] = {"flagged frames": metrics["corner_recovery"]["flagged_frames"]}
-        html_page(tmp / "report.html", "mapfuse vo report", tables, images)
-        written = []
-        for f in sorted(tmp.iterdir()):
-            os.replace(f, outdir / f.name)
-            written.append(outdir / f.name)
-        return written
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    with OutputSet(outdir, inputs=inputs, overwrite=overwrite) as tmp:
+        names = [p.name for p in write_vo_files(result, tmp, config, extra_metrics)]
+    return [outdir / n for n in sorted(names + [MANIFEST])]
