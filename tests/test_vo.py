@@ -281,4 +281,25 @@ def test_vo_config_round_trip_and_unknown_key(data_dir, tmp_path, capsys):
     (tmp_path / "bad.yaml").write_text("keyframes:\n  max_gapp: 3\n")
     rc = main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "bad.yaml"),
                "-o", str(tmp_path / "o2")])
-    assert rc == 2 and "unknown KeyframeConfig key 'max_gapp'" in capsys.readouterr().err
+    assert rc == 2 and "bad.yaml: unknown key 'max_gapp'" in capsys.readouterr().err
+    (tmp_path / "bad2.yaml").write_text("keyframes:\n  max_gap: 0\n")
+    rc = main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "bad2.yaml"),
+               "-o", str(tmp_path / "o2")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "vo.keyframes.max_gap: Input should be greater than or equal to 1" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "o2").exists()
+
+
+def test_vo_settings_from_the_whole_config_tree(data_dir, tmp_path, capsys):
+    """One schema, one loader: `mapfuse defaults` (the whole tree) works as a `mapfuse vo --config` file."""
+    import yaml
+
+    assert main(["defaults"]) == 0
+    tree = yaml.safe_load(capsys.readouterr().out)
+    tree["vo"]["features"]["max_features"] = 700
+    (tmp_path / "all.yaml").write_text(yaml.safe_dump(tree))
+    d = data_dir / KITTI_MONO.format(1)
+    out = tmp_path / "o"
+    assert main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "all.yaml"),
+                 "--max-frames", "6", "-o", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["vo"]["features"]["max_features"] == 700

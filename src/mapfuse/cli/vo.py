@@ -37,9 +37,13 @@ def add_parser(sub) -> None:
 
 
 def vo_config(path):
-    from mapfuse.vo.config import VOConfig, config_from_dict
+    """The VO settings from --config: VOConfig keys (``mapfuse defaults vo``) or a whole mapfuse config
+    tree (``mapfuse defaults``) whose ``vo`` branch is used; the tree's one loader names a bad key."""
+    from mapfuse.config import BRANCHES, load_config
 
-    return config_from_dict(VOConfig, load_yaml(path))
+    data = load_yaml(path)
+    tree = data if data and "vo" in data and set(data) <= set(BRANCHES) else {"vo": data}
+    return load_config(tree, str(path) if path else "config").vo
 
 
 def run(args: argparse.Namespace) -> int:
