@@ -56,3 +56,44 @@ def test_georef_moving_images_needs_a_calibration(demo_run, tmp_path, capsys):
     rc = main(["georef", "--reference", str(inp / "reference_map.ply"), "-o", str(tmp_path / "g")])
     assert rc == InputError.exit_code and "--moving and --trajectory, or --moving-images" in capsys.readouterr().err
     assert not (tmp_path / "g").exists()
+
+
+def test_georef_from_moving_stereo_images(tmp_path, capsys):
+    """`georef --moving-images L --right-images R`: stereo VO (metric) then the registration. SYNTHETIC:
+    the demo street rendered for a rectified stereo drone camera (baseline 0.5 m); no real stereo sequence
+    with a matching geo-referenced map is in ../shared/data (KITTI 06 has five frames, EuRoC micro stands
+    still). The rough fix is the true pose of the first camera knocked off as the demo does."""
+    import cv2
+    import numpy as np
+
+    from mapfuse.demo import make_image_scenario, rough_fix
+    from mapfuse.io import read_trajectory, write_cloud, write_trajectory
+    from mapfuse.io.transforms import write_transform
+    from mapfuse.sensors.calibration import PinholeCamera, StereoCalibration, write_calibration
+    from mapfuse import transforms as tf
+
+    sc = make_image_scenario(7, 30, (320, 240), stereo_baseline_m=0.5)
+    inp = tmp_path / "in"
+    for side, frames in (("left", sc.frames), ("right", sc.right_frames)):
+        (inp / side).mkdir(parents=True)
+        for i, (_, img) in enumerate(frames):
+            cv2.imwrite(str(inp / side / f"{i:06d}.png"), img)
+    cam = PinholeCamera(sc.K, np.zeros(5), sc.image_size)
+    write_calibration(inp / "calib.yaml", StereoCalibration(cam, cam, tf.translation_matrix([-0.5, 0, 0]),
+                                                           rectified=True))
+    write_cloud(inp / "reference_map.ply", sc.reference_map)
+    write_trajectory(inp / "gt.tum", sc.ground_truth)
+    # stereo VO's frame is the first camera's, in metres: the truth is that camera's pose
+    write_transform(inp / "init.txt", rough_fix(sc.ground_truth.poses[0], sc.ground_truth.positions.mean(axis=0)))
+    out = tmp_path / "g"
+    rc = main(["georef", "--reference", str(inp / "reference_map.ply"), "--moving-images", str(inp / "left"),
+               "--right-images", str(inp / "right"), "--calib", str(inp / "calib.yaml"), "--ground-truth",
+               str(inp / "gt.tum"), "--init", str(inp / "init.txt"), "-o", str(out)])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["trajectory"]["corrected"]["matched_poses"] == 30
+    assert m["trajectory"]["corrected"]["rmse_m"] < 0.3
+    assert abs(m["scale"] - 1.0) < 0.03  # stereo VO is metric: georef's similarity keeps the scale near 1
+    vo = read_trajectory(out / "vo/trajectory.tum")
+    step = np.linalg.norm(np.diff(vo.positions, axis=0), axis=1)
+    assert abs(np.median(step) / 0.5 - 1) < 0.03  # the drone cruises 0.5 m per frame

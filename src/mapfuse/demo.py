@@ -180,6 +180,8 @@ class ImageScenario:
     K: np.ndarray
     ground_truth: Trajectory  # camera poses, geo frame
     image_size: tuple[int, int]
+    right_frames: list | None = None  # (timestamp, grey image) of a rectified right camera, when asked for
+    baseline_m: float | None = None  # that camera's offset along the left camera's x axis
 
 
 def street_boxes(rng: np.random.Generator):
@@ -203,7 +205,9 @@ def street_boxes(rng: np.random.Generator):
     return boxes
 
 
-def make_image_scenario(seed: int = 7, n_frames: int = 60, size: tuple[int, int] = (480, 360)) -> ImageScenario:
+def make_image_scenario(seed: int = 7, n_frames: int = 60, size: tuple[int, int] = (480, 360),
+                        stereo_baseline_m: float | None = None) -> ImageScenario:
+    """The drone's frames of the demo street; with ``stereo_baseline_m`` also a rectified right camera's."""
     from mapfuse.render import Box, Scene, render
 
     rng = np.random.default_rng(seed)
@@ -232,8 +236,13 @@ def make_image_scenario(seed: int = 7, n_frames: int = 60, size: tuple[int, int]
     K = np.array([[f, 0, w / 2.0], [0, f, h / 2.0], [0, 0, 1.0]])
     stamps = np.arange(n_frames) * 0.1
     frames = [(float(t), render(scene, K, T, size)[0]) for t, T in zip(stamps, d_poses)]
+    right = None
+    if stereo_baseline_m is not None:
+        T_left_right = tf.translation_matrix([stereo_baseline_m, 0.0, 0.0])
+        right = [(float(t), render(scene, K, T @ T_left_right, size)[0]) for t, T in zip(stamps, d_poses)]
     G = tf.translation_matrix(GEO_ORIGIN)
-    return ImageScenario(ground_map.transformed(G), frames, K, Trajectory(stamps, d_poses).transformed(G), size)
+    return ImageScenario(ground_map.transformed(G), frames, K, Trajectory(stamps, d_poses).transformed(G), size,
+                         right, stereo_baseline_m)
 
 
 def rough_fix(T_true: np.ndarray, centre: np.ndarray) -> np.ndarray:
