@@ -133,13 +133,13 @@ def test_planar_mode_on_the_aces_corridor_turns(data_dir):
                 errs[name][0].append(np.hypot(E[0, 2], E[1, 2]))
                 errs[name][1].append(abs(np.degrees(np.arctan2(E[1, 0], E[0, 0]))))
     n = len(errs["odometry"][0])
-    assert n > 100 and flagged_total > 100 and used_icp > 0.75 * flagged_total  # 236 of 290: the rest failed ICP, kept odometry
+    assert n > 100 and flagged_total > 100 and used_icp > 0.95 * flagged_total  # 288 of 290
     t_odo, r_odo = np.mean(errs["odometry"][0]), np.mean(errs["odometry"][1])
     t_fix, r_fix = np.mean(errs["corrected"][0]), np.mean(errs["corrected"][1])
-    # measured over 140 relations around 16 turns (290 of 960 scans flagged): rotation 1.56 -> 1.02 deg,
-    # translation 3.43 -> 3.15 cm
-    assert r_fix < 0.75 * r_odo
-    assert t_fix < 0.95 * t_odo
+    # measured over 140 relations around 16 turns (290 of 960 scans flagged, ICP at 288): rotation
+    # 1.56 -> 0.60 deg, translation 3.43 -> 3.00 cm
+    assert r_fix < 0.5 * r_odo
+    assert t_fix < 0.92 * t_odo
 
 
 def test_planar_corner_rejects_a_range_outside_the_log(data_dir):

@@ -113,11 +113,12 @@ class PlanarCornerConfig:
     overlap_radius_m: Pos = 0.05  # a scan point within this of the previous scan is explained by the motion
     icp_max_distance_m: Pos = 0.5  # correspondence gate of the scan-to-scan ICP at a flagged scan
     # the odometry translation enters the ICP as a prior with this sigma per scan step: wheels slip in yaw at
-    # a turn, but their translation holds (scan-to-scan ICP translation on ACES is worse: 4.8 vs 3.4 cm
-    # relation error) and fills the corridor axis the walls leave open; so the ICP contributes the yaw
+    # a turn, but their translation holds and fills the corridor axis the walls leave open; so the ICP
+    # contributes the yaw (ACES, 290 flagged scans: translation relation error 3.25 cm without the prior,
+    # 3.24 cm at 1 cm, 3.00 cm at 1 mm; the rotation error 0.60 deg either way)
     prior_translation_sigma_m: Pos = 0.001
     # the overlap count is noisier than a feature count: it already drops to 70 % of its median in a turn
-    # (ACES: the share of flagged scans at 0.5 / 0.7 / 0.8 is 15 / 30 / 43 %, relation error falls with it)
+    # (ACES: 15 % of the scans flagged at 0.5, 30 % at 0.7; translation relation error 3.40 vs 3.00 cm)
     corner: CornerConfig = field(default_factory=lambda: CornerConfig(collapse_ratio=0.7))
 
 

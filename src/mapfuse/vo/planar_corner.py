@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from mapfuse.errors import InputError
 from mapfuse.mapping.config import Odometry2DConfig
-from mapfuse.mapping.planar_icp import between, pose_matrix, register_planar, scan_normals
+from mapfuse.mapping.planar_icp import between, knn_normals, pose_matrix, register_planar
 from mapfuse.mapping.sequences import LaserLog
 from mapfuse.vo.config import PlanarCornerConfig
 from mapfuse.vo.corner import CornerDecision, chain, choose_motions, collapse_flags
@@ -46,12 +46,17 @@ def scan_to_scan_icp(prev: np.ndarray, cur: np.ndarray, odo_step: np.ndarray, cf
                      mapping: Odometry2DConfig) -> np.ndarray | None:
     """T_prev_cur (3x3) of two laser scans (sensor frames) by mapping's point-to-line ICP, started at the
     odometry step (x, y, yaw) with its translation as a prior; None where the ICP fails."""
-    nrm, valid = scan_normals(prev, mapping.normal_max_gap)
-    if valid.sum() < mapping.icp.min_correspondences or len(cur) < mapping.icp.min_correspondences:
+    if len(prev) < mapping.icp.min_correspondences or len(cur) < mapping.icp.min_correspondences:
         return None
-    nrm = np.where(valid[:, None], nrm, 0.0)  # beams without a line normal take no part
+    tree = cKDTree(prev)
+    # normals from the k nearest points (as mapping's map normals): the beam-neighbour normals of a single
+    # scan miss most corner and clutter points (ACES: ICP failed at 54 of 290 flagged scans with them, 2)
+    nrm, valid = knn_normals(prev, tree, mapping.normal_neighbours, mapping.normal_radius, mapping.normal_max_flatness)
+    if valid.sum() < mapping.icp.min_correspondences:
+        return None
+    nrm = np.where(valid[:, None], nrm, 0.0)  # points without a line normal take no part
     info = np.diag([1.0 / cfg.prior_translation_sigma_m ** 2] * 2 + [0.0])
-    res = register_planar(cur, prev, nrm, cKDTree(prev), odo_step, cfg.icp_max_distance_m, mapping.icp, info)
+    res = register_planar(cur, prev, nrm, tree, np.asarray(odo_step, float), cfg.icp_max_distance_m, mapping.icp, info)
     return None if res.failed else pose_matrix(res.pose)
 
 

@@ -1,5 +1,6 @@
-"""Relative pose of two images: bucketed ORB, Hamming matching with ratio and mutual checks, essential vs
-homography; with the first image's stereo partner, the metric step by PnP on SGBM-triangulated points."""
+"""Relative pose of two images: bucketed ORB, Hamming matching with ratio and mutual checks, KLT sub-pixel
+refinement of the matches, essential vs homography; with the first image's stereo partner, the metric step
+by PnP on SGBM-triangulated points."""
 
 from __future__ import annotations
 
