@@ -101,51 +101,52 @@ def test_stereo_cloud_icp_recovers_the_blurred_turn(blurred_turn):
     assert m["flagged_frames"] == flagged.tolist() and len(m["icp"]) >= 1
 
 
-def test_planar_mode_on_the_aces_corridor_turns(data_dir):
+@pytest.fixture(scope="module")
+def aces_log(data_dir):
+    from mapfuse.mapping.sequences import read_carmen
+
+    return read_carmen(data_dir / "laser2d_radish_freiburg_slam_eval/aces.clf.bz2")
+
+
+def test_planar_mode_on_the_aces_corridor_turns(data_dir, aces_log):
     """Real ACES laser log (mapping's CARMEN reader): wheel odometry is the primary motion, the count is how
     many laser points the odometry motion lays onto the previous scan (it collapses where odometry slips in
     a turn), mapping's point-to-line ICP (odometry translation as its prior) the fallback. Relation errors
     (Freiburg metric, the hand-verified aces.relations) over 60 scans around each 90 deg turn."""
-    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.eval.relations import read_relations, relation_errors
     from mapfuse.vo.planar_corner import planar_corner_recovery
 
-    d = data_dir / "laser2d_radish_freiburg_slam_eval"
-    log = read_carmen(d / "aces.clf.bz2")
-    rel = np.loadtxt(d / "aces.relations")
-    index = {round(s, 6): i for i, s in enumerate(log.stamps)}
-    heading = np.unwrap(log.odometry[:, 2])
+    rel = read_relations(data_dir / "laser2d_radish_freiburg_slam_eval/aces.relations")
+    heading = np.unwrap(aces_log.odometry[:, 2])
     turn_idx = np.flatnonzero(np.abs(heading[20:] - heading[:-20]) > np.radians(80))
     turns = [i for k, i in enumerate(turn_idx) if k == 0 or i - turn_idx[k - 1] > 100]
     assert len(turns) >= 10  # the README's "about twelve 90 deg corridor turns"
-    errs = {"odometry": ([], []), "corrected": ([], [])}
+    errs = {True: ([], []), False: ([], [])}
     flagged_total = used_icp = 0
     for t0 in turns:
-        lo, hi = t0 - 10, t0 + 50
-        res = planar_corner_recovery(log, lo, hi)
+        res = planar_corner_recovery(aces_log, t0 - 10, t0 + 50)
         flagged_total += int(res.decision.flagged.sum())
         used_icp += res.decision.source.count("fallback")
-        for name, poses in (("odometry", res.odometry_poses), ("corrected", res.corrected_poses)):
-            for t1, t2, x, y, _, _, _, yaw in rel:
-                i, j = index.get(round(t1, 6)), index.get(round(t2, 6))
-                if i is None or j is None or not (lo <= i < hi and lo <= j < hi):
-                    continue
-                E = np.linalg.inv(se2(x, y, yaw)) @ np.linalg.inv(poses[i - lo]) @ poses[j - lo]
-                errs[name][0].append(np.hypot(E[0, 2], E[1, 2]))
-                errs[name][1].append(abs(np.degrees(np.arctan2(E[1, 0], E[0, 0]))))
-    n = len(errs["odometry"][0])
+        inside = (rel[:, 0] >= res.stamps[0]) & (rel[:, 1] <= res.stamps[-1])
+        if not inside.any():  # a turn the hand-verified relations do not cover
+            continue
+        for corrected in (True, False):
+            t, r = relation_errors(res.trajectory(corrected), rel[inside])
+            errs[corrected][0].extend(t)
+            errs[corrected][1].extend(r)
+    n = len(errs[False][0])
     assert n > 100 and flagged_total > 100 and used_icp > 0.95 * flagged_total  # 288 of 290
-    t_odo, r_odo = np.mean(errs["odometry"][0]), np.mean(errs["odometry"][1])
-    t_fix, r_fix = np.mean(errs["corrected"][0]), np.mean(errs["corrected"][1])
+    t_odo, r_odo = np.mean(errs[False][0]), np.mean(errs[False][1])
+    t_fix, r_fix = np.mean(errs[True][0]), np.mean(errs[True][1])
     # measured over 140 relations around 16 turns (290 of 960 scans flagged, ICP at 288): rotation
     # 1.56 -> 0.60 deg, translation 3.43 -> 3.00 cm
     assert r_fix < 0.5 * r_odo
     assert t_fix < 0.92 * t_odo
 
 
-def test_planar_corner_rejects_a_range_outside_the_log(data_dir):
-    from mapfuse.mapping.sequences import read_carmen
+def test_planar_corner_rejects_a_range_outside_the_log(aces_log):
     from mapfuse.vo.planar_corner import planar_corner_recovery
 
-    log = read_carmen(data_dir / "laser2d_radish_freiburg_slam_eval/aces.clf.bz2").subset(slice(0, 20))
+    log = aces_log.subset(slice(0, 20))
     with pytest.raises(InputError, match="not inside the log"):
         planar_corner_recovery(log, 10, 30)

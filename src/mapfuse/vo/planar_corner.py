@@ -16,8 +16,10 @@ from scipy.spatial import cKDTree
 
 from mapfuse.errors import InputError
 from mapfuse.mapping.config import Odometry2DConfig
-from mapfuse.mapping.planar_icp import between, knn_normals, pose_matrix, register_planar
+from mapfuse.mapping.planar_icp import (between, knn_normals, matrix_pose, planar_to_se3, pose_matrix,
+                                       register_planar)
 from mapfuse.mapping.sequences import LaserLog
+from mapfuse.trajectory import Trajectory
 from mapfuse.vo.config import PlanarCornerConfig
 from mapfuse.vo.corner import CornerDecision, chain, choose_motions, collapse_flags
 
@@ -28,6 +30,12 @@ class PlanarCornerResult:
     corrected_poses: np.ndarray  # (N, 3, 3) the same with the ICP motion at the flagged scans
     decision: CornerDecision
     counts: np.ndarray  # per scan: points the odometry motion lays onto the previous scan
+    stamps: np.ndarray  # the scans' ipc timestamps (what the Freiburg relation files use)
+
+    def trajectory(self, corrected: bool = True) -> Trajectory:
+        """The corrected (or the odometry) chain as a Trajectory in the z = 0 plane."""
+        poses = self.corrected_poses if corrected else self.odometry_poses
+        return Trajectory(self.stamps, planar_to_se3(np.array([matrix_pose(T) for T in poses])))
 
     def to_dict(self) -> dict:
         return {**self.decision.to_dict(), "overlap_counts": self.counts.tolist()}
@@ -76,4 +84,4 @@ def planar_corner_recovery(log: LaserLog, lo: int, hi: int, config: PlanarCorner
     fallback = [scan_to_scan_icp(scans[k - 1], scans[k], steps[k], cfg, mapping) if k and flags[k] else None
                 for k in range(len(scans))]
     decision = choose_motions(counts, primary, fallback, cfg.corner)
-    return PlanarCornerResult(chain(primary), chain(decision.motions), decision, counts)
+    return PlanarCornerResult(chain(primary), chain(decision.motions), decision, counts, log.stamps[lo:hi].copy())
