@@ -120,6 +120,7 @@ def test_relpose_consecutive_kitti06(data_dir, tmp_path, a, b):
     assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1  # measured 0.027 / 0.000 deg
     assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0  # measured 0.47 / 0.42 deg
     assert r["model"] == "essential" and r["inliers"] > 200
+    assert max(r["rotation_sigma_deg"]) < 0.01  # forward motion constrains all three axes (measured <= 0.003)
 
 
 def test_relpose_stereo_metric_step(data_dir, tmp_path):
@@ -152,6 +153,9 @@ def test_relpose_on_the_rectified_stereo_pair(data_dir):
     rotvec = np.degrees(tf.so3_log(r.T_b_a[:3, :3]))
     assert abs(rotvec[0]) < 0.1 and abs(rotvec[2]) < 0.1  # pitch and roll are observable and near zero
     assert abs(rotvec[1]) < 0.7  # the yaw follows the data's 0.57 deg signature (measured 0.58)
+    # the sideways baseline's weak axis is reported: yaw sigma 0.018 deg against 0.0025 about x and z
+    sx, sy, sz = r.rotation_sigma_deg
+    assert sy > 3 * max(sx, sz) and sy < 0.05
 
 
 def test_stereo_vo_stationary_euroc_does_not_drift(data_dir, tmp_path):

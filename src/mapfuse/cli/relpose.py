@@ -34,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
     np.set_printoptions(precision=6, suppress=True)
     print(f"model {d['model']}: {d['inliers']} inliers of {d['matches']} matches")
     print(f"rotation {d['rotation_deg']:.4f} deg, rotation vector [deg] {np.round(d['rotation_vector_deg'], 4).tolist()}")
+    if d["rotation_sigma_deg"] is not None:
+        print(f"rotation sigma about x, y, z [deg] {np.round(d['rotation_sigma_deg'], 4).tolist()} (first order)")
     print(f"translation direction {np.round(d['translation_direction'], 5).tolist()}")
     if res.metric:
         print(f"translation [m] {np.round(d['translation_m'], 4).tolist()} (|t| = {np.linalg.norm(d['translation_m']):.4f} m)")

@@ -15,7 +15,7 @@ from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import rectify_pair, sgbm_disparity
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.features import match_hamming, orb_bucketed, refine_matches_klt, to_gray
-from mapfuse.vo.twoview import relative_pose
+from mapfuse.vo.twoview import relative_pose, rotation_sigma_deg
 
 
 @dataclass
@@ -28,6 +28,7 @@ class RelPoseResult:
     matches: int
     inliers: int
     score_ratio_h: float
+    rotation_sigma_deg: np.ndarray | None = None  # first-order sigma about camera b's x, y, z (two-view)
 
     def to_dict(self) -> dict:
         R, t = self.T_b_a[:3, :3], self.T_b_a[:3, 3]
@@ -36,7 +37,8 @@ class RelPoseResult:
                 "rotation_vector_deg": np.degrees(tf.so3_log(R)).tolist(),
                 "translation_direction": (t / n if n > 0 else t).tolist(),
                 "translation_m": t.tolist() if self.metric else None, "metric": self.metric, "model": self.model,
-                "matches": self.matches, "inliers": self.inliers, "score_ratio_h": self.score_ratio_h}
+                "matches": self.matches, "inliers": self.inliers, "score_ratio_h": self.score_ratio_h,
+                "rotation_sigma_deg": None if self.rotation_sigma_deg is None else self.rotation_sigma_deg.tolist()}
 
 
 def _check(img_a: np.ndarray, img_b: np.ndarray, calib: StereoCalibration) -> None:
@@ -77,7 +79,9 @@ def relpose_pair(img_a: np.ndarray, img_b: np.ndarray, calib: StereoCalibration,
         raise RegistrationError(f"only {len(ua)} feature matches between the images; need {cfg.two_view.min_inliers}")
     ua, ub = _undistort_pts(ua, calib), _undistort_pts(ub, calib)
     tv = relative_pose(ua, ub, calib.left.K, cfg.two_view, cfg.triangulation)
-    return RelPoseResult(tv.T_b_a, False, tv.model, n_matches, tv.inlier_count, tv.score_ratio_h)
+    sigma = rotation_sigma_deg(calib.left.K, tv.T_b_a, ua[tv.inliers], ub[tv.inliers]) \
+        if tv.model == "essential" else None
+    return RelPoseResult(tv.T_b_a, False, tv.model, n_matches, tv.inlier_count, tv.score_ratio_h, sigma)
 
 
 def relpose_stereo(left_a: np.ndarray, right_a: np.ndarray, img_b: np.ndarray, calib: StereoCalibration,

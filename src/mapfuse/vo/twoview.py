@@ -165,3 +165,43 @@ def refine_two_view(K: np.ndarray, T_b_a: np.ndarray, a: np.ndarray, b: np.ndarr
         return T_b_a
     T[:3, 3] /= nt
     return T
+
+
+def sampson_residuals(K: np.ndarray, T_b_a: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Signed Sampson distances [px] of the correspondences to the epipolar geometry of T_b_a."""
+    t = T_b_a[:3, 3]
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ T_b_a[:3, :3]
+    Kinv = np.linalg.inv(K)
+    F = Kinv.T @ E @ Kinv
+    ah, bh = np.column_stack([a, np.ones(len(a))]), np.column_stack([b, np.ones(len(b))])
+    Fa, Ftb = ah @ F.T, bh @ F
+    return np.sum(bh * Fa, axis=1) / np.sqrt(Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2)
+
+
+def rotation_sigma_deg(K: np.ndarray, T_b_a: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """First-order standard deviation [deg] of the rotation about camera b's x, y, z axes, from the Sampson
+    residuals of the inliers over the 5 degrees of freedom (rotation, translation direction). A sideways
+    baseline shows here: its yaw is several times less constrained than the other two axes."""
+    from mapfuse import transforms as tf
+
+    if len(a) < 6:
+        return np.full(3, np.nan)
+    t = T_b_a[:3, 3] / np.linalg.norm(T_b_a[:3, 3])
+    tangent = np.linalg.svd(t.reshape(1, 3))[2][1:]  # two directions orthogonal to t
+
+    def moved(x):
+        T = np.eye(4)
+        T[:3, :3] = tf.so3_exp(x[:3]) @ T_b_a[:3, :3]
+        tn = t + tangent.T @ x[3:]
+        T[:3, 3] = tn / np.linalg.norm(tn)
+        return T
+
+    r0 = sampson_residuals(K, T_b_a, a, b)
+    h = 1e-6
+    J = np.column_stack([(sampson_residuals(K, moved(np.eye(5)[k] * h), a, b) - r0) / h for k in range(5)])
+    s2 = float(np.sum(r0 ** 2) / (len(r0) - 5))
+    try:
+        cov = s2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return np.full(3, np.inf)
+    return np.degrees(np.sqrt(np.clip(np.diag(cov)[:3], 0, None)))
