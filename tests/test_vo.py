@@ -78,6 +78,25 @@ def test_mono_outputs(mono_runs):
     assert all(t > 0 for t in pf["time_s"])
     assert "mapfuse vo report" in (vo / "report.html").read_text()
     assert not [p for p in vo.iterdir() if p.name.startswith(".")]  # no temporary left behind
+    from mapfuse.io.outputs import verify_manifest
+
+    assert {f["name"] for f in verify_manifest(vo)["files"]} >= {"trajectory.tum", "map.ply", "metrics.json"}
+
+
+def test_vo_output_set_refuses_an_earlier_run_unless_overwrite(mono_runs, capsys):
+    """The VO folder is a mapfuse output set: a second run into it is refused (nothing changes) unless
+    --overwrite, which replaces the whole set."""
+    d, root = mono_runs[1]
+    vo = root / "vo"
+    before = (vo / "trajectory.tum").read_bytes()
+    args = ["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--max-frames", "12", "-o", str(vo)]
+    assert main(args) == InputError.exit_code
+    assert "pass --overwrite" in capsys.readouterr().err and (vo / "trajectory.tum").read_bytes() == before
+    assert main(args + ["--overwrite"]) == 0
+    assert len(read_trajectory(vo / "trajectory.tum")) == 12
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]  # no temporary beside it either
+    assert main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "-o", str(d)]) == InputError.exit_code
+    assert "holds the input" in capsys.readouterr().err
 
 
 def _rel_gt(gt, a, b):
@@ -98,9 +117,10 @@ def test_relpose_consecutive_kitti06(data_dir, tmp_path, a, b):
                  "--calib", str(d / "KITTI04-12.yaml"), "-o", str(out)]) == 0
     r = json.loads(out.read_text())
     T, T_gt = np.array(r["T_b_a"]), _rel_gt(gt, a, b)
-    assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1
-    assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0
+    assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1  # measured 0.027 / 0.000 deg
+    assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0  # measured 0.47 / 0.42 deg
     assert r["model"] == "essential" and r["inliers"] > 200
+    assert max(r["rotation_sigma_deg"]) < 0.01  # forward motion constrains all three axes (measured <= 0.003)
 
 
 def test_relpose_stereo_metric_step(data_dir, tmp_path):
@@ -112,15 +132,17 @@ def test_relpose_stereo_metric_step(data_dir, tmp_path):
     r = json.loads(out.read_text())
     T, T_gt = np.array(r["T_b_a"]), _rel_gt(gt, 12, 13)
     assert r["metric"]
-    assert abs(np.linalg.norm(T[:3, 3]) / np.linalg.norm(T_gt[:3, 3]) - 1) < 0.02  # measured 1.1 %
+    assert abs(np.linalg.norm(T[:3, 3]) / np.linalg.norm(T_gt[:3, 3]) - 1) < 0.02  # measured 1.2 %
     assert tf.rotation_error_deg(T[:3, :3], T_gt[:3, :3]) < 0.1
     assert _direction_error_deg(T[:3, 3], T_gt[:3, 3]) < 3.0
 
 
 def test_relpose_on_the_rectified_stereo_pair(data_dir):
     """Left vs right image of frame 12: ground truth R = I, t along -x. The direction is within 3 deg;
-    the rotation is NOT within the issue's 0.1 deg: a yaw of ~0.48 deg fits the matches better than the
-    identity (Sampson RMS 0.41 vs 0.51 px) - with a purely sideways baseline yaw and depth trade off."""
+    the rotation is NOT within the issue's 0.1 deg: the sub-pixel matches of this pair carry a vertical
+    disparity dy ~ theta * x * y / f (a yaw signature; a fit with theta = 0.57 deg takes their RMS dy from
+    0.55 to 0.21 px, bench/relpose_stereo_pair.py), which every estimator (RANSAC, MAGSAC, LMedS, two-view
+    BA) follows: the rectified pixels, not the estimator, disagree with the identity here."""
     from mapfuse.vo.images import load_calibration, read_image
     from mapfuse.vo.relpose import relpose_pair
 
@@ -128,7 +150,12 @@ def test_relpose_on_the_rectified_stereo_pair(data_dir):
     calib = load_calibration(d / "KITTI04-12.yaml")
     r = relpose_pair(read_image(d / "kitti06-12.png"), read_image(d / "kitti06-12-R.png"), calib)
     assert _direction_error_deg(r.T_b_a[:3, 3], calib.T_right_left[:3, 3]) < 3.0
-    assert tf.rotation_error_deg(r.T_b_a[:3, :3], np.eye(3)) < 0.6
+    rotvec = np.degrees(tf.so3_log(r.T_b_a[:3, :3]))
+    assert abs(rotvec[0]) < 0.1 and abs(rotvec[2]) < 0.1  # pitch and roll are observable and near zero
+    assert abs(rotvec[1]) < 0.7  # the yaw follows the data's 0.57 deg signature (measured 0.58)
+    # the sideways baseline's weak axis is reported: yaw sigma 0.018 deg against 0.0025 about x and z
+    sx, sy, sz = r.rotation_sigma_deg
+    assert sy > 3 * max(sx, sz) and sy < 0.05
 
 
 def test_stereo_vo_stationary_euroc_does_not_drift(data_dir, tmp_path):
@@ -258,4 +285,25 @@ def test_vo_config_round_trip_and_unknown_key(data_dir, tmp_path, capsys):
     (tmp_path / "bad.yaml").write_text("keyframes:\n  max_gapp: 3\n")
     rc = main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "bad.yaml"),
                "-o", str(tmp_path / "o2")])
-    assert rc == 2 and "unknown KeyframeConfig key 'max_gapp'" in capsys.readouterr().err
+    assert rc == 2 and "bad.yaml: unknown key 'max_gapp'" in capsys.readouterr().err
+    (tmp_path / "bad2.yaml").write_text("keyframes:\n  max_gap: 0\n")
+    rc = main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "bad2.yaml"),
+               "-o", str(tmp_path / "o2")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "vo.keyframes.max_gap: Input should be greater than or equal to 1" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "o2").exists()
+
+
+def test_vo_settings_from_the_whole_config_tree(data_dir, tmp_path, capsys):
+    """One schema, one loader: `mapfuse defaults` (the whole tree) works as a `mapfuse vo --config` file."""
+    import yaml
+
+    assert main(["defaults"]) == 0
+    tree = yaml.safe_load(capsys.readouterr().out)
+    tree["vo"]["features"]["max_features"] = 700
+    (tmp_path / "all.yaml").write_text(yaml.safe_dump(tree))
+    d = data_dir / KITTI_MONO.format(1)
+    out = tmp_path / "o"
+    assert main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "all.yaml"),
+                 "--max-frames", "6", "-o", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["vo"]["features"]["max_features"] == 700
