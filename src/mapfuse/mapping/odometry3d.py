@@ -1,0 +1,268 @@
+"""3D LiDAR / depth odometry: scan-to-local-map registration (KISS-ICP's pipeline, FGICP by default).
+
+Per scan: deskew with the last motion, crop to the sensor's range, downsample, predict the pose
+(constant velocity, or an odometry prior's increment when one is given), register the scan against
+the voxel-hashed local map with mapfuse's registration inside an adaptive correspondence threshold
+(3 sigma of the prediction's past errors), and at keyframes add the scan to the map and forget the far
+voxels. A failed or degenerate registration is never accepted: the prediction stands in with a large
+covariance and the event is counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapfuse import transforms as tf
+from mapfuse.cloud import PointCloud
+from mapfuse.errors import InputError, MapfuseError
+from mapfuse.geometry.voxel import voxel_downsample
+from mapfuse.mapping.config3d import Odometry3DConfig
+from mapfuse.mapping.deskew import deskew, normalized_stamps
+from mapfuse.mapping.local_map import VoxelHashMap
+from mapfuse.registration import FineConfig, PreparedCloud, register, register_coarse_to_fine
+
+log = logging.getLogger(__name__)
+
+METHODS_3D = ("fgicp", "gicp", "p2plane")
+GLOBAL_MODES = ("never", "on_failure", "always")
+MIN_SCAN_POINTS = 50
+
+
+@dataclass
+class Odometry3DResult:
+    poses: np.ndarray  # (N, 4, 4) T_world_sensor, one per input scan
+    covariances: np.ndarray  # (N, 6, 6) right-perturbation (body frame), order rx ry rz tx ty tz
+    keyframes: np.ndarray  # indices of the scans that entered the map
+    keyframe_points: dict[int, np.ndarray]  # keyframe index -> its scan in the sensor frame (map voxel)
+    times_s: np.ndarray  # per-scan wall time
+    events: dict = field(default_factory=dict)
+    max_map_points: int = 0
+    voxel_size: float = 0.0
+    max_range: float = 0.0
+    thresholds: np.ndarray | None = None  # the correspondence threshold each scan used
+
+
+class AdaptiveThreshold:
+    """KISS-ICP: the correspondence distance is 3 sigma of how far the prediction has been off."""
+
+    def __init__(self, initial: float, minimum: float, maximum: float, min_motion: float, max_range: float):
+        self.initial, self.minimum, self.maximum = initial, minimum, maximum
+        self.min_motion, self.max_range = min_motion, max_range
+        self.sse, self.n = 0.0, 0
+
+    def update(self, correction: np.ndarray, motion: np.ndarray) -> None:
+        if np.linalg.norm(motion[:3, 3]) < self.min_motion and _angle(motion) * self.max_range < self.min_motion:
+            return
+        err = 2.0 * self.max_range * np.sin(_angle(correction) / 2.0) + np.linalg.norm(correction[:3, 3])
+        self.sse += err * err
+        self.n += 1
+
+    @property
+    def value(self) -> float:
+        if self.n == 0:
+            return self.initial
+        return float(np.clip(3.0 * np.sqrt(self.sse / self.n), self.minimum, self.maximum))
+
+
+def _angle(T: np.ndarray) -> float:
+    return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def _body_covariance(result, T_world_sensor: np.ndarray) -> np.ndarray:
+    """The registration's covariance (left, world axes, about a point) as a right perturbation of the pose."""
+    cov = result.covariance_at(T_world_sensor[:3, 3])[:6, :6]
+    B = np.zeros((6, 6))
+    B[:3, :3] = B[3:, 3:] = T_world_sensor[:3, :3].T
+    return B @ cov @ B.T
+
+
+def _failed_covariance(cfg: Odometry3DConfig) -> np.ndarray:
+    r, t = np.deg2rad(cfg.failed_sigma_deg) ** 2, cfg.failed_sigma_m ** 2
+    return np.diag([r, r, r, t, t, t])
+
+
+def check_config(cfg: Odometry3DConfig) -> None:
+    if cfg.method not in METHODS_3D:
+        raise InputError(f"odometry3d.method: unknown {cfg.method!r}; use one of {', '.join(METHODS_3D)}")
+    if cfg.global_registration not in GLOBAL_MODES:
+        raise InputError(f"odometry3d.global_registration: unknown {cfg.global_registration!r}; "
+                         f"use one of {', '.join(GLOBAL_MODES)}")
+    for name in ("voxel_size", "max_range", "keyframe_distance", "initial_threshold"):
+        v = getattr(cfg, name)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise InputError(f"odometry3d.{name} must be a positive number, got {v!r}")
+
+
+class Odometry3D:
+    """Scan-to-map odometry, fed one scan at a time (memory is the local map and the keyframe scans)."""
+
+    def __init__(self, cfg: Odometry3DConfig | None = None):
+        self.cfg = cfg or Odometry3DConfig()
+        check_config(self.cfg)
+        self.poses: list[np.ndarray] = []
+        self.covs: list[np.ndarray] = []
+        self.keyframes: list[int] = []
+        self.keyframe_points: dict[int, np.ndarray] = {}
+        self.times: list[float] = []
+        self.thresholds: list[float] = []
+        self.events = {"global_registrations": 0, "global_untrusted": 0, "registration_failed": 0, "degenerate": 0, "low_fitness": 0, "not_converged": 0,
+                       "skipped_scans": 0, "deskewed_scans": 0}
+        self.max_map_points = 0
+        self.map: VoxelHashMap | None = None
+        self._target: PreparedCloud | None = None
+        self._last_kf = np.eye(4)
+        self.delta = np.eye(4)
+        self.threshold: AdaptiveThreshold | None = None
+
+    # ------------------------------------------------------------ set-up from the first scan
+    def _init(self, pts: np.ndarray) -> None:
+        cfg = self.cfg
+        r = np.linalg.norm(pts, axis=1)
+        self.max_range = float(cfg.max_range or np.percentile(r, 99))
+        if self.max_range <= 0:
+            raise InputError("the first scan has all its points at the sensor origin")
+        self.voxel = float(cfg.voxel_size or self.max_range / 100.0)
+        self.kf_distance = float(cfg.keyframe_distance or self.voxel)
+        self.map = VoxelHashMap(3, self.voxel, cfg.max_points_per_voxel, cfg.map_radius_factor * self.max_range)
+        self.threshold = AdaptiveThreshold(float(cfg.initial_threshold or 2.0 * self.voxel),
+                                           cfg.min_threshold_factor * self.voxel, cfg.max_threshold_factor * self.voxel,
+                                           float(cfg.min_motion_for_threshold or 0.1 * self.voxel), self.max_range)
+
+    def _crop(self, pts: np.ndarray) -> np.ndarray:
+        r = np.linalg.norm(pts, axis=1)
+        return pts[(r >= self.cfg.min_range) & (r <= self.max_range)]
+
+    def _fine_config(self, thr: float) -> FineConfig:
+        cfg = self.cfg
+        return FineConfig(method=cfg.method, max_correspondence_distance=thr, voxel_size=0.0, kernel="none",
+                          max_iterations=cfg.max_iterations, k_neighbors=cfg.k_neighbors,
+                          translation_tolerance=1e-3 * self.voxel, num_threads=cfg.num_threads)
+
+    # ------------------------------------------------------------ one scan
+    def skip(self, prior_increment: np.ndarray | None = None) -> None:
+        """A scan that could not be read stands at the prediction (one pose per input scan)."""
+        t0 = time.perf_counter()
+        if not self.poses:
+            raise InputError("the first scan of the sequence is unusable")
+        inc = self.delta if prior_increment is None else prior_increment
+        self.poses.append(self.poses[-1] @ inc)
+        self.covs.append(_failed_covariance(self.cfg))
+        self.thresholds.append(self.threshold.value)
+        self.events["skipped_scans"] += 1
+        self.times.append(time.perf_counter() - t0)
+
+    def add(self, cloud: PointCloud | np.ndarray, prior_increment: np.ndarray | None = None) -> np.ndarray:
+        """Register one scan (sensor frame); ``prior_increment`` (T_prev_current) replaces constant velocity."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        pts = cloud.points if isinstance(cloud, PointCloud) else np.asarray(cloud, float)
+        stamps_raw = cloud.timestamps if isinstance(cloud, PointCloud) else None
+        if self.map is None:
+            self._init(pts)
+        inc = self.delta if prior_increment is None else prior_increment
+        s = normalized_stamps(pts, stamps_raw, cfg.deskew)
+        if s is not None and self.poses:
+            pts = deskew(pts, s, inc)
+            self.events["deskewed_scans"] += 1
+        pts = self._crop(pts)
+        if len(pts) < MIN_SCAN_POINTS:
+            raise InputError(f"scan has {len(pts)} points within range {cfg.min_range}..{self.max_range:.3g} m "
+                             f"(need {MIN_SCAN_POINTS})")
+        map_pts = voxel_downsample(pts, cfg.map_voxel_factor * self.voxel)
+        if not self.poses:  # the first scan defines the map frame
+            pose, cov = np.eye(4), np.diag([1e-8] * 3 + [1e-8] * 3)
+        else:
+            pred = self.poses[-1] @ inc
+            thr = self.threshold.value
+            pose, cov = self._register(pts, pred, thr)
+            self.threshold.update(tf.invert(pred) @ pose, tf.invert(self.poses[-1]) @ pose)
+        self.thresholds.append(self.threshold.value)
+        i = len(self.poses)
+        if self.poses:
+            self.delta = tf.invert(self.poses[-1]) @ pose
+        self.poses.append(pose)
+        self.covs.append(cov)
+        rel = tf.invert(self._last_kf) @ pose
+        if not self.keyframes or np.linalg.norm(rel[:3, 3]) >= self.kf_distance or \
+                np.degrees(_angle(rel)) >= cfg.keyframe_angle_deg:
+            self._insert(i, map_pts, pose)
+        self.times.append(time.perf_counter() - t0)
+        return pose
+
+    def _register(self, pts: np.ndarray, pred: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.cfg
+        if cfg.global_registration == "always":
+            found = self._register_global(pts, pred)
+            if found is not None:
+                return found
+        pose, cov, ok = self._register_local(pts, pred, thr)
+        if not ok and cfg.global_registration == "on_failure":
+            found = self._register_global(pts, pred)
+            if found is not None:
+                return found
+        return pose, cov
+
+    def _register_global(self, pts: np.ndarray, pred: np.ndarray):
+        """Coarse-to-fine against the local map, the prediction one more start; None unless trusted."""
+        cfg = self.cfg
+        self.events["global_registrations"] += 1
+        src = voxel_downsample(pts, cfg.map_voxel_factor * self.voxel)
+        try:
+            r = register_coarse_to_fine(src, self.map.points, init=pred, with_scale=False,
+                                        fine_config=FineConfig(method=cfg.method, num_threads=cfg.num_threads))
+        except MapfuseError as exc:
+            log.info("scan %d: global registration failed (%s)", len(self.poses), exc)
+            self.events["global_untrusted"] += 1
+            return None
+        if not r.trustworthy:
+            self.events["global_untrusted"] += 1
+            return None
+        return r.T_target_source, _body_covariance(r.fine_result, r.T_target_source)
+
+    def _register_local(self, pts: np.ndarray, pred: np.ndarray, thr: float):
+        cfg = self.cfg
+        src = PreparedCloud.prepare(pts, cfg.source_voxel_factor * self.voxel, k_neighbors=cfg.k_neighbors,
+                                    num_threads=cfg.num_threads)
+        try:
+            if len(src) < max(cfg.k_neighbors, MIN_SCAN_POINTS // 5):
+                raise InputError(f"{len(src)} points after downsampling")
+            r = register(src, self._target, init=pred, config=self._fine_config(thr))
+        except MapfuseError as exc:
+            log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
+            self.events["registration_failed"] += 1
+            return pred, _failed_covariance(cfg), False
+        if r.degenerate:
+            self.events["degenerate"] += 1
+            return pred, _failed_covariance(cfg), False
+        if r.fitness < cfg.min_fitness:
+            self.events["low_fitness"] += 1
+            return pred, _failed_covariance(cfg), False
+        if not r.converged:
+            self.events["not_converged"] += 1
+        return r.T_target_source, _body_covariance(r, r.T_target_source), True
+
+    def _insert(self, i: int, map_pts: np.ndarray, pose: np.ndarray) -> None:
+        self.keyframes.append(i)
+        self.keyframe_points[i] = map_pts
+        self._last_kf = pose
+        w = self.cfg.window_keyframes
+        if w > 0:  # a sliding window: the map is made again from the last w keyframes
+            self.map = VoxelHashMap(3, self.voxel, self.cfg.max_points_per_voxel, self.map.max_distance)
+            for k in self.keyframes[-w:][::-1]:  # newest first: a full voxel keeps the newest points
+                self.map.add(tf.apply(self.poses[k], self.keyframe_points[k]))
+        else:
+            self.map.add(tf.apply(pose, map_pts))
+        self.map.forget_far(pose[:3, 3])
+        self.max_map_points = max(self.max_map_points, len(self.map))
+        self._target = PreparedCloud(self.map.points, k_neighbors=self.cfg.k_neighbors,
+                                     num_threads=self.cfg.num_threads)
+
+    def result(self) -> Odometry3DResult:
+        return Odometry3DResult(np.array(self.poses), np.array(self.covs), np.array(self.keyframes, int),
+                                self.keyframe_points, np.array(self.times), dict(self.events), self.max_map_points,
+                                getattr(self, "voxel", 0.0), getattr(self, "max_range", 0.0),
+                                np.array(self.thresholds))
