@@ -1,9 +1,16 @@
-"""`mapfuse map SCANS -o OUT`: build a trajectory and a map from a sequence of scans (a CARMEN 2D laser log).
+"""`mapfuse map SCANS -o OUT`: build a trajectory and a map from a sequence of scans.
+
+SCANS is a CARMEN 2D laser log, a folder or glob of 3D clouds (KITTI .bin, PCD, PLY, LAS/LAZ, NPY; name
+order; stamps from times.txt / --times or numeric names), or an RGB-D folder (depth/ + rgb/ or color/,
+TUM associations.txt optional; needs --intrinsics and --depth-scale).
 
 Examples:
   mapfuse map ../shared/data/laser2d_radish_freiburg_slam_eval/aces.clf.bz2 -o out/aces \\
       --relations ../shared/data/laser2d_radish_freiburg_slam_eval/aces.relations
   mapfuse map intel.clf.bz2 -o out/intel --no-loops --max-scans 2000
+  mapfuse map 'kitti/00/velodyne/*.bin' -o out/kitti00 --times kitti/00/times.txt
+  mapfuse map ../shared/data/rgbd_5frames_slambook2 -o out/rgbd --intrinsics 518 519 325.5 253.5 \\
+      --depth-scale 1000
 """
 
 from __future__ import annotations
@@ -20,7 +27,8 @@ LOG_SUFFIXES = (".clf", ".log", ".carmen")
 def add_parser(sub) -> None:
     p = sub.add_parser("map", help="odometry, loop closure and pose-graph optimisation over a scan sequence",
                        description=__doc__)
-    p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2)")
+    p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D clouds, "
+                   "or an RGB-D folder")
     p.add_argument("-o", "--output", required=True, help="results folder")
     p.add_argument("--config", help="YAML with MapConfig keys (odometry2d, loops2d, posegraph, map_voxel)")
     p.add_argument("--no-loops", action="store_true", help="odometry only")
@@ -29,6 +37,14 @@ def add_parser(sub) -> None:
     p.add_argument("--ground-truth", help="reference trajectory (TUM/KITTI/EuRoC): report ATE")
     p.add_argument("--map-format", choices=("ply", "las", "laz", "pcd"), default="ply", help="format of OUTPUT/map.*")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("3D scans and RGB-D frames")
+    g.add_argument("--times", help="one stamp per scan (KITTI times.txt); default: times.txt in the folder, "
+                   "numeric file names, else the index")
+    g.add_argument("--method", choices=("fgicp", "gicp", "p2plane"), help="odometry registration (config: fgicp)")
+    g.add_argument("--odometry-prior", help="a trajectory (TUM/KITTI/EuRoC) with one pose per scan whose increments "
+                   "replace the constant-velocity prediction")
+    g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
+    g.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
     p.add_argument("--lod", action="store_true", help="also write OUTPUT/viewer: the map's octree and web page with "
                    "the optimised and odometry trajectories (`mapfuse view OUTPUT/viewer/lod`)")
@@ -47,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.io.outputs import OutputSet
     from mapfuse.mapping.config import MapConfig, from_dict, to_dict
 
-    inputs = [args.scans, args.config, args.relations, args.ground_truth]
+    inputs = [args.scans, args.config, args.relations, args.ground_truth, getattr(args, "times", None),
+              getattr(args, "odometry_prior", None)]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     cfg = from_dict(MapConfig, load_yaml(args.config))
     if args.no_loops:
@@ -56,8 +73,12 @@ def run(args: argparse.Namespace) -> int:
     if not _is_log(src):
         if not src.exists() and not any(ch in args.scans for ch in "*?["):
             raise InputError(f"{src}: no such file or folder")
-        raise InputError(f"{src}: `mapfuse map` reads CARMEN laser logs (.clf[.gz|.bz2]) in this version; "
-                         "3D cloud sequences are not supported yet")
+        if src.is_file():
+            raise InputError(f"{src}: a single file is neither a CARMEN log (.clf[.gz|.bz2]) nor a sequence; "
+                             "give a folder or a glob of clouds")
+        from mapfuse.cli.map3d import run_3d
+
+        return run_3d(args, cfg, inputs)
     from mapfuse.mapping.mapper2d import map_laser_log
     from mapfuse.mapping.outputs import write_results_2d
     from mapfuse.mapping.sequences import read_carmen

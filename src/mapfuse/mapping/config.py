@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 
 from mapfuse.errors import InputError
+from mapfuse.mapping.config3d import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig
 from mapfuse.mapping.planar_icp import PlanarICPConfig
 
 
@@ -84,6 +85,12 @@ class MapConfig:
     loops2d: Loop2DConfig = field(default_factory=Loop2DConfig)
     posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     map_voxel: float = 0.05  # m, voxel of the written map
+    # 3D scan sequences (mapping/config3d.py); map_voxel3d None: the odometry's voxel
+    odometry3d: Odometry3DConfig = field(default_factory=Odometry3DConfig)
+    loops3d: Loop3DConfig = field(default_factory=Loop3DConfig)
+    rgbd: RGBDConfig = field(default_factory=RGBDConfig)
+    posegraph3d: PoseGraph3DConfig = field(default_factory=PoseGraph3DConfig)
+    map_voxel3d: float | None = None
 
 
 def to_dict(cfg) -> dict:

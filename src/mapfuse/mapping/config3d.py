@@ -31,7 +31,9 @@ class Odometry3DConfig:
     failed_sigma_deg: float = 5.0  # ... and this in rotation
     # global registration (features, no guess) against the local map: "always" for sequences whose
     # steps exceed what a local ICP pulls in (a turntable turned by 45-90 deg), "on_failure" to recover
-    global_registration: str = "never"  # never | on_failure | always
+    global_registration: str = "on_failure"  # never | on_failure | always
+    global_max_iterations: int = 100  # its fine stage's; large steps of RGB-D frames converge slowly
+    sensor_at_origin: bool = True  # each scan's sensor sits at its frame origin: free-space checks apply
     deskew: str = "auto"  # auto (per-point stamps when the scan has them) | azimuth (from the beam angle) | none
     num_threads: int = 2
 
@@ -56,7 +58,7 @@ class Loop3DConfig:
     max_candidates: int = 3  # verified per query
     # verification by registration (the trust checks)
     min_fitness: float = 0.5
-    max_rmse_factor: float = 0.5  # inlier RMSE <= factor x voxel
+    max_rmse_factor: float = 0.65  # inlier RMSE <= factor x voxel (voxel centroids: ~0.5 when aligned)
     correspondence_factor: float = 2.0  # final matching distance = factor x voxel
     coarse_factor: float = 6.0  # a first pass at factor x voxel pulls the estimate in
     free_space: bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
@@ -64,8 +66,8 @@ class Loop3DConfig:
     robust_kernel: str = "cauchy"
     robust_scale: float = 1.0
     covariance_inflation: float = 4.0
-    sigma_floor_m: float = 0.01
-    sigma_floor_deg: float = 0.1
+    sigma_floor_m: float = 0.002  # the odometry edges' floors: a loop is one registration, like an odometry step
+    sigma_floor_deg: float = 0.05
 
 
 @dataclass

@@ -23,7 +23,7 @@ from mapfuse.geometry.voxel import voxel_downsample
 from mapfuse.mapping.config3d import Odometry3DConfig
 from mapfuse.mapping.deskew import deskew, normalized_stamps
 from mapfuse.mapping.local_map import VoxelHashMap
-from mapfuse.registration import FineConfig, PreparedCloud, register, register_coarse_to_fine
+from mapfuse.registration import FineConfig, GlobalConfig, PreparedCloud, register, register_coarse_to_fine
 
 log = logging.getLogger(__name__)
 
@@ -210,10 +210,16 @@ class Odometry3D:
         """Coarse-to-fine against the local map, the prediction one more start; None unless trusted."""
         cfg = self.cfg
         self.events["global_registrations"] += 1
-        src = voxel_downsample(pts, cfg.map_voxel_factor * self.voxel)
+        src = voxel_downsample(pts, self.voxel)  # the global stage's features need no finer cloud
+        gcfg = GlobalConfig(num_threads=cfg.num_threads)
+        if cfg.sensor_at_origin:  # the map's sensor: the last keyframe's (the nearest view of the map)
+            gcfg = GlobalConfig(num_threads=cfg.num_threads, source_viewpoint=(0.0, 0.0, 0.0),
+                                target_viewpoint=tuple(float(x) for x in self._last_kf[:3, 3]))
         try:
-            r = register_coarse_to_fine(src, self.map.points, init=pred, with_scale=False,
-                                        fine_config=FineConfig(method=cfg.method, num_threads=cfg.num_threads))
+            r = register_coarse_to_fine(src, voxel_downsample(self.map.points, self.voxel), init=pred, with_scale=False,
+                                        global_config=gcfg,
+                                        fine_config=FineConfig(method=cfg.method, num_threads=cfg.num_threads,
+                                                               max_iterations=cfg.global_max_iterations))
         except MapfuseError as exc:
             log.info("scan %d: global registration failed (%s)", len(self.poses), exc)
             self.events["global_untrusted"] += 1

@@ -1,0 +1,97 @@
+"""The 3D branch of `mapfuse map`: folders / globs of clouds and RGB-D folders (see cli/map_.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from mapfuse.cli.common import status
+from mapfuse.errors import InputError
+
+
+def _sequence(args, cfg):
+    from mapfuse.mapping.rgbd import is_rgbd_folder, rgbd_sequence
+    from mapfuse.mapping.scans3d import scan_sequence
+
+    src = Path(args.scans)
+    if is_rgbd_folder(src):
+        if args.intrinsics:
+            cfg.rgbd.fx, cfg.rgbd.fy, cfg.rgbd.cx, cfg.rgbd.cy = args.intrinsics
+        if args.depth_scale is not None:
+            cfg.rgbd.depth_scale = args.depth_scale
+        if args.times:
+            raise InputError("--times is for cloud sequences; RGB-D stamps come from associations.txt or the names")
+        return rgbd_sequence(src, cfg.rgbd), "RGB-D frames"
+    if args.intrinsics or args.depth_scale is not None:
+        raise InputError(f"{src}: --intrinsics / --depth-scale need an RGB-D folder (depth/ with images)")
+    return scan_sequence(args.scans, args.times), "clouds"
+
+
+def _prior(path: str, stamps: np.ndarray) -> np.ndarray:
+    from mapfuse.io import read_trajectory
+
+    traj = read_trajectory(path)
+    if len(traj) == len(stamps):
+        return traj.poses
+    raise InputError(f"{path}: {len(traj)} poses for {len(stamps)} scans (the prior needs one pose per scan)")
+
+
+def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
+    from tqdm import tqdm
+
+    from mapfuse.io.outputs import OutputSet
+    from mapfuse.mapping.config import to_dict
+    from mapfuse.mapping.mapper3d import map_scans
+    from mapfuse.mapping.outputs3d import write_results_3d
+
+    if args.relations:
+        raise InputError("--relations is the Freiburg metric of 2D laser logs; use --ground-truth for 3D sequences")
+    if args.lod:
+        raise InputError("--lod is available for 2D laser logs only in this version")
+    if args.no_loops:
+        cfg.loops3d.enabled = False
+    if args.method:
+        cfg.odometry3d.method = args.method
+    seq, kind = _sequence(args, cfg)
+    if args.max_scans:
+        if args.max_scans < 2:
+            raise InputError("--max-scans must be at least 2")
+        seq = seq.subset(args.max_scans)
+    prior = _prior(args.odometry_prior, seq.stamps) if args.odometry_prior else None
+    status(f"{args.scans}: {len(seq)} {kind}, stamps from {seq.stamp_source}")
+    with tqdm(total=len(seq), desc="odometry", unit="scan", disable=args.no_progress or None) as bar:
+        result = map_scans(seq.clouds(), seq.stamps, cfg, prior, bar.update)
+    extra = {}
+    if args.ground_truth:
+        extra.update(errors_against(result, args.ground_truth))
+    voxel = float(cfg.map_voxel3d or result.odometry.voxel_size)
+    config = {"input": str(args.scans), "kind": kind, "stamps": seq.stamp_source, "max_scans": args.max_scans,
+              "odometry_prior": args.odometry_prior, **to_dict(cfg)}
+    with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
+        metrics = write_results_3d(tmp, result, config, voxel, args.map_format, extra)
+    t = metrics["time_per_scan"]
+    status(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
+           f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.1f} ms per scan (median)")
+    if "ate" in extra:
+        status(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (odometry only "
+               f"{extra['ate_odometry']['ate']['rmse_m']:.4f} m)")
+    status(f"wrote results to {args.output}")
+    return 0
+
+
+def errors_against(result, path: str) -> dict:
+    """ATE (SE(3)-aligned) and frame-to-frame RPE of the optimised and the odometry-only trajectories."""
+    from mapfuse.eval import ate
+    from mapfuse.eval.metrics import rpe
+    from mapfuse.io import read_trajectory
+    from mapfuse.trajectory import Trajectory
+
+    gt = read_trajectory(path)
+    out = {}
+    for key, poses in (("", result.poses), ("_odometry", result.odometry_poses)):
+        est = Trajectory(result.stamps, poses)
+        out["ate" + key] = ate(gt, est, align="se3").to_dict()
+        out["rpe" + key] = rpe(gt, est, 1, "frames")
+    return out

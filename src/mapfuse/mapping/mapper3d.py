@@ -1,0 +1,133 @@
+"""3D mapping of a scan sequence: odometry, loop search over the keyframes, pose-graph optimisation.
+
+The pose graph has one vertex per scan (the trajectory keeps one pose per input scan), odometry edges
+between consecutive scans weighted by their registration covariances, and robust loop edges between
+verified keyframe pairs; Levenberg-Marquardt (gtsam) optimises it and the map is rebuilt from the
+optimised keyframe poses.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from mapfuse import transforms as tf
+from mapfuse.cloud import PointCloud
+from mapfuse.errors import InputError
+from mapfuse.filters.grid import voxel_grid
+from mapfuse.mapping.config import MapConfig
+from mapfuse.mapping.loops3d import LoopCheck3D, LoopDetector3D, path_travel
+from mapfuse.mapping.odometry3d import Odometry3D, Odometry3DResult
+from mapfuse.mapping.posegraph import Edge, OptimizationResult, PoseGraph, optimize
+
+log = logging.getLogger(__name__)
+
+_G2O = np.r_[3, 4, 5, 0, 1, 2]  # (r, t) -> g2o's (t, r)
+
+
+@dataclass
+class Mapping3DResult:
+    stamps: np.ndarray
+    odometry_poses: np.ndarray  # (N, 4, 4) odometry only
+    poses: np.ndarray  # (N, 4, 4) after loop closure
+    odometry: Odometry3DResult
+    loops: list[LoopCheck3D]
+    graph: PoseGraph
+    optimization: OptimizationResult | None
+    timings_s: dict = field(default_factory=dict)
+    skipped: list[dict] = field(default_factory=list)  # scans that could not be used: index and why
+
+
+def _information(cov_rt: np.ndarray, floor_m: float, floor_rad: float) -> np.ndarray:
+    cov = 0.5 * (cov_rt + cov_rt.T) + np.diag([floor_rad ** 2] * 3 + [floor_m ** 2] * 3)
+    return np.linalg.inv(cov[np.ix_(_G2O, _G2O)])
+
+
+def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig) -> PoseGraph:
+    pg = cfg.posegraph3d
+    g = PoseGraph(3, {i: poses[i].copy() for i in range(len(poses))})
+    for i in range(1, len(poses)):
+        info = _information(covs[i], pg.odometry_sigma_floor_m, np.deg2rad(pg.odometry_sigma_floor_deg))
+        g.edges.append(Edge(i - 1, i, tf.invert(poses[i - 1]) @ poses[i], info))
+    return g
+
+
+def run_odometry(scans: Iterable[tuple[PointCloud | None, str | None]], cfg: MapConfig,
+                 prior: np.ndarray | None = None, progress: Callable[[int], None] | None = None):
+    """Feed the scans one by one; a scan given as (None, why) or refused is skipped and stands at the prediction."""
+    odo = Odometry3D(cfg.odometry3d)
+    skipped = []
+    for i, (cloud, why) in enumerate(scans):
+        inc = None if prior is None or i == 0 else tf.invert(prior[i - 1]) @ prior[i]
+        if cloud is not None:
+            try:
+                odo.add(cloud, inc)
+                why = None
+            except InputError as exc:
+                if i == 0:
+                    raise InputError(f"scan 0: {exc}") from None
+                why = str(exc)
+        if why is not None:
+            log.warning("scan %d skipped: %s", i, why)
+            skipped.append({"scan": i, "reason": why})
+            odo.skip(inc)
+        if progress:
+            progress(1)
+    return odo.result(), skipped
+
+
+def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> list[LoopCheck3D]:
+    lc = cfg.loops3d
+    det = LoopDetector3D(lc, odo.voxel_size, odo.max_range, cfg.odometry3d.num_threads)
+    est = odo.poses
+    dist, rot = path_travel(est)
+    kfs = odo.keyframes
+    checks: list[LoopCheck3D] = []
+    for qn, k in enumerate(kfs):
+        det.describe(int(k), odo.keyframe_points[int(k)])
+        old = kfs[:max(qn - lc.min_keyframe_gap + 1, 0)]
+        old = old[(dist[k] - dist[old] >= max(lc.min_travel, 1e-12)) | (rot[k] - rot[old] >= lc.min_rotation_travel_deg)]
+        if not len(old):
+            continue
+        for j, source, d, T0 in det.candidates(int(k), old, est, dist):
+            chk = det.verify(int(k), j, odo.keyframe_points[int(k)], odo.keyframe_points[j], T0, source, d,
+                             tf.invert(est[j]) @ est[k])
+            checks.append(chk)
+            if chk.accepted:
+                cov = np.array(chk.covariance) * lc.covariance_inflation
+                info = _information(cov, lc.sigma_floor_m, np.deg2rad(lc.sigma_floor_deg))
+                graph.edges.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.robust_kernel,
+                                        lc.robust_scale))
+    return checks
+
+
+def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.ndarray, cfg: MapConfig,
+              prior: np.ndarray | None = None, progress=None) -> Mapping3DResult:
+    t0 = time.perf_counter()
+    odo, skipped = run_odometry(scans, cfg, prior, progress)
+    if len(odo.poses) != len(stamps):
+        raise InputError(f"{len(odo.poses)} scans but {len(stamps)} stamps")
+    t1 = time.perf_counter()
+    graph = odometry_graph(odo.poses, odo.covariances, cfg)
+    loops = search_loops(odo, graph, cfg) if cfg.loops3d.enabled and len(odo.keyframes) > 2 else []
+    t2 = time.perf_counter()
+    opt, poses = None, odo.poses.copy()
+    if any(e.kind == "loop" for e in graph.edges):
+        pg = cfg.posegraph
+        opt = optimize(graph, "lm", pg.max_iterations, pg.relative_error_tol, pg.absolute_error_tol)
+        poses = np.array([opt.graph.poses[i] for i in range(len(poses))])
+    t3 = time.perf_counter()
+    return Mapping3DResult(np.asarray(stamps, float), odo.poses, poses, odo, loops,
+                           opt.graph if opt is not None else graph, opt,
+                           {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2}, skipped)
+
+
+def map_cloud_3d(result: Mapping3DResult, voxel: float) -> PointCloud:
+    """The keyframe scans placed by the final poses, voxelised."""
+    kp = result.odometry.keyframe_points
+    pts = np.vstack([tf.apply(result.poses[k], kp[int(k)]) for k in result.odometry.keyframes])
+    return voxel_grid(PointCloud(pts), voxel)
