@@ -210,8 +210,10 @@ def _read_ply(path: Path) -> PointCloud:
         if key in names:
             kwargs["labels"] = np.asarray(v[key], dtype=np.int64)
             break
-    if "timestamp" in names:
-        kwargs["timestamps"] = np.asarray(v["timestamp"], dtype=np.float64)
+    for key in ("timestamp", "time", "t"):  # per-point stamps (Ouster 't', Velodyne 'time'): deskewing uses them
+        if key in names:
+            kwargs["timestamps"] = np.asarray(v[key], dtype=np.float64)
+            break
     return PointCloud(pts, **kwargs)
 
 

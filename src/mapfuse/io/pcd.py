@@ -106,6 +106,10 @@ def read_pcd(path: Path) -> PointCloud:
         kwargs["colors"] = np.column_stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255]) / 255.0
     if "label" in names and arr["label"].ndim == 1:
         kwargs["labels"] = arr["label"].astype(np.int64)
+    for key in ("timestamp", "time", "t"):  # per-point stamps (Ouster 't', Velodyne 'time'): deskewing uses them
+        if key in names and arr[key].ndim == 1:
+            kwargs["timestamps"] = arr[key].astype(np.float64)
+            break
     for axis in "xyz":
         if arr[axis].ndim != 1:
             raise FileFormatError(f"{path}: PCD field {axis!r} must have COUNT 1")

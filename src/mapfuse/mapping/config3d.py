@@ -51,7 +51,7 @@ class Loop3DConfig:
     sc_sectors: int = 60
     sc_max_range: float | None = None  # m; None: the odometry's max range
     sc_ring_key_candidates: int = 10  # nearest ring keys whose full distance is computed
-    sc_max_distance: float = 0.35  # Scan Context distance for a candidate (Kim and Kim use 0.3-0.5)
+    sc_max_distance: float = 0.4  # Scan Context distance for a candidate (Kim and Kim use 0.3-0.5)
     proximity: bool = True  # also keyframes whose estimated position lies within the search radius
     search_radius: float | None = None  # m; None: 10 voxels
     drift_per_metre: float = 0.05

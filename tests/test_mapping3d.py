@@ -1,0 +1,199 @@
+"""3D mapping on real data: the bunny turntable loop, the slambook2 RGB-D frames, Scan Context loops on
+scans cut from the real outdoor LiDAR pair, and bad input through `mapfuse map`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mapfuse import transforms as tf
+from mapfuse.errors import InputError
+from mapfuse.mapping.config import MapConfig, from_dict
+from mapfuse.mapping.config3d import Loop3DConfig, Odometry3DConfig
+from mapfuse.mapping.deskew import deskew, normalized_stamps
+from mapfuse.mapping.loops3d import LoopDetector3D, path_travel
+from mapfuse.mapping.odometry3d import Odometry3D
+from mapfuse.mapping.scan_cuts import cut_scans, loop_path
+
+from conftest import bunny_pose
+
+BUNNY = ["bun000", "bun045", "bun090", "bun180", "bun270", "bun315"]
+SLAMBOOK_K = ["518", "519", "325.5", "253.5"]
+
+
+def _err(T_est, T_true):
+    E = tf.invert(T_true) @ T_est
+    return float(np.degrees(np.linalg.norm(tf.so3_log(E[:3, :3])))), float(np.linalg.norm(E[:3, 3]))
+
+
+def _run(argv):
+    from mapfuse.cli.main import main
+
+    return main(argv)
+
+
+@pytest.fixture(scope="module")
+def environment(lidar_pair):
+    """The outdoor LiDAR pair fused in the target frame: the real geometry scans are cut from."""
+    src, tgt, T = lidar_pair
+    return np.vstack([tgt.points, tf.apply(T, src.points)])
+
+
+@pytest.fixture(scope="module")
+def bunny_map(data_dir):
+    from mapfuse.io import read_cloud
+    from mapfuse.mapping.mapper3d import map_scans
+
+    d = data_dir / "stanford_bunny_scans/data"
+    gt = np.array([bunny_pose(data_dir, n + ".ply") for n in BUNNY])
+    # the turntable's nominal angles (the file names) about the vertical axis: an odometry prior that is
+    # off by up to 11 deg and 5 cm (bun045 is at 34 deg, shifted), which the registration must correct
+    prior = np.array([tf.make_transform(tf.euler_zyx_to_matrix(0, np.deg2rad(float(n[3:])), 0)) for n in BUNNY])
+    cfg = from_dict(MapConfig, {
+        "odometry3d": {"voxel_size": 0.003, "initial_threshold": 0.01, "global_registration": "always",
+                       "window_keyframes": 1, "sensor_at_origin": False},
+        "loops3d": {"up_axis": 1, "free_space": False, "sc_max_range": 0.12}})
+    res = map_scans(((read_cloud(d / f"{n}.ply"), None) for n in BUNNY), np.arange(6.0), cfg, prior)
+    return res, gt
+
+
+def test_bunny_loop_closure_beats_odometry(bunny_map):
+    res, gt = bunny_map
+    assert len(res.poses) == 6
+    accepted = [c for c in res.loops if c.accepted]
+    assert any({c.query, c.candidate} == {5, 0} for c in accepted)  # the turn closes bun315 -> bun000
+    for c in accepted:  # no false loop entered the graph
+        rot, trans = _err(np.array(c.relative_pose), tf.invert(gt[c.candidate]) @ gt[c.query])
+        assert rot < 0.5 and trans < 0.002
+    odo_rot, odo_t = _err(res.odometry_poses[-1], gt[-1])
+    lc_rot, lc_t = _err(res.poses[-1], gt[-1])
+    assert lc_rot < odo_rot and lc_t < odo_t
+    assert res.optimization.final_cost < res.optimization.initial_cost
+    for i in range(6):  # every scan registered within half a degree along the turn
+        assert _err(res.poses[i], gt[i])[0] < 0.6
+
+
+def test_rgbd_frames_against_reference_poses(data_dir, tmp_path):
+    d = data_dir / "rgbd_5frames_slambook2"
+    gt = tmp_path / "gt.tum"  # pose.txt is 'tx ty tz qx qy qz qw' per frame 1..5: as TUM with the frame number
+    gt.write_text("".join(f"{i} {line}\n" for i, line in enumerate(d.joinpath("pose.txt").read_text().split("\n"), 1)
+                          if line.strip()))
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("odometry3d:\n  global_registration: always\n")  # 0.2-0.7 m and up to 25 deg between frames
+    out = tmp_path / "out"
+    rc = _run(["map", str(d), "-o", str(out), "--intrinsics", *SLAMBOOK_K, "--depth-scale", "1000",
+               "--ground-truth", str(gt), "--config", str(cfg), "--no-progress"])
+    assert rc == 0
+    for name in ("trajectory.tum", "trajectory.kitti", "map.ply", "posegraph.g2o", "loops.json", "metrics.json",
+                 "report.html", "config.json"):
+        assert (out / name).is_file(), name
+    assert len([ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]) == 5
+    m = json.loads((out / "metrics.json").read_text())
+    # the reference itself is 5-13 cm uncertain in depth (its README)
+    assert m["ate"]["ate"]["rmse_m"] < 0.05
+    assert m["rpe"]["rotation"]["max_deg"] < 2.5
+    assert m["scans"] == 5 and m["events"]["global_untrusted"] == 0
+
+
+def test_scan_context_finds_a_revisit_on_cut_scans(environment):
+    # first lap: 16 scans on a 6 m circle; then the place of scan 0 revisited 0.5 m further out, yawed 10 deg
+    lap = loop_path(16, 6.0)
+    revisit = loop_path(1, 6.5)[0] @ tf.make_transform(tf.euler_zyx_to_matrix(0, 0, np.deg2rad(10.0)))
+    poses = np.concatenate([lap, revisit[None]])
+    scans = cut_scans(environment, poses, 30.0, 20000, seed=3)
+    det = LoopDetector3D(Loop3DConfig(proximity=False), voxel=0.5, max_range=30.0)
+    for k, s in enumerate(scans):
+        det.describe(k, s)
+    dist, _ = path_travel(poses)
+    found = det.candidates(16, np.arange(14), poses, dist)
+    assert [j for j, *_ in found][:1] == [0]
+    j, source, d, T0 = found[0]
+    assert source == "scan_context" and d < 0.4
+    chk = det.verify(16, 0, scans[16], scans[0], T0, source, d, np.eye(4))  # no pose estimate needed
+    assert chk.accepted, chk.reason
+    rot, trans = _err(np.array(chk.relative_pose), tf.invert(poses[0]) @ poses[16])
+    assert rot < 0.5 and trans < 0.1
+
+
+def test_cloud_folder_end_to_end_with_a_corrupt_scan(environment, tmp_path):
+    from mapfuse.cloud import PointCloud
+    from mapfuse.io import write_cloud
+    from mapfuse.io.trajectories import write_trajectory
+    from mapfuse.trajectory import Trajectory
+
+    poses = loop_path(10, 8.0, turns=0.25)  # 12.6 m of arc, 9 deg per scan
+    scans = cut_scans(environment, poses, 30.0, 15000, seed=5)
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for i, s in enumerate(scans):
+        write_cloud(folder / f"{i:06d}.npy", PointCloud(s))
+    (folder / "000006.npy").write_bytes(b"\x93NUMPY broken")  # one unreadable scan in the sequence
+    (folder / "times.txt").write_text("".join(f"{0.1 * i:.1f}\n" for i in range(10)))
+    gt = tmp_path / "gt.tum"
+    write_trajectory(gt, Trajectory(np.arange(10) * 0.1, poses), "tum")
+    out = tmp_path / "out"
+    assert _run(["map", str(folder), "-o", str(out), "--ground-truth", str(gt), "--no-progress"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["events"]["skipped_scans"] == 1 and m["skipped_scans"][0]["scan"] == 6
+    rows = [ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
+    assert len(rows) == 10 and rows[6].split()[0] == "0.6"  # one pose per input scan, the skipped one too
+    assert m["ate"]["ate"]["rmse_m"] < 0.25  # the skipped scan stands at the constant-velocity prediction
+    assert m["rpe_odometry"]["rotation"]["median_deg"] < 0.3
+
+
+@pytest.mark.parametrize("case", ["empty", "mixed", "backwards", "file"])
+def test_bad_sequences_fail_with_one_line(case, tmp_path, capsys, lidar_pair):
+    from mapfuse.cloud import PointCloud
+    from mapfuse.io import write_cloud
+
+    folder = tmp_path / "s"
+    folder.mkdir()
+    pts = lidar_pair[0].points[::20]
+    if case != "empty":
+        write_cloud(folder / "a.npy", PointCloud(pts))
+        write_cloud(folder / "b.npy", PointCloud(pts))
+    if case == "mixed":
+        write_cloud(folder / "c.ply", PointCloud(pts))
+    if case == "backwards":
+        (folder / "times.txt").write_text("2.0\n1.0\n")
+    target = folder / "a.npy" if case == "file" else folder
+    out = tmp_path / "out"
+    rc = _run(["map", str(target), "-o", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and not out.exists()
+    assert {"empty": "no point clouds", "mixed": "mixed cloud formats", "backwards": "not increasing",
+            "file": "neither a CARMEN log"}[case] in err[-1]
+
+
+def test_rgbd_without_intrinsics_is_refused(data_dir, tmp_path, capsys):
+    rc = _run(["map", str(data_dir / "rgbd_5frames_slambook2"), "-o", str(tmp_path / "o"), "--no-progress"])
+    assert rc != 0 and "intrinsics" in capsys.readouterr().err
+
+
+def test_deskew_moves_each_point_by_its_share_of_the_sweep_motion(lidar_pair):
+    """Stamps from a real scan's azimuths; each point moves by its fraction of the motion about the sweep's middle."""
+    pts = lidar_pair[0].points[::10]
+    delta = tf.make_transform(tf.euler_zyx_to_matrix(0, 0, np.deg2rad(4.0)), [1.0, 0.2, 0.0])
+    s = normalized_stamps(pts, None, "azimuth")
+    assert s.min() >= 0 and s.max() <= 1 and s.max() - s.min() > 0.99  # a full turn
+    out = deskew(pts, s, delta)
+    for frac in (0.0, 0.5, 1.0):
+        i = int(np.argmin(np.abs(s - frac)))
+        f = s[i] - 0.5
+        expect = tf.euler_zyx_to_matrix(0, 0, np.deg2rad(4.0) * f) @ pts[i] + f * np.array([1.0, 0.2, 0.0])
+        np.testing.assert_allclose(out[i], expect, atol=1e-9)
+    assert np.abs(out - pts).max() > 0.4
+    assert normalized_stamps(pts, np.zeros(len(pts)), "auto") is None  # one stamp per scan: nothing to do
+    t = np.linspace(5.0, 5.1, len(pts))  # a 'time' field in seconds
+    np.testing.assert_allclose(normalized_stamps(pts, t, "auto")[[0, -1]], [0.0, 1.0])
+
+
+def test_odometry_config_is_checked():
+    with pytest.raises(InputError, match="method"):
+        Odometry3D(Odometry3DConfig(method="icp"))
+    with pytest.raises(InputError, match="global_registration"):
+        Odometry3D(Odometry3DConfig(global_registration="sometimes"))
+    with pytest.raises(InputError, match="unknown config key"):
+        from_dict(MapConfig, {"odometry3d": {"voxel": 1.0}})
