@@ -50,8 +50,8 @@ def errors(poses: np.ndarray, gt: np.ndarray) -> dict:
             "final_drift_m": float(np.linalg.norm((tf.invert(ref.poses[-1]) @ poses[-1])[:3, 3]))}
 
 
-def run_mapfuse(scans, max_range: float, method: str, threads: int):
-    odo = Odometry3D(Odometry3DConfig(method=method, max_range=max_range, num_threads=threads))
+def run_mapfuse(scans, max_range: float, method: str, threads: int, overrides: dict | None = None):
+    odo = Odometry3D(Odometry3DConfig(method=method, max_range=max_range, num_threads=threads, **(overrides or {})))
     times = []
     for s in scans:
         t0 = time.perf_counter()
@@ -89,28 +89,33 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=8.0, help="m, the circular path's radius")
     ap.add_argument("--method", default="fgicp")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="Odometry3DConfig overrides")
+    ap.add_argument("--skip-kiss", action="store_true")
     ap.add_argument("--out", default=str(Path(__file__).with_name("mapping3d_results.json")))
     args = ap.parse_args()
     gt = loop_path(args.scans, args.radius)
     scans = cut_scans(environment(), gt, args.range, args.points, seed=0)
     load = os.getloadavg()
     rows = {}
-    for name, fn in (("mapfuse", lambda: run_mapfuse(scans, args.range, args.method, args.threads)),
-                     ("kiss_icp", lambda: run_kiss(scans, args.range, args.threads))):
+    overrides = {k: json.loads(v) if v[:1] in "0123456789-[{tfn" else v for k, v in (kv.split("=", 1) for kv in args.set)}
+    runs = [("mapfuse", lambda: run_mapfuse(scans, args.range, args.method, args.threads, overrides))]
+    if not args.skip_kiss:
+        runs.append(("kiss_icp", lambda: run_kiss(scans, args.range, args.threads)))
+    for name, fn in runs:
         poses, times, info = fn()
         ms = times[1:] * 1e3  # the first scan only initialises the map
         rows[name] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
                       "mean_ms": float(ms.mean()), **errors(poses, gt), **info}
     result = {"scans": args.scans, "points_per_scan": int(np.median([len(s) for s in scans])),
               "max_range_m": args.range, "path_radius_m": args.radius, "method": args.method,
-              "threads": args.threads, "load_average_before": load, "load_average_after": os.getloadavg(),
+              "threads": args.threads, "overrides": overrides, "load_average_before": load, "load_average_after": os.getloadavg(),
               "results": rows}
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"{args.scans} scans of ~{result['points_per_scan']} points, load {load[0]:.1f} -> {os.getloadavg()[0]:.1f}")
     print(f"{'':10s} {'median ms':>10s} {'p95 ms':>8s} {'ATE m':>8s} {'RPE m':>8s} {'RPE deg':>8s} {'map pts':>8s}")
     for name, r in rows.items():
         print(f"{name:10s} {r['median_ms']:10.1f} {r['p95_ms']:8.1f} {r['ate_rmse_m']:8.4f} {r['rpe_rmse_m']:8.4f} "
-              f"{r['rpe_rmse_deg']:8.3f} {r['max_map_points']:8d}")
+              f"{r['rpe_rmse_deg']:8.3f} {r['max_map_points']:8d} {r.get('events', '')}")
 
 
 if __name__ == "__main__":

@@ -17,8 +17,8 @@ class Odometry3DConfig:
     window_keyframes: int = 0  # > 0: the local map holds only the last N keyframes (a sliding window)
     map_radius_factor: float = 1.0  # voxels farther than factor x max_range from the sensor are forgotten
     k_neighbors: int = 10  # normals of scan and map (FGICP plane covariances)
-    keyframe_distance: float | None = None  # m since the last keyframe; None: 1 voxel
-    keyframe_angle_deg: float = 5.0
+    keyframe_distance: float | None = None  # m since the last keyframe; None: 3 voxels
+    keyframe_angle_deg: float = 10.0  # a new map costs its normals: every few scans, not every scan
     # adaptive correspondence threshold (KISS-ICP): 3 sigma of the constant-velocity model's error
     initial_threshold: float | None = None  # m, before any statistics; None: 2 voxels
     min_motion_for_threshold: float | None = None  # m; None: 0.1 voxel (standing still says nothing)

@@ -126,7 +126,7 @@ class Odometry3D:
         if self.max_range <= 0:
             raise InputError("the first scan has all its points at the sensor origin")
         self.voxel = float(cfg.voxel_size or self.max_range / 100.0)
-        self.kf_distance = float(cfg.keyframe_distance or self.voxel)
+        self.kf_distance = float(cfg.keyframe_distance or 3.0 * self.voxel)
         self.map = VoxelHashMap(3, self.voxel, cfg.max_points_per_voxel, cfg.map_radius_factor * self.max_range)
         self.threshold = AdaptiveThreshold(float(cfg.initial_threshold or 2.0 * self.voxel),
                                            cfg.min_threshold_factor * self.voxel, cfg.max_threshold_factor * self.voxel,
@@ -138,7 +138,8 @@ class Odometry3D:
 
     def _fine_config(self, thr: float) -> FineConfig:
         cfg = self.cfg
-        return FineConfig(method=cfg.method, max_correspondence_distance=thr, voxel_size=0.0, kernel="none",
+        # voxel None: the prepared clouds' own (both carry the source voxel), no re-sampling, no spacing estimate
+        return FineConfig(method=cfg.method, max_correspondence_distance=thr, voxel_size=None, kernel="none",
                           max_iterations=cfg.max_iterations, k_neighbors=cfg.k_neighbors,
                           translation_tolerance=1e-3 * self.voxel, num_threads=cfg.num_threads)
 
@@ -178,7 +179,7 @@ class Odometry3D:
         else:
             pred = self.poses[-1] @ inc
             thr = self.threshold.value
-            pose, cov = self._register(pts, pred, thr)
+            pose, cov = self._register(map_pts, pred, thr)  # the registration's cloud is cut from the map's
             self.threshold.update(tf.invert(pred) @ pose, tf.invert(self.poses[-1]) @ pose)
         self.thresholds.append(self.threshold.value)
         i = len(self.poses)
@@ -194,6 +195,7 @@ class Odometry3D:
         return pose
 
     def _register(self, pts: np.ndarray, pred: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray]:
+        """``pts``: the scan at the map's insertion voxel (finer than either registration needs)."""
         cfg = self.cfg
         if cfg.global_registration == "always":
             found = self._register_global(pts, pred)
@@ -261,11 +263,18 @@ class Odometry3D:
             for k in self.keyframes[-w:][::-1]:  # newest first: a full voxel keeps the newest points
                 self.map.add(tf.apply(self.poses[k], self.keyframe_points[k]))
         else:
-            self.map.add(tf.apply(pose, map_pts))
+            world = tf.apply(pose, map_pts)
+            if self._target is not None and len(self.map):
+                # KISS-ICP's map resolution: a point nearer than the insertion voxel to one already in the
+                # map adds nothing but work (the map stays ~4x smaller than with duplicates up to the cap)
+                _, d2 = self._target.tree.nearest(world - self._target.offset)
+                world = world[d2 >= self.voxel ** 2 / self.cfg.max_points_per_voxel]
+            self.map.add(world)
         self.map.forget_far(pose[:3, 3])
         self.max_map_points = max(self.max_map_points, len(self.map))
         self._target = PreparedCloud(self.map.points, k_neighbors=self.cfg.k_neighbors,
-                                     num_threads=self.cfg.num_threads)
+                                     num_threads=self.cfg.num_threads,
+                                     voxel_size=self.cfg.source_voxel_factor * self.voxel)
 
     def result(self) -> Odometry3DResult:
         return Odometry3DResult(np.array(self.poses), np.array(self.covs), np.array(self.keyframes, int),
