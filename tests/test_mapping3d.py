@@ -197,3 +197,23 @@ def test_odometry_config_is_checked():
         Odometry3D(Odometry3DConfig(global_registration="sometimes"))
     with pytest.raises(InputError, match="unknown config key"):
         from_dict(MapConfig, {"odometry3d": {"voxel": 1.0}})
+
+
+def test_per_point_time_field_is_read_and_deskews(lidar_pair, tmp_path):
+    """A PLY with an Ouster-style 't' field (the real scan's azimuth as sweep time) is deskewed per scan."""
+    from plyfile import PlyData, PlyElement
+
+    from mapfuse.io import read_cloud
+
+    pts = lidar_pair[0].points[::5]
+    t = 0.1 * normalized_stamps(pts, None, "azimuth")  # a 10 Hz sweep
+    v = np.zeros(len(pts), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("t", "f8")])
+    v["x"], v["y"], v["z"], v["t"] = pts[:, 0], pts[:, 1], pts[:, 2], t
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(tmp_path / "scan.ply"))
+    cloud = read_cloud(tmp_path / "scan.ply")
+    np.testing.assert_allclose(cloud.timestamps, t)
+    odo = Odometry3D(Odometry3DConfig(max_range=50.0))
+    odo.add(cloud)
+    odo.add(cloud)
+    assert odo.events["deskewed_scans"] == 1  # the first scan has no motion to compensate yet
+    assert _err(odo.poses[1], np.eye(4))[1] < 0.05
