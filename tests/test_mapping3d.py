@@ -69,7 +69,7 @@ def test_bunny_loop_closure_beats_odometry(bunny_map):
         assert rot < 0.5 and trans < 0.002
     odo_rot, odo_t = _err(res.odometry_poses[-1], gt[-1])
     lc_rot, lc_t = _err(res.poses[-1], gt[-1])
-    assert lc_rot < odo_rot and lc_t < odo_t
+    assert lc_rot < 0.6 * odo_rot and lc_t < 0.6 * odo_t  # measured: 0.45 -> 0.09 deg, 0.67 -> 0.16 mm
     assert res.optimization.final_cost < res.optimization.initial_cost
     for i in range(6):  # every scan registered within half a degree along the turn
         assert _err(res.poses[i], gt[i])[0] < 0.6

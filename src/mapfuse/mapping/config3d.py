@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 class Odometry3DConfig:
     method: str = "fgicp"  # fgicp | gicp | p2plane (mapfuse.registration methods)
     voxel_size: float | None = None  # m, local-map voxel; None: max_range / 100 (KISS-ICP's rule)
-    source_voxel_factor: float = 1.5  # the scan registered is downsampled to factor x voxel ...
+    source_voxel_factor: float = 1.0  # the scan registered: factor x voxel (KISS-ICP 1.5; 1.0 halves the ATE) ...
     map_voxel_factor: float = 0.5  # ... and inserted into the map at factor x voxel (KISS-ICP)
     min_range: float = 0.0  # m from the sensor; closer points are the platform itself
     max_range: float | None = None  # m; None: the first scan's 99th-percentile range
@@ -64,7 +64,10 @@ class Loop3DConfig:
     free_space: bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
     max_free_space_violation: float = 0.08
     robust_kernel: str = "cauchy"
-    robust_scale: float = 1.0
+    # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
+    # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;
+    # at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres off is still weighted ~1e-3
+    robust_scale: float = 10.0
     covariance_inflation: float = 4.0
     sigma_floor_m: float = 0.002  # the odometry edges' floors: a loop is one registration, like an odometry step
     sigma_floor_deg: float = 0.05

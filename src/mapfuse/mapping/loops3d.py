@@ -19,6 +19,7 @@ import numpy as np
 from mapfuse import transforms as tf
 from mapfuse.errors import InputError, MapfuseError
 from mapfuse.mapping.config3d import Loop3DConfig
+from mapfuse.mapping.odometry3d import body_covariance
 from mapfuse.mapping.scan_context import ScanContext, ScanContextConfig, scan_context, scan_context_distance, \
     shift_to_yaw
 from mapfuse.registration import FineConfig, PreparedCloud, register
@@ -85,7 +86,8 @@ class LoopDetector3D:
             self._prepared[k] = PreparedCloud.prepare(points, self.voxel, k_neighbors=10, num_threads=self.num_threads)
         return self._prepared[k]
 
-    def candidates(self, k: int, old: np.ndarray, est: np.ndarray, travel: np.ndarray) -> list[tuple[int, str, float | None, np.ndarray]]:
+    def candidates(self, k: int, old: np.ndarray, est: np.ndarray,
+                   travel: np.ndarray) -> list[tuple[int, str, float | None, np.ndarray]]:
         """(j, source, Scan Context distance, initial T_j_k) for the older keyframes ``old`` of query k."""
         cfg = self.cfg
         out: dict[int, tuple] = {}
@@ -150,10 +152,7 @@ class LoopDetector3D:
         chk.accepted = not problems
         chk.reason = "; ".join(problems) if problems else "verified"
         if chk.accepted:
-            cov = r.covariance_at(T[:3, 3])[:6, :6]
-            B = np.zeros((6, 6))
-            B[:3, :3] = B[3:, 3:] = T[:3, :3].T
-            chk.covariance = (B @ cov @ B.T).tolist()
+            chk.covariance = body_covariance(r, T).tolist()
         return chk
 
 

@@ -90,7 +90,8 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
     for qn, k in enumerate(kfs):
         det.describe(int(k), odo.keyframe_points[int(k)])
         old = kfs[:max(qn - lc.min_keyframe_gap + 1, 0)]
-        old = old[(dist[k] - dist[old] >= max(lc.min_travel, 1e-12)) | (rot[k] - rot[old] >= lc.min_rotation_travel_deg)]
+        far = (dist[k] - dist[old] >= max(lc.min_travel, 1e-12)) | (rot[k] - rot[old] >= lc.min_rotation_travel_deg)
+        old = old[far]
         if not len(old):
             continue
         for j, source, d, T0 in det.candidates(int(k), old, est, dist):

@@ -72,7 +72,7 @@ def _angle(T: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def _body_covariance(result, T_world_sensor: np.ndarray) -> np.ndarray:
+def body_covariance(result, T_world_sensor: np.ndarray) -> np.ndarray:
     """The registration's covariance (left, world axes, about a point) as a right perturbation of the pose."""
     cov = result.covariance_at(T_world_sensor[:3, 3])[:6, :6]
     B = np.zeros((6, 6))
@@ -109,7 +109,8 @@ class Odometry3D:
         self.keyframe_points: dict[int, np.ndarray] = {}
         self.times: list[float] = []
         self.thresholds: list[float] = []
-        self.events = {"global_registrations": 0, "global_untrusted": 0, "registration_failed": 0, "degenerate": 0, "low_fitness": 0, "not_converged": 0,
+        self.events = {"global_registrations": 0, "global_untrusted": 0, "registration_failed": 0, "degenerate": 0,
+                       "low_fitness": 0, "not_converged": 0,
                        "skipped_scans": 0, "deskewed_scans": 0}
         self.max_map_points = 0
         self.map: VoxelHashMap | None = None
@@ -229,7 +230,7 @@ class Odometry3D:
         if not r.trustworthy:
             self.events["global_untrusted"] += 1
             return None
-        return r.T_target_source, _body_covariance(r.fine_result, r.T_target_source)
+        return r.T_target_source, body_covariance(r.fine_result, r.T_target_source)
 
     def _register_local(self, pts: np.ndarray, pred: np.ndarray, thr: float):
         cfg = self.cfg
@@ -251,7 +252,7 @@ class Odometry3D:
             return pred, _failed_covariance(cfg), False
         if not r.converged:
             self.events["not_converged"] += 1
-        return r.T_target_source, _body_covariance(r, r.T_target_source), True
+        return r.T_target_source, body_covariance(r, r.T_target_source), True
 
     def _insert(self, i: int, map_pts: np.ndarray, pose: np.ndarray) -> None:
         self.keyframes.append(i)
