@@ -134,7 +134,9 @@ def test_cloud_folder_end_to_end_with_a_corrupt_scan(environment, tmp_path):
     gt = tmp_path / "gt.tum"
     write_trajectory(gt, Trajectory(np.arange(10) * 0.1, poses), "tum")
     out = tmp_path / "out"
-    assert _run(["map", str(folder), "-o", str(out), "--ground-truth", str(gt), "--no-progress"]) == 0
+    assert _run(["map", str(folder), "-o", str(out), "--ground-truth", str(gt), "--no-progress",
+                 "--map-format", "las"]) == 0
+    assert (out / "map.las").is_file() and (out / "posegraph.g2o").read_text().count("VERTEX_SE3:QUAT") == 10
     m = json.loads((out / "metrics.json").read_text())
     assert m["events"]["skipped_scans"] == 1 and m["skipped_scans"][0]["scan"] == 6
     rows = [ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
@@ -165,6 +167,32 @@ def test_bad_sequences_fail_with_one_line(case, tmp_path, capsys, lidar_pair):
     assert rc != 0 and not out.exists()
     assert {"empty": "no point clouds", "mixed": "mixed cloud formats", "backwards": "not increasing",
             "file": "neither a CARMEN log"}[case] in err[-1]
+
+
+def test_tum_layout_with_associations(data_dir, tmp_path):
+    """The real slambook2 depth frames laid out as TUM (stamped names, associations.txt, rgb first)."""
+    from mapfuse.mapping.config3d import RGBDConfig
+    from mapfuse.mapping.rgbd import rgbd_sequence
+
+    src = data_dir / "rgbd_5frames_slambook2"
+    (tmp_path / "depth").mkdir()
+    (tmp_path / "rgb").mkdir()
+    lines = []
+    for i in range(1, 6):
+        t = 1305031102.0 + 0.2 * i
+        (tmp_path / "depth" / f"{t:.6f}.pgm").symlink_to(src / "depth" / f"{i}.pgm")
+        (tmp_path / "rgb" / f"{t:.6f}.png").symlink_to(src / "color" / f"{i}.png")
+        lines.append(f"{t + 0.01:.6f} rgb/{t:.6f}.png {t:.6f} depth/{t:.6f}.pgm")
+    (tmp_path / "associations.txt").write_text("\n".join(lines) + "\n")
+    cfg = RGBDConfig(fx=518.0, fy=519.0, cx=325.5, cy=253.5, depth_scale=1000.0)
+    seq = rgbd_sequence(tmp_path, cfg)
+    assert seq.stamp_source == "associations" and len(seq) == 5
+    np.testing.assert_allclose(seq.stamps, 1305031102.0 + 0.2 * np.arange(1, 6), atol=1e-6)  # the depth stamps
+    cloud, why = next(seq.clouds())
+    assert why is None and 20000 < len(cloud) < 80000 and cloud.points[:, 2].max() <= cfg.max_depth
+    (tmp_path / "associations.txt").write_text(lines[1] + "\n" + lines[0] + "\n")
+    with pytest.raises(InputError, match="not increasing"):
+        rgbd_sequence(tmp_path, cfg)
 
 
 def test_rgbd_without_intrinsics_is_refused(data_dir, tmp_path, capsys):
