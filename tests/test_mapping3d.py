@@ -97,6 +97,20 @@ def test_rgbd_frames_against_reference_poses(data_dir, tmp_path):
     assert m["scans"] == 5 and m["events"]["global_untrusted"] == 0
 
 
+def test_real_lidar_pair_as_a_two_scan_sequence(data_dir, tmp_path):
+    """The two consecutive real sweeps (PCD, named by their stamps): the odometry's second pose is the pair's
+    reference T_target_source (itself ~1.5 cm / 0.2 deg uncertain, its README)."""
+    from mapfuse.io import read_trajectory
+
+    d = data_dir / "lidar_pair_koide_gicp/fast_gicp"
+    out = tmp_path / "out"
+    assert _run(["map", str(d / "*.pcd"), "-o", str(out), "--no-progress"]) == 0
+    traj = read_trajectory(out / "trajectory.tum")
+    np.testing.assert_allclose(traj.timestamps, [251370668.0, 251371071.0])
+    rot, trans = _err(traj.poses[1], np.loadtxt(d / "relative.txt"))
+    assert rot < 0.4 and trans < 0.04  # measured 0.17 deg / 2.4 cm
+
+
 def test_scan_context_finds_a_revisit_on_cut_scans(environment):
     # first lap: 16 scans on a 6 m circle; then the place of scan 0 revisited 0.5 m further out, yawed 10 deg
     lap = loop_path(16, 6.0)
