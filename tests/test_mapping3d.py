@@ -259,3 +259,16 @@ def test_per_point_time_field_is_read_and_deskews(lidar_pair, tmp_path):
     odo.add(cloud)
     assert odo.events["deskewed_scans"] == 1  # the first scan has no motion to compensate yet
     assert _err(odo.poses[1], np.eye(4))[1] < 0.05
+
+
+def test_degenerate_registration_is_replaced_by_the_prediction():
+    """A flat plane leaves in-plane motion free (a corridor's problem). Synthetic: no real scan in the data is
+    plane enough (the LiDAR pair's ground within 5 cm still pins the translation down)."""
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-15, 15, (20000, 2)), np.full(20000, -1.8)]
+    odo = Odometry3D(Odometry3DConfig(max_range=20.0, global_registration="never"))
+    odo.add(plane)
+    odo.add(tf.apply(tf.make_transform(t=[0.3, 0.0, 0.0]), plane))
+    assert odo.events["degenerate"] == 1
+    np.testing.assert_allclose(odo.poses[1], np.eye(4))  # the constant-velocity prediction (no motion yet)
+    assert np.sqrt(odo.covs[1][3, 3]) == pytest.approx(Odometry3DConfig().failed_sigma_m)
