@@ -1,4 +1,4 @@
-"""3D mapping of a scan sequence: odometry, loop search over the keyframes, pose-graph optimisation.
+"""3D mapping of a scan sequence: odometry, loop search over the keyframes (iSAM2), pose-graph optimisation (LM).
 
 The pose graph has one vertex per scan (the trajectory keeps one pose per input scan), odometry edges
 between consecutive scans weighted by their registration covariances, and robust loop edges between
@@ -80,11 +80,58 @@ def run_odometry(scans: Iterable[tuple[PointCloud | None, str | None]], cfg: Map
     return odo.result(), skipped
 
 
+class _OnlineGraph:
+    """iSAM2 over the graph as far as the loop search has come: accepted loops move the estimate the next
+    candidates are searched around (the odometry's drift would otherwise widen every later search)."""
+
+    def __init__(self, graph: PoseGraph):
+        import gtsam
+
+        from mapfuse.mapping.posegraph import _prior_noise
+
+        self.gtsam, self.graph = gtsam, graph
+        self.est = np.array([graph.poses[i] for i in range(len(graph.poses))])
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        fg, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        fg.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(self.est[0]), _prior_noise(gtsam, 3)))
+        v.insert(0, gtsam.Pose3(self.est[0]))
+        self.isam.update(fg, v)
+        self.added = 0
+
+    def _factor(self, e: Edge):
+        from mapfuse.mapping.posegraph import _noise
+
+        return self.gtsam.BetweenFactorPose3(e.i, e.j, self.gtsam.Pose3(e.measurement), _noise(self.gtsam, e, 3))
+
+    def extend(self, k: int) -> None:
+        """Odometry factors up to vertex k (edge m - 1 joins m - 1 and m), new vertices chained from the estimate."""
+        if k <= self.added:
+            return
+        fg, v = self.gtsam.NonlinearFactorGraph(), self.gtsam.Values()
+        for m in range(self.added + 1, k + 1):
+            e = self.graph.edges[m - 1]
+            fg.add(self._factor(e))
+            self.est[m] = self.est[m - 1] @ e.measurement
+            v.insert(m, self.gtsam.Pose3(self.est[m]))
+        self.isam.update(fg, v)
+        self.added = k
+
+    def add_loops(self, edges: list[Edge]) -> None:
+        fg = self.gtsam.NonlinearFactorGraph()
+        for e in edges:
+            fg.add(self._factor(e))
+        self.isam.update(fg, self.gtsam.Values())
+        self.isam.update()
+        cur = self.isam.calculateEstimate()
+        for m in range(self.added + 1):
+            self.est[m] = cur.atPose3(m).matrix()
+
+
 def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> list[LoopCheck3D]:
     lc = cfg.loops3d
     det = LoopDetector3D(lc, odo.voxel_size, odo.max_range, cfg.odometry3d.num_threads)
-    est = odo.poses
-    dist, rot = path_travel(est)
+    online = _OnlineGraph(graph)
+    dist, rot = path_travel(odo.poses)
     kfs = odo.keyframes
     checks: list[LoopCheck3D] = []
     for qn, k in enumerate(kfs):
@@ -94,6 +141,9 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
         old = old[far]
         if not len(old):
             continue
+        online.extend(int(k))
+        est = online.est
+        accepted = []
         for j, source, d, T0 in det.candidates(int(k), old, est, dist):
             chk = det.verify(int(k), j, odo.keyframe_points[int(k)], odo.keyframe_points[j], T0, source, d,
                              tf.invert(est[j]) @ est[k])
@@ -101,8 +151,11 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
             if chk.accepted:
                 cov = np.array(chk.covariance) * lc.covariance_inflation
                 info = _information(cov, lc.sigma_floor_m, np.deg2rad(lc.sigma_floor_deg))
-                graph.edges.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.robust_kernel,
-                                        lc.robust_scale))
+                accepted.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.robust_kernel,
+                                     lc.robust_scale))
+        if accepted:
+            graph.edges.extend(accepted)
+            online.add_loops(accepted)
     return checks
 
 
