@@ -204,12 +204,11 @@ def test_demo_other_seeds(seed):
     assert r.metrics["trajectory"]["corrected"]["rmse_m"] < 1.3 * sc.drift_floor_rmse_m
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (found 13 Dec 2026, present since before the engine rework): "
-                   "without a rough fix this rigid drone map over the real urban tile is trusted at a pose "
-                   "133 ft off; global fitness 0.965, ambiguity 0")
 def test_rigid_drone_map_without_fix_is_never_confidently_wrong(data_dir, tmp_path):
     """Real urban tile (4_6_crop.las, US survey feet), a metric drone map cut from it (tests/fleet_cases.py,
-    seed 5), no initial guess: the answer must be right or refused, never trusted and wrong."""
+    seed 5), no initial guess: the answer must be right or refused, never trusted and wrong. The global
+    stage lays this map upside down and 37 ft off (fitness 0.965 at its 10-ft threshold); the drone's
+    positions then lie under the tile's surface, which refuses it."""
     from fleet_cases import drone_job, read_urban
 
     from mapfuse.georef import GeorefConfig

@@ -142,7 +142,8 @@ def georeference(reference: PointCloud, moving: PointCloud, trajectory: Trajecto
     gcfg = config_from_dict(GlobalConfig, cfg.global_config, "GeorefConfig.global_config")
     fcfg = cfg.fine()
     reg = register_coarse_to_fine(moving, reference, init=init, with_scale=cfg.with_scale, global_config=gcfg,
-                                  fine_config=fcfg, min_fitness=cfg.min_fitness)
+                                  fine_config=fcfg, min_fitness=cfg.min_fitness,
+                                  source_positions=trajectory.positions, up_axis=cfg.up_axis)
     if not reg.trustworthy:
         raise RegistrationError(f"registration unreliable: {reg.reason}")
     T = reg.T_target_source

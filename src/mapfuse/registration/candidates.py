@@ -129,14 +129,22 @@ def pair_candidates(src, n_src, tgt, n_tgt, s_h, band, eps, voxel, cfg, rng) -> 
     return [(T, np.nonzero(np.linalg.norm(tf.apply(T, src) - tgt, axis=1) <= eps)[0]) for T in Ts]
 
 
-def overlap(T, src_d, tgt_d, index_t, eps) -> tuple[float, float, float]:
-    """(fitness, coverage, rmse): source fraction near the target, target fraction near the moved source."""
+def overlap(T, src_d, tgt_d, index_t, eps, index_s: NeighborIndex | None = None) -> tuple[float, float, float]:
+    """(fitness, coverage, rmse): source fraction near the target, target fraction near the moved source.
+    ``index_s``: an index on ``src_d`` kept by a caller scoring many poses of it; the coverage is then
+    measured in the source frame (the target moved back, eps divided by the scale), the same numbers
+    without a tree per pose."""
     moved = tf.apply(T, src_d)
     _, d2 = index_t.nearest(moved)
     within = d2 <= eps * eps
-    _, d2_back = NeighborIndex(moved).nearest(tgt_d)
+    if index_s is None:
+        _, d2_back = NeighborIndex(moved).nearest(tgt_d)
+        eps_back = eps
+    else:
+        _, d2_back = index_s.nearest(tf.apply(tf.invert(T), tgt_d))
+        eps_back = eps / tf.sim3_decompose(T)[0]
     rmse = float(np.sqrt(d2[within].mean())) if within.any() else float("inf")
-    return float(within.mean()), float((d2_back <= eps * eps).mean()), rmse
+    return float(within.mean()), float((d2_back <= eps_back * eps_back).mean()), rmse
 
 
 def distinct_poses(Ta: np.ndarray, Tb: np.ndarray, eps: float) -> bool:

@@ -156,6 +156,9 @@ class GlobalConfig:
     max_points: Int = Field(4000, ge=20)  # per cloud after downsampling (features are O(n k))
     clique_seeds: Int = Field(5, ge=1)  # greedy cliques grown per scale hypothesis
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing
+    # a candidate this good ends the scan over scale hypotheses (bunny: true 0.71 / 234-259, wrong <= 0.40 / <= 38)
+    decisive_overlap: Fraction = 0.6
+    decisive_consensus: Int = Field(60, ge=3)
     max_ambiguity: Fraction = 0.6  # a distinct rival scoring above this fraction of the winner: untrusted
     # sensor positions in each cloud's own frame (single scans: LiDAR sweep, range scan, depth frame).
     # Given, an alignment that puts points where the other sensor saw empty space is rejected.
@@ -165,6 +168,8 @@ class GlobalConfig:
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
     screen_points: Int = Field(1000, ge=20)  # source points of the screening refinement
+    # screened below this fraction of the leader's score: not refined in full (cannot win nor rival it at max_ambiguity)
+    full_refine_ratio: Fraction = 0.5
     pair_samples: Int = Field(40_000, ge=1)  # oriented correspondence pairs drawn per scale hypothesis
     pair_candidates: Int = Field(12, ge=1)  # distinct poses kept from them
     min_fitness_with_viewpoints: Fraction = 0.15
@@ -172,6 +177,9 @@ class GlobalConfig:
     min_overlap_with_viewpoints: Fraction = 0.15
     max_trusted_scale_change: Fraction = 0.01  # a trusted Sim(3): refinements from +-scale_probe agree this well
     scale_probe: Fraction = 0.03  # the scale errors seen trusted on a partial room-scale overlap
+    # a sensor's positions, given, must lie above the target's lowest surface: a near-flat aerial map
+    # fits its flip (surface seen from below) about as well as the truth (urban tile: 96.5 % within 10 ft)
+    max_positions_below_surface: Fraction = 0.5
     seed: Int = Field(0, ge=0)
     num_threads: Int = Field(2, ge=0)  # neighbour search and refinements; 0: every core
 

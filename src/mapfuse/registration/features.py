@@ -1,4 +1,4 @@
-"""Local 3D features: a sign-invariant FPFH (Rusu 2009), fully vectorised over neighbour pairs.
+"""Local 3D features: a sign-invariant FPFH (Rusu 2009), one compiled pass over the neighbour pairs.
 
 Normals of a monocular or aerial map have no reliable orientation, so each pair feature first makes
 the normals agree with the pair's own geometry: u = n_i flipped toward p_j, n_j flipped toward u.
@@ -8,19 +8,14 @@ how the normals were oriented. 11 bins each, 33 values per point, as in PCL/Open
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from scipy import sparse
 from scipy.spatial import cKDTree
 
 from mapfuse.errors import InputError
 from mapfuse.registration.neighbors import local_covariances, normals_from_covariances
 
 BINS = 11
-
-
-def _hist(values: np.ndarray, owner: np.ndarray, n: int, lo: float, hi: float) -> np.ndarray:
-    b = np.clip(((values - lo) / (hi - lo) * BINS).astype(np.int64), 0, BINS - 1)
-    return np.bincount(owner * BINS + b, minlength=n * BINS).reshape(n, BINS).astype(float)
 
 
 def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
@@ -41,40 +36,75 @@ def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
     pairs = tree.query_pairs(radius, output_type="ndarray")
     if len(pairs) == 0:
         raise InputError(f"no neighbours within feature radius {radius:g}; the cloud is too sparse for it")
-    i = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    j = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    dp = centred[j] - centred[i]
-    d = np.linalg.norm(dp, axis=1)
-    keep = d > 1e-12
-    i, j, dp, d = i[keep], j[keep], dp[keep], d[keep]
-    dpn = dp / d[:, None]
-    if signed:
-        u, nj = normals[i], normals[j]
-    else:
-        u = normals[i] * np.sign(np.einsum("ij,ij->i", normals[i], dpn) + 1e-12)[:, None]
-        nj = normals[j] * np.sign(np.einsum("ij,ij->i", normals[j], u) + 1e-12)[:, None]
-    v = np.cross(dpn, u)
-    vn = np.linalg.norm(v, axis=1)
-    v = v / np.maximum(vn, 1e-12)[:, None]
-    w = np.cross(u, v)
-    alpha = np.arctan2(np.einsum("ij,ij->i", w, nj), np.einsum("ij,ij->i", u, nj))
-    phi = np.einsum("ij,ij->i", v, nj)
-    theta = np.einsum("ij,ij->i", u, dpn)
-    spfh = np.hstack([
-        _hist(alpha, i, n, -np.pi if signed else -np.pi / 2, np.pi if signed else np.pi / 2),
-        _hist(phi, i, n, -1.0, 1.0),
-        _hist(theta, i, n, -1.0 if signed else 0.0, 1.0),
-    ])
-    counts = np.bincount(i, minlength=n).astype(float)
-    spfh /= np.maximum(counts, 1.0)[:, None]
-    # FPFH_i = SPFH_i + mean over neighbours of SPFH_j weighted by 1/distance
-    W = sparse.csr_matrix((1.0 / d, (i, j)), shape=(n, n))
-    wsum = np.asarray(W.sum(axis=1)).ravel()
-    feat = spfh + (W @ spfh) / np.maximum(wsum, 1e-300)[:, None]
-    # each of the three sub-histograms sums to 100, as in PCL
-    feat = feat.reshape(n, 3, BINS)
-    feat = feat / np.maximum(feat.sum(axis=2, keepdims=True), 1e-300) * 100.0
-    return feat.reshape(n, 3 * BINS)
+    return _fpfh_kernel(centred, np.ascontiguousarray(normals, float), pairs.astype(np.int64), bool(signed))
+
+
+@numba.njit(cache=True)
+def _bin(value: float, lo: float, hi: float) -> int:
+    b = int((value - lo) / (hi - lo) * BINS)  # truncation, then clipped: numpy's astype + clip
+    return min(max(b, 0), BINS - 1)
+
+
+@numba.njit(cache=True)
+def _fpfh_kernel(c: np.ndarray, normals: np.ndarray, pairs: np.ndarray, signed: bool) -> np.ndarray:
+    """SPFH per point from every neighbour pair (both directions), then FPFH_i = SPFH_i + the
+    1/distance-weighted mean of the neighbours' SPFH, each sub-histogram scaled to sum 100 (PCL).
+    One pass over the pairs instead of a dozen (pairs, 3) temporaries and a sparse matrix."""
+    n = len(c)
+    spfh = np.zeros((n, 3 * BINS))
+    counts = np.zeros(n)
+    a_lo, a_hi = (-np.pi, np.pi) if signed else (-np.pi / 2, np.pi / 2)
+    t_lo = -1.0 if signed else 0.0
+    for p in range(2 * len(pairs)):
+        if p < len(pairs):
+            i, j = pairs[p, 0], pairs[p, 1]
+        else:
+            i, j = pairs[p - len(pairs), 1], pairs[p - len(pairs), 0]
+        dx, dy, dz = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1], c[j, 2] - c[i, 2]
+        d = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if d <= 1e-12:
+            continue
+        dx, dy, dz = dx / d, dy / d, dz / d
+        ux, uy, uz = normals[i, 0], normals[i, 1], normals[i, 2]
+        nx, ny, nz = normals[j, 0], normals[j, 1], normals[j, 2]
+        if not signed:
+            # normals made to agree with the pair's geometry: the angles no longer depend on their sign
+            su = 1.0 if ux * dx + uy * dy + uz * dz + 1e-12 >= 0 else -1.0
+            ux, uy, uz = su * ux, su * uy, su * uz
+            sn = 1.0 if nx * ux + ny * uy + nz * uz + 1e-12 >= 0 else -1.0
+            nx, ny, nz = sn * nx, sn * ny, sn * nz
+        vx, vy, vz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
+        vn = max(np.sqrt(vx * vx + vy * vy + vz * vz), 1e-12)
+        vx, vy, vz = vx / vn, vy / vn, vz / vn
+        wx, wy, wz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        alpha = np.arctan2(wx * nx + wy * ny + wz * nz, ux * nx + uy * ny + uz * nz)
+        phi = vx * nx + vy * ny + vz * nz
+        theta = ux * dx + uy * dy + uz * dz
+        spfh[i, _bin(alpha, a_lo, a_hi)] += 1.0
+        spfh[i, BINS + _bin(phi, -1.0, 1.0)] += 1.0
+        spfh[i, 2 * BINS + _bin(theta, t_lo, 1.0)] += 1.0
+        counts[i] += 1.0
+    for i in range(n):
+        spfh[i] /= max(counts[i], 1.0)
+    acc = np.zeros((n, 3 * BINS))
+    wsum = np.zeros(n)
+    for p in range(len(pairs)):
+        i, j = pairs[p, 0], pairs[p, 1]
+        d = np.sqrt((c[j, 0] - c[i, 0]) ** 2 + (c[j, 1] - c[i, 1]) ** 2 + (c[j, 2] - c[i, 2]) ** 2)
+        if d <= 1e-12:
+            continue
+        w = 1.0 / d
+        acc[i] += w * spfh[j]
+        acc[j] += w * spfh[i]
+        wsum[i] += w
+        wsum[j] += w
+    feat = np.empty((n, 3 * BINS))
+    for i in range(n):
+        f = spfh[i] + acc[i] / max(wsum[i], 1e-300)
+        for h in range(3):
+            tot = max(f[h * BINS:(h + 1) * BINS].sum(), 1e-300)
+            feat[i, h * BINS:(h + 1) * BINS] = f[h * BINS:(h + 1) * BINS] / tot * 100.0
+    return feat
 
 
 def match_features(f_source: np.ndarray, f_target: np.ndarray, mutual: bool = True, ratio: float = 0.95,

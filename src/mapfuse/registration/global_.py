@@ -74,6 +74,12 @@ def _oriented_normals(points: np.ndarray, radius: float, viewpoint: np.ndarray) 
     return orient_normals(points, normals, viewpoint)
 
 
+def _decisive(pool, cfg: GlobalConfig) -> bool:
+    """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus."""
+    return any(len(c.inliers) >= cfg.decisive_consensus and np.sqrt(c.fitness * c.coverage) >= cfg.decisive_overlap
+               for c in pool)
+
+
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                     config: GlobalConfig | None = None, **overrides) -> GlobalResult:
     """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess."""
@@ -115,10 +121,16 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     else:
         hyps, band = np.array([1.0]), 1.0
 
+    if not oriented:
+        # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
+        # oriented search keeps its order: its pair sampling draws from one random stream)
+        hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
     pool: list[dict] = []
     report: list[dict] = []
     rng = np.random.default_rng(cfg.seed)
     for s_h in hyps:
+        if pool and not oriented and _decisive(pool, cfg):
+            break
         try:
             src_d, _ = _downsample_to(src_c, vt / s_h, cfg.max_points, cfg.seed)
             if len(src_d) < 20:
@@ -136,6 +148,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t)
             found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
+        index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
         for T, inl in found:
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
@@ -146,7 +159,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
                 rep["rejected"] = "scale left its hypothesis band"
                 continue
-            fitness, coverage, rmse = overlap(T, src_d, tgt_d, index_t, eps)
+            fitness, coverage, rmse = overlap(T, src_d, tgt_d, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
             pool.append(Candidate(T, inl, fitness, coverage, rmse, len(si), float(s_h), band, src_d,
                                   float(np.sqrt(fitness * coverage * len(inl)))))

@@ -13,13 +13,14 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import MapfuseError, RegistrationError
 from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoints
 from mapfuse.registration.fine import register, voxel_downsample
 from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
-from mapfuse.registration.trust import free_space, scale_not_pinned
+from mapfuse.registration.trust import free_space, scale_not_pinned, sensor_below_surface
 from mapfuse.registration.visibility import alignment_violation
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,10 @@ class PipelineResult:
 def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                             init: np.ndarray | None = None, with_scale: bool = True,
                             global_config: GlobalConfig | None = None,
-                            fine_config: FineConfig | None = None, min_fitness: float = 0.2) -> PipelineResult:
+                            fine_config: FineConfig | None = None, min_fitness: float = 0.2,
+                            source_positions: np.ndarray | None = None, up_axis: int = 2) -> PipelineResult:
+    """``source_positions``: where the source's sensor was (its trajectory, source frame), checked against
+    the target's surface along ``up_axis`` of the target frame (trust.sensor_below_surface)."""
     src, tgt = as_points(source), as_points(target)
     gcfg = replace(global_config or GlobalConfig(), with_scale=with_scale)
     times: dict[str, float] = {}
@@ -143,6 +147,11 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         problems.append(f"scale unstable: global {g.scale:.4g}, refined {fine.scale:.4g}")
     if free_space(violation, gcfg):
         problems.append(free_space(violation, gcfg))
+    if source_positions is not None and len(source_positions):
+        below = sensor_below_surface(tf.apply(fine.T_target_source, np.asarray(source_positions, float)), tgt,
+                                     up_axis, g_voxel, gcfg)
+        if below:
+            problems.append(below)
     if with_scale and not problems:
         unpinned = scale_not_pinned(src, tgt, fine, fcfg, gcfg.scale_probe, gcfg.max_trusted_scale_change)
         if unpinned:

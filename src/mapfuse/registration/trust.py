@@ -122,3 +122,44 @@ def scale_not_pinned(source, target, fine: RegistrationResult, cfg: FineConfig, 
                 f"end up to {worst:.1%} apart")
     return None
 
+
+
+def positions_below_surface(positions: np.ndarray, target: np.ndarray, up_axis: int, cell: float,
+                            tolerance: float) -> tuple[float, int]:
+    """(fraction, tested): of the sensor positions (in the target frame) above which the target has
+    surface points, the fraction lying more than ``tolerance`` below every target point of their
+    ``cell``-sized column. A sensor sees the ground from above it; one under the lowest surface of the
+    reference (an aerial map aligned upside down) cannot have seen what it mapped."""
+    positions = np.asarray(positions, float).reshape(-1, 3)
+    target = np.asarray(target, float)
+    horiz = [a for a in range(3) if a != up_axis]
+    lo = positions[:, horiz].min(axis=0) - cell
+    hi = positions[:, horiz].max(axis=0) + cell
+    near = np.all((target[:, horiz] >= lo) & (target[:, horiz] <= hi), axis=1)  # a 10 M-point reference stays cheap
+    pts = target[near]
+    if len(pts) == 0 or len(positions) == 0:
+        return 0.0, 0
+    dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+
+    def cell_of(p):
+        ij = np.clip(((p[:, horiz] - lo) / cell).astype(np.int64), 0, dims - 1)
+        return ij[:, 0] * dims[1] + ij[:, 1]
+
+    lowest = np.full(int(dims[0] * dims[1]), np.inf)
+    np.minimum.at(lowest, cell_of(pts), pts[:, up_axis])
+    floor = lowest[cell_of(positions)]
+    tested = np.isfinite(floor)
+    if not tested.any():
+        return 0.0, 0
+    below = positions[tested, up_axis] < floor[tested] - tolerance
+    return float(below.mean()), int(tested.sum())
+
+
+def sensor_below_surface(positions, target, up_axis: int, voxel: float, cfg: GlobalConfig) -> str | None:
+    """The pipeline's check of the sensor's trajectory against the target's surface (cells of 2 voxels,
+    one voxel of tolerance)."""
+    frac, tested = positions_below_surface(positions, target, up_axis, 2.0 * voxel, voxel)
+    if tested and frac > cfg.max_positions_below_surface:
+        return (f"{frac:.0%} of the {tested} sensor positions over the target lie below its surface "
+                f"(max {cfg.max_positions_below_surface:.0%}): the map would be upside down or inside solids")
+    return None

@@ -13,10 +13,11 @@ import numpy as np
 
 from mapfuse import transforms as tf
 from mapfuse.errors import MapfuseError
+from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
 from mapfuse.registration.fine import register
 from mapfuse.registration.prepared import PreparedCloud
-from mapfuse.registration.visibility import alignment_violation
+from mapfuse.registration.visibility import alignment_violation, observed
 
 REFINE_NEIGHBOURS = 10  # normals of the short verification refinements (coarse clouds)
 
@@ -91,11 +92,23 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     the overlaps compared there can be small."""
     # one prepared target (tree, normals) for every refinement below instead of one per call
     tgt_fit = tgt_prep if tgt_prep is not None else PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS)
+    # what stays the same across candidates is made once: the target's range image, and per source
+    # cloud (one per scale hypothesis) its index and range image
+    target_image = observed(tgt_d, viewpoints[1]) if viewpoints[1] is not None else None
+    per_source: dict[int, tuple] = {}
+
+    def source_aids(src_d):
+        if id(src_d) not in per_source:
+            per_source[id(src_d)] = (src_d, NeighborIndex(src_d),
+                                     observed(src_d, viewpoints[0]) if viewpoints[0] is not None else None)
+        return per_source[id(src_d)][1:]
 
     def judge(cand, T0, src_fit):
         r = (refine_tight if oriented else refine_wide)(src_fit, tgt_fit, T0, eps, cfg.with_scale)
-        fitness, coverage, _ = overlap(r.T_target_source, cand.src_d, tgt_d, index_t, eps / 3.0)
-        viol = alignment_violation(r.T_target_source, cand.src_d, tgt_d, *viewpoints, tolerance=eps)
+        index_s, source_image = source_aids(cand.src_d)
+        fitness, coverage, _ = overlap(r.T_target_source, cand.src_d, tgt_d, index_t, eps / 3.0, index_s)
+        viol = alignment_violation(r.T_target_source, cand.src_d, tgt_d, *viewpoints, tolerance=eps,
+                                   source_image=source_image, target_image=target_image)
         plausible = viol is None or viol <= cfg.max_free_space_violation
         if oriented:
             # min, not the geometric mean: shrinking the source raises its fitness but never the coverage
@@ -117,13 +130,17 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
             continue
     if oriented:
         refined.sort(key=Verdict.rank, reverse=True)
+        # early exit: a candidate screened far below the leader can neither win nor make it ambiguous
+        lead = refined[0].score if refined and refined[0].plausible and refined[0].score > 0 else None
+        worth = [x for x in refined[:cfg.verify_candidates]
+                 if lead is None or (x.plausible and x.score >= cfg.full_refine_ratio * lead)]
         full = []
-        for x in refined[:cfg.verify_candidates]:
+        for x in worth:
             try:
                 full.append(judge(x.candidate, x.T, x.candidate.src_d))
             except MapfuseError:
                 continue
-        refined = full + refined[cfg.verify_candidates:]
+        refined = full + refined[len(worth):]
     if not refined:
         c = pool[0]
         return Verified(c.T, c, c.fitness, c.coverage, c.rmse, 0.0,
@@ -132,5 +149,5 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     top = refined[0]
     rivals = [max(x.score, 0.0) for x in refined[1:] if x.plausible and distinct_poses(x.T, top.T, eps)]
     ambiguity = float(rivals[0] / top.score) if rivals and top.score > 0 else 0.0
-    fitness, coverage, rmse = overlap(top.T, top.candidate.src_d, tgt_d, index_t, eps)
+    fitness, coverage, rmse = overlap(top.T, top.candidate.src_d, tgt_d, index_t, eps, source_aids(top.candidate.src_d)[0])
     return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score)

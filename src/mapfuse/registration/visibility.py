@@ -90,10 +90,20 @@ def free_space_violation(moved_source: np.ndarray, target_image: RangeImage, tol
     return float(target_image.in_free_space(moved_source, tolerance).mean())
 
 
+def observed(points: np.ndarray, viewpoint) -> RangeImage:
+    """The range image of a cloud seen from its sensor, without the 'no return' zeros at the sensor."""
+    v = as_viewpoint(viewpoint, "sensor")
+    points = np.asarray(points, float)
+    return RangeImage(points[np.linalg.norm(points - v, axis=1) > MIN_RANGE], v)
+
+
 def alignment_violation(T_target_source: np.ndarray, source: np.ndarray, target: np.ndarray,
-                        source_viewpoint=None, target_viewpoint=None, tolerance: float = 0.0) -> float | None:
+                        source_viewpoint=None, target_viewpoint=None, tolerance: float = 0.0,
+                        source_image: RangeImage | None = None, target_image: RangeImage | None = None) -> float | None:
     """The larger of: the aligned source in the target sensor's empty space, and the target (moved into
-    the source frame) in the source sensor's. ``tolerance`` is in target units. None: no viewpoint given."""
+    the source frame) in the source sensor's. ``tolerance`` is in target units. None: no viewpoint given.
+    ``source_image`` / ``target_image``: :func:`observed` of the same clouds, made once by a caller that
+    tests many poses."""
     vs, vt = as_viewpoint(source_viewpoint, "source"), as_viewpoint(target_viewpoint, "target")
     if vs is None and vt is None:
         return None
@@ -105,9 +115,11 @@ def alignment_violation(T_target_source: np.ndarray, source: np.ndarray, target:
         target = target[np.linalg.norm(target - vt, axis=1) > MIN_RANGE]
     out = 0.0
     if vt is not None:
-        out = max(out, free_space_violation(tf.apply(T_target_source, source), RangeImage(target, vt), tolerance))
+        image = target_image if target_image is not None else RangeImage(target, vt)
+        out = max(out, free_space_violation(tf.apply(T_target_source, source), image, tolerance))
     if vs is not None:
         scale = tf.sim3_decompose(T_target_source)[0]
         moved = tf.apply(tf.invert(T_target_source), target)
-        out = max(out, free_space_violation(moved, RangeImage(source, vs), tolerance / scale))
+        image = source_image if source_image is not None else RangeImage(source, vs)
+        out = max(out, free_space_violation(moved, image, tolerance / scale))
     return out
