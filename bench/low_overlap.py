@@ -1,14 +1,15 @@
 """Low-overlap pairs without sensor positions (issue 10, item 6): how often the global stage finds the
 pose, how often it trusts it, and whether it ever trusts a wrong one.
 
-    python bench/low_overlap.py [--poses 5] [--scale]
+    python bench/low_overlap.py [--poses 5] [--scale] [--clique greedy|full] [--only lidar] [--kiss]
 
 Pairs from the real data: bun090 -> bun000 and bun270 -> bun000 (side scans 90 deg apart), and crops of the
 LiDAR pair cut so that 15-30 % of the source lies within 2 voxels of the target. Poses are random
 rotations (any angle) and translations of the source; success: < 2 deg and < 2 voxels from the reference.
 The bunny reference is bun.conf's pose refined by plane-to-plane ICP (2 mm voxels, 5 mm window): for
 bun270 the data settle 2.1 deg away from bun.conf's pose (printed), which would otherwise count every
-answer as wrong.
+answer as wrong. ``--clique full`` runs the full-graph clique search (top-k matches, max_clique.py);
+``--kiss`` runs KISS-Matcher on the same poses (its voxel: the target's RMS radius / 30, as mapfuse's).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register, register_global  # noqa: E402
 from mapfuse.simulate import random_similarity  # noqa: E402
+import peers  # noqa: E402
 from run import DATA, bunny_pose  # noqa: E402
 
 
@@ -54,11 +56,11 @@ def lidar_crop(overlap_lo=0.15, overlap_hi=0.30):
     raise RuntimeError("no crop with the requested overlap")
 
 
-def pairs():
+def pairs(only: str | None = None):
     b = DATA / "stanford_bunny_scans/data"
     T0 = tf.invert(bunny_pose("bun000.ply"))
     out = {}
-    for name in ("bun090.ply", "bun270.ply"):
+    for name in ("bun090.ply", "bun270.ply") if only in (None, "bunny") else ():
         src, tgt = read_cloud(b / name).points, read_cloud(b / "bun000.ply").points
         T_conf = T0 @ bunny_pose(name)
         T_ref = register(src, tgt, "plane2plane", init=T_conf, voxel_size=0.002,
@@ -67,8 +69,9 @@ def pairs():
         print(f"{name[:-4]}: refined reference {e['rotation_error_deg']:.2f} deg / {1e3 * e['translation_error']:.1f} mm "
               "from bun.conf")
         out[f"{name[:-4]}->bun000"] = (src, tgt, T_ref, 0.002)
-    s, t, T, voxel, ov = lidar_crop()
-    out[f"lidar crops ({ov:.0%} overlap)"] = (s, t, T, voxel)
+    if only in (None, "lidar"):
+        s, t, T, voxel, ov = lidar_crop()
+        out[f"lidar crops ({ov:.0%} overlap)"] = (s, t, T, voxel)
     return out
 
 
@@ -76,25 +79,40 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--poses", type=int, default=5)
     ap.add_argument("--scale", action="store_true")
+    ap.add_argument("--clique", choices=("greedy", "full"), default="greedy")
+    ap.add_argument("--only", choices=("bunny", "lidar"))
+    ap.add_argument("--kiss", action="store_true")
     args = ap.parse_args()
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    for name, (src, tgt, T_gt, voxel) in pairs().items():
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, clique search {args.clique}")
+    for name, (src, tgt, T_gt, voxel) in pairs(args.only).items():
         rng = np.random.default_rng(0)
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
-        found = trusted = wrong_trusted = 0
-        times = []
+        gvoxel = float(np.sqrt(np.mean(np.sum((tgt - tgt.mean(0)) ** 2, axis=1)))) / 30.0
+        km = peers.kiss_matcher_global(gvoxel) if args.kiss else None
+        found = trusted = wrong_trusted = km_found = 0
+        times, cpu, km_times, errs = [], [], [], []
         for _ in range(args.poses):
             P = random_similarity(rng, np.pi, extent, (0.2, 5.0) if args.scale else (1.0, 1.0))
-            t0 = time.perf_counter()
-            g = register_global(tf.apply(P, src), tgt, with_scale=args.scale)
+            moved = tf.apply(P, src)
+            t0, c0 = time.perf_counter(), time.process_time()
+            g = register_global(moved, tgt, with_scale=args.scale, clique_search=args.clique)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
             e = tf.transform_errors(g.T_target_source @ P, T_gt)
+            errs.append(f"{e['rotation_error_deg']:.1f} deg / {e['translation_error']:.2f}")
             ok = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
             found += ok
             trusted += g.trustworthy
             wrong_trusted += g.trustworthy and not ok
+            if km is not None:
+                t0 = time.perf_counter()
+                ek = tf.transform_errors(km(moved, tgt) @ P, T_gt)
+                km_times.append(time.perf_counter() - t0)
+                km_found += ek["rotation_error_deg"] < 2.0 and ek["translation_error"] < 2 * g.voxel_size_target
         print(f"{name}: found {found}/{args.poses}, trusted {trusted}, trusted wrong {wrong_trusted}, "
-              f"median {np.median(times):.2f} s")
+              f"median {np.median(times):.2f} s (cpu {np.median(cpu):.2f} s); errors {', '.join(errs)}")
+        if km is not None:
+            print(f"{name}, KISS-Matcher: found {km_found}/{args.poses}, median {np.median(km_times):.2f} s")
     return 0
 
 

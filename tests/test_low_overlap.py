@@ -40,9 +40,10 @@ def test_side_scans_90_deg_apart_are_solved_from_random_poses(data_dir, name):
     assert solved >= 1
 
 
-def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair):
-    """The LiDAR pair cut by two half-spaces to 15-30 % overlap: not solved today (0 of 3 poses), and
-    refused every time."""
+@pytest.mark.parametrize("clique_search", ["greedy", "full"])
+def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair, clique_search):
+    """The LiDAR pair cut by two half-spaces to 15-30 % overlap: not solved today (0 of 3 poses with either
+    clique search; KISS-Matcher 0 of 3 too, bench/low_overlap.py), and refused every time."""
     src, tgt, T = lidar_pair
     s_t = tf.apply(T, src.points)
     cut = float(np.median(s_t[:, 0]))
@@ -57,7 +58,24 @@ def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair):
     rng = np.random.default_rng(11)
     for _ in range(2):
         P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
-        g = register_global(tf.apply(P, s_keep), t_keep, with_scale=False)
+        g = register_global(tf.apply(P, s_keep), t_keep, with_scale=False, clique_search=clique_search)
         e = tf.transform_errors(g.T_target_source @ P, T)
         right = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
         assert right or not g.trustworthy, (e, g.reason)
+
+
+def test_full_graph_clique_recovers_the_true_matches_among_outliers(lidar_pair):
+    """Real LiDAR points: 150 true correspondences (the reference pose) hidden among 3,000 wrong ones;
+    the largest clique of the whole compatibility graph is (nearly) the true set."""
+    from mapfuse.registration.max_clique import compatibility, largest_cliques
+
+    src, _, T = lidar_pair
+    rng = np.random.default_rng(0)
+    pts = src.points[rng.choice(len(src.points), 3150, replace=False)]
+    s = pts.copy()
+    t = tf.apply(T, pts) + rng.normal(scale=0.01, size=pts.shape)
+    t[150:] = t[150:][rng.permutation(3000)]  # the other 3,000 matched to the wrong points
+    cliques = largest_cliques(compatibility(s, t, 1.0, 1.0, 0.1), 4)
+    true = int((cliques[0] < 150).sum())
+    # the greedy growth (PMC's heuristic, not an exact search) measured 136 true + 3 wrong here
+    assert true >= 130 and len(cliques[0]) - true <= 5

@@ -17,6 +17,7 @@ from mapfuse import transforms as tf
 from mapfuse.alignment import umeyama
 from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.hypotheses import pair_hypotheses
+from mapfuse.registration.max_clique import compatibility, largest_cliques
 
 
 @dataclass
@@ -118,6 +119,38 @@ def nearest_both_ways(f_s: np.ndarray, f_t: np.ndarray, tree_t: cKDTree) -> tupl
     _, ts = cKDTree(f_s).query(f_t, k=1, workers=2)
     pairs = np.unique(np.concatenate([np.c_[np.arange(len(f_s)), st], np.c_[ts, np.arange(len(f_t))]]), axis=0)
     return pairs[:, 0], pairs[:, 1]
+
+
+def top_k_both_ways(f_s: np.ndarray, f_t: np.ndarray, k: int, tree_t: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """Each source feature's k nearest target features and each target feature's k nearest source
+    features, no mutual or ratio filter (KISS-Matcher / TEASER++'s larger candidate set)."""
+    k_s, k_t = min(k, len(f_t)), min(k, len(f_s))
+    _, st = tree_t.query(f_s, k=k_s, workers=2)
+    _, ts = cKDTree(f_s).query(f_t, k=k_t, workers=2)
+    pairs = np.unique(np.concatenate([np.c_[np.repeat(np.arange(len(f_s)), k_s), np.reshape(st, -1)],
+                                      np.c_[np.reshape(ts, -1), np.repeat(np.arange(len(f_t)), k_t)]]), axis=0)
+    return pairs[:, 0], pairs[:, 1]
+
+
+def full_graph_candidates(src, tgt, scale_guess, scale_band, eps, cfg) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Candidates from the largest cliques of the whole compatibility graph (max_clique.py), each fitted
+    by Umeyama and truncated least squares, best supported first. Matches beyond
+    ``cfg.max_graph_matches`` (memory: n^2 bytes) are dropped at random."""
+    if len(src) > cfg.max_graph_matches:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(len(src), cfg.max_graph_matches, replace=False))
+        src, tgt, back = src[keep], tgt[keep], keep
+    else:
+        back = np.arange(len(src))
+    lo, hi = (scale_guess / scale_band, scale_guess * scale_band) if cfg.with_scale else (1.0, 1.0)
+    adj = compatibility(np.ascontiguousarray(src, float), np.ascontiguousarray(tgt, float), lo, hi,
+                        cfg.graph_tolerance * eps)
+    out = []
+    for clique in largest_cliques(adj, cfg.clique_seeds):
+        if len(clique) >= 3:
+            T, inl = _fit_clique(src, tgt, clique, eps, cfg.with_scale)
+            out.append((T, back[inl]))
+    out.sort(key=lambda c: len(c[1]), reverse=True)
+    return out
 
 
 def pair_candidates(src, n_src, tgt, n_tgt, s_h, band, eps, voxel, cfg, rng) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -155,6 +155,12 @@ class GlobalConfig:
     min_overlap: Fraction = 0.45  # sqrt(fitness x coverage): true poses >= 0.69, wrong ones <= 0.37 (BENCHMARKS.md)
     max_points: Int = Field(4000, ge=20)  # per cloud after downsampling (features are O(n k))
     clique_seeds: Int = Field(5, ge=1)  # greedy cliques grown per scale hypothesis
+    # "full": top-k matches and cliques of the whole compatibility graph (TEASER++ / KISS-Matcher style);
+    # on the LiDAR crops (15-30 % overlap) it finds no better pose than "greedy" (BENCHMARKS.md), so not the default
+    clique_search: Literal["greedy", "full"] = "greedy"
+    top_k_matches: Int = Field(2, ge=1)  # "full": nearest features per point, both ways
+    max_graph_matches: Int = Field(12_000, ge=3)  # "full": matches in the graph (n^2 bytes of adjacency)
+    graph_tolerance: Pos = 0.5  # "full": pairwise distances agree within this x the inlier threshold
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing
     # a candidate this good ends the scan over scale hypotheses (bunny: true 0.71 / 234-259, wrong <= 0.40 / <= 38)
     decisive_overlap: Fraction = 0.6

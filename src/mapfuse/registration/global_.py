@@ -34,11 +34,13 @@ from mapfuse.geometry.voxel import voxel_downsample
 from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, robust_similarity: public since v1)
     Candidate,
     distinct_poses,
+    full_graph_candidates,
     greedy_cliques,
     nearest_both_ways,
     overlap,
     pair_candidates,
     robust_similarity,
+    top_k_both_ways,
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
 from mapfuse.registration.features import fpfh, match_features
@@ -141,10 +143,14 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         except InputError as exc:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
             continue
-        si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
-        if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
-            si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
-        found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
+        if cfg.clique_search == "full":
+            si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t)
+            found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
+        else:
+            si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
+            if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
+                si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
+            found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t)
             found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
