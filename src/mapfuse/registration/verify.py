@@ -130,17 +130,23 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
             continue
     if oriented:
         refined.sort(key=Verdict.rank, reverse=True)
-        # early exit: a candidate screened far below the leader can neither win nor make it ambiguous
+        # refined in full: the best few distinct poses (candidates often converge to one pose while
+        # screened), and none screened far below the leader: it can neither win nor make it ambiguous
         lead = refined[0].score if refined and refined[0].plausible and refined[0].score > 0 else None
-        worth = [x for x in refined[:cfg.verify_candidates]
-                 if lead is None or (x.plausible and x.score >= cfg.full_refine_ratio * lead)]
+        worth: list[Verdict] = []
+        for x in refined:
+            if len(worth) == cfg.verify_candidates or (
+                    lead is not None and not (x.plausible and x.score >= cfg.full_refine_ratio * lead)):
+                break
+            if all(distinct_poses(x.T, w.T, eps) for w in worth):
+                worth.append(x)
         full = []
         for x in worth:
             try:
                 full.append(judge(x.candidate, x.T, x.candidate.src_d))
             except MapfuseError:
                 continue
-        refined = full + refined[len(worth):]
+        refined = full + [x for x in refined if all(x is not w for w in worth)]
     if not refined:
         c = pool[0]
         return Verified(c.T, c, c.fitness, c.coverage, c.rmse, 0.0,
