@@ -34,11 +34,13 @@ from mapfuse.geometry.voxel import voxel_downsample
 from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, robust_similarity: public since v1)
     Candidate,
     distinct_poses,
+    full_graph_candidates,
     greedy_cliques,
     nearest_both_ways,
     overlap,
     pair_candidates,
     robust_similarity,
+    top_k_both_ways,
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
 from mapfuse.registration.features import fpfh, match_features
@@ -72,6 +74,12 @@ def default_voxel(points: np.ndarray) -> float:
 def _oriented_normals(points: np.ndarray, radius: float, viewpoint: np.ndarray) -> np.ndarray:
     normals, _ = normals_from_covariances(local_covariances(points, radius=radius))
     return orient_normals(points, normals, viewpoint)
+
+
+def _decisive(pool, cfg: GlobalConfig) -> bool:
+    """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus."""
+    return any(len(c.inliers) >= cfg.decisive_consensus and np.sqrt(c.fitness * c.coverage) >= cfg.decisive_overlap
+               for c in pool)
 
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
@@ -115,10 +123,16 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     else:
         hyps, band = np.array([1.0]), 1.0
 
+    if not oriented:
+        # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
+        # oriented search keeps its order: its pair sampling draws from one random stream)
+        hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
     pool: list[dict] = []
     report: list[dict] = []
     rng = np.random.default_rng(cfg.seed)
     for s_h in hyps:
+        if pool and not oriented and _decisive(pool, cfg):
+            break
         try:
             src_d, _ = _downsample_to(src_c, vt / s_h, cfg.max_points, cfg.seed)
             if len(src_d) < 20:
@@ -129,13 +143,18 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         except InputError as exc:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
             continue
-        si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
-        if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
-            si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
-        found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
+        if cfg.clique_search == "full":
+            si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t)
+            found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
+        else:
+            si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
+            if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
+                si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
+            found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t)
             found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
+        index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
         for T, inl in found:
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
@@ -146,7 +165,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
                 rep["rejected"] = "scale left its hypothesis band"
                 continue
-            fitness, coverage, rmse = overlap(T, src_d, tgt_d, index_t, eps)
+            fitness, coverage, rmse = overlap(T, src_d, tgt_d, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
             pool.append(Candidate(T, inl, fitness, coverage, rmse, len(si), float(s_h), band, src_d,
                                   float(np.sqrt(fitness * coverage * len(inl)))))
