@@ -5,6 +5,7 @@ synthetic fleet's peak memory per worker, and the largest tiled cloud filtered.
     python bench/fleet.py overhead [--tasks 400]          # empty tasks and one small job: Dask vs in-process
     python bench/fleet.py fleet    [--jobs 100]           # 100 jobs (the real tiles reused), peak RSS per worker
     python bench/fleet.py tiled    [--copies 200]         # the real tile repeated on a grid, filtered per tile
+        [--from-index --file-side 5] [--spill]              # ... read from LAS files; tiles through files
 
 Every run prints one JSON line (also appended to bench/fleet_results.jsonl) with the load average at the
 start and the end: times taken on a shared machine are inflated by whatever else runs.
@@ -132,38 +133,54 @@ def bench_tiled(args) -> dict:
     tile = read_cloud(DATA / "lidar_urban_las_pdal/4_6_crop.las")
     side = int(np.ceil(np.sqrt(args.copies)))
     offs = [(200.0 * (i % side), 200.0 * (i // side)) for i in range(args.copies)]
-    tmp = tempfile.TemporaryDirectory()
-    if args.from_index:  # one LAS file per copy; the workers read them, this process never holds the cloud
-        import laspy
+    tmp = tempfile.TemporaryDirectory(dir=args.tmp)
+    t_prep = time.perf_counter()
+    if args.from_index:  # LAS files of file_side x file_side copies; the workers read them, this process never
+        import laspy  # holds the cloud
 
         from mapfuse.distributed.tiles import build_index
 
         las = laspy.read(str(DATA / "lidar_urban_las_pdal/4_6_crop.las"))
+        fs = max(1, args.file_side)
+        blocks: dict = {}
         for i, (dx, dy) in enumerate(offs):
+            blocks.setdefault((int(dx // (200.0 * fs)), int(dy // (200.0 * fs))), []).append((dx, dy))
+        for b, (key, group) in enumerate(sorted(blocks.items())):
             out = laspy.LasData(las.header)
-            out.points = las.points.copy()
-            out.X = np.asarray(las.X) + int(round(dx / las.header.scales[0]))  # whole survey steps: exact
-            out.Y = np.asarray(las.Y) + int(round(dy / las.header.scales[1]))
+            out.points = laspy.ScaleAwarePointRecord(np.concatenate([las.points.array] * len(group)),
+                                                     las.header.point_format, las.header.scales, las.header.offsets)
+            n = len(las.points)
+            X, Y = np.asarray(out.X), np.asarray(out.Y)
+            for g, (dx, dy) in enumerate(group):  # whole survey steps: exact
+                X[g * n:(g + 1) * n] += int(round(dx / las.header.scales[0]))
+                Y[g * n:(g + 1) * n] += int(round(dy / las.header.scales[1]))
+            out.X, out.Y = X, Y
             out.update_header()
-            out.write(f"{tmp.name}/copy_{i:05d}.las")
+            out.write(f"{tmp.name}/block_{b:05d}.las")
         cloud = build_index(tmp.name)
         n_points = cloud.point_count
     else:
         cloud = PointCloud(np.vstack([tile.points + [dx, dy, 0.0] for dx, dy in offs]))
         n_points = len(cloud)
+    prep_s = time.perf_counter() - t_prep
     pipe = FilterPipeline.from_dict({"filters": [{"voxel": {"size": 1.3}},
                                                  {"radius_outlier": {"radius": 2.9, "min_neighbors": 3}},
                                                  {"statistical_outlier": {"k": 8, "std_ratio": 1.5}}]})
     with dask_client(ClusterConfig(workers=2, memory_limit=args.memory_limit)) as client:
         client.run(lambda: None)
         t0 = time.perf_counter()
-        res = tiled_filter(cloud, pipe, TiledConfig(tile_size=args.tile_size, halo=args.halo), client)
-        with tempfile.TemporaryDirectory() as d:
-            files = res.write(client, Path(d))
+        with tempfile.TemporaryDirectory(dir=args.tmp) as d:
+            res = tiled_filter(cloud, pipe, TiledConfig(tile_size=args.tile_size, halo=args.halo), client,
+                               workdir=Path(d) / "work" if args.spill else None)
+            files = res.write(client, Path(d) / "out")
+            res.cleanup()
         wall = time.perf_counter() - t0
         rss = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     tmp.cleanup()
-    return {"points": n_points, "source": "tile index" if args.from_index else "in memory", "tiles": res.grid.shape[0] * res.grid.shape[1], "tile_size": args.tile_size, "halo": args.halo,
+    return {"points": n_points, "source": "tile index" if args.from_index else "in memory",
+            "between_steps": "files" if args.spill else "worker memory", "prepare_s": round(prep_s, 1),
+            "file_side": args.file_side if args.from_index else None,
+            "tiles": res.grid.shape[0] * res.grid.shape[1], "tile_size": args.tile_size, "halo": args.halo,
             "files": len(files), "points_out": res.report[-1]["points_out"], "wall_s": round(wall, 2),
             "peak_rss_mb_per_worker": sorted(round(v, 1) for v in rss.values()),
             "client_peak_rss_mb": round(peak_rss_mb(), 1)}
@@ -179,6 +196,9 @@ def main() -> None:
     p.add_argument("--memory-limit", default="2GiB")
     p.add_argument("--halo", type=float, default=30.0, help="tiled: halo (ft); covers the k-NN of sparse edges")
     p.add_argument("--from-index", action="store_true", help="tiled: the copies as LAS files read by the workers")
+    p.add_argument("--file-side", type=int, default=1, help="tiled --from-index: one LAS file per N x N copies")
+    p.add_argument("--spill", action="store_true", help="tiled: tiles go through files between steps (bounded memory)")
+    p.add_argument("--tmp", default=None, help="folder for the bench's temporary files (default: the system's)")
     args = p.parse_args()
     if args.jobs is None:
         args.jobs = 100 if args.case == "fleet" else 8

@@ -8,7 +8,7 @@ import pytest
 
 from fleet_cases import cut_tiles, local_cluster
 from mapfuse.cloud import PointCloud
-from mapfuse.distributed.tiled import TiledConfig, tiled_filter
+from mapfuse.distributed.tiled import SpilledTile, TiledConfig, tiled_filter
 from mapfuse.distributed.tiles import build_index
 from mapfuse.errors import InputError
 from mapfuse.filters.pipeline import FilterPipeline
@@ -67,3 +67,23 @@ def test_tiled_from_a_tile_index_reads_on_the_workers(data_dir, client, tmp_path
     assert got.grid.shape == (3, 3)
     out = got.gather(client)
     assert np.array_equal(out.points, expected.points) and np.array_equal(out.labels, expected.labels)
+
+
+def test_tiles_through_files_between_steps_give_the_same_result(data_dir, client, tmp_path):
+    """Spilled mode (bounded worker memory): each step's tiles go through files; same points, bitwise."""
+    files = cut_tiles(data_dir, tmp_path / "survey")
+    index = build_index(tmp_path / "survey")
+    pipe = FilterPipeline.from_dict(CHAIN)
+    expected, _ = pipe.run(PointCloud.concatenate([read_cloud(f) for f in sorted(files)]))
+    work = tmp_path / "work"
+    got = tiled_filter(index, pipe, TiledConfig(tile_size=70.0, halo=12.0), client, workdir=work)
+    assert all(isinstance(f, SpilledTile) for f in got.futures.values())  # paths and counts, no points
+    assert sorted(p.name for p in work.iterdir()) == ["step_04"]  # earlier steps' files already removed
+    out = got.gather(client)
+    assert np.array_equal(out.points, expected.points) and np.array_equal(out.colors, expected.colors)
+    got.cleanup()
+    assert not work.exists()
+    with pytest.raises(InputError, match="halo 0.5 is too small"):  # a failing chain leaves no work folder
+        tiled_filter(index, FilterPipeline.from_dict({"filters": [{"statistical_outlier": {"k": 8}}]}),
+                     TiledConfig(70.0, 0.5), client, workdir=work)
+    assert not work.exists()

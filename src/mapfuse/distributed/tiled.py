@@ -16,12 +16,17 @@ of its cell, and decides only for the points it owns. Why the result equals the 
 
 Filters that look at the whole cloud at once (keep_closest, clusters, plane_fitting) are refused.
 Memory per task: one tile and its 8 neighbours (their points are sent whole and cut to the halo on the
-worker). Between steps every tile's result stays in the workers' memory (Dask spills it to disk near the
-limit), so the workers together hold the whole cloud: see BENCHMARKS.md for the sizes measured.
+worker). Between steps a tile's result either stays in the workers' memory (the default: the workers
+together hold the whole cloud) or, with a ``workdir``, is written to one file per tile and step and the
+scheduler holds only its path and count (:class:`SpilledTile`): a worker then holds at most the tiles of
+the tasks it runs, so its memory is bounded by the tile size whatever the cloud's size. A ``workdir``
+must be visible to every worker (a shared file system on a remote cluster); see BENCHMARKS.md.
 """
 
 from __future__ import annotations
 
+import pickle
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -114,13 +119,14 @@ def _sorted(cloud: PointCloud) -> PointCloud:
     return cloud.select(np.lexsort(o.T[::-1]))
 
 
-def _gather(grid: TileGrid, t, halo: float, held: list[PointCloud]) -> PointCloud:
+def _gather(grid: TileGrid, t, halo: float, held: list) -> PointCloud:
     """The tile's own points and its neighbours' within the halo, in the untiled order; CORE marks its own."""
     lo, hi = grid.core_box(t)
     parts = []
-    for c in held:
-        if len(c) == 0:
+    for h in held:
+        if len(h) == 0:
             continue
+        c = _load(h)  # one neighbour at a time: only its part inside the halo is kept
         xy = c.points[:, :2]
         near = np.all((xy >= lo - halo) & (xy <= hi + halo), axis=1)
         part = c.select(near)
@@ -143,17 +149,56 @@ def _strip(cloud: PointCloud) -> PointCloud:
     return cloud
 
 
-def tile_min(held: PointCloud) -> np.ndarray:
+@dataclass(frozen=True)
+class SpilledTile:
+    """A tile's points between two steps, in a file on the shared work folder; only this goes through Dask."""
+
+    path: str | None  # None: the tile holds no points
+    count: int
+
+    def __len__(self) -> int:
+        return self.count
+
+
+def _load(held) -> PointCloud:
+    if not isinstance(held, SpilledTile):
+        return held
+    if held.path is None:
+        return _empty()
+    with open(held.path, "rb") as fh:
+        return pickle.load(fh)
+
+
+def _spill(cloud: PointCloud, path: str | None):
+    """``cloud`` itself (in-memory mode, ``path`` None) or its file and count."""
+    if path is None:
+        return cloud
+    if len(cloud) == 0:
+        return SpilledTile(None, 0)
+    from mapfuse.io.atomic import atomic_path
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a retried task rewrites it whole
+        pickle.dump(cloud, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    return SpilledTile(str(path), len(cloud))
+
+
+def tile_min(held) -> np.ndarray:
+    held = _load(held)
     return held.points.min(axis=0) if len(held) else np.full(3, np.inf)
 
 
-def tile_step(grid: TileGrid, t, halo: float, step: FilterStep, held: list[PointCloud],
-              context: dict | None = None) -> PointCloud:
-    """One filter step for tile ``t``: the points it owns afterwards (voxels: those whose cell it holds)."""
+def tile_step(grid: TileGrid, t, halo: float, step: FilterStep, held: list, context: dict | None = None,
+              out_path: str | None = None):
+    """One filter step for tile ``t``: the points it owns afterwards (voxels: those whose cell it holds),
+    or with ``out_path`` their file (:class:`SpilledTile`)."""
+    return _spill(_tile_step(grid, t, halo, step, held, context or {}), out_path)
+
+
+def _tile_step(grid: TileGrid, t, halo: float, step: FilterStep, held: list, ctx: dict) -> PointCloud:
     cloud = _gather(grid, t, halo, held)
     if len(cloud) == 0:
         return cloud
-    ctx = context or {}
     p = step.params
     if step.name == "pass_through":
         own = cloud.select(cloud.extra[CORE])
@@ -173,13 +218,36 @@ def tile_step(grid: TileGrid, t, halo: float, step: FilterStep, held: list[Point
         return _strip(kept.select(kept.extra[CORE]))
     if step.name == "statistical_outlier":
         own = cloud.select(cloud.extra[CORE])
-        md = ctx["mean_distance"][tuple(t)]
+        md = _load_distances(ctx["mean_distance"])
         return _strip(own.select(md <= ctx["threshold"]))
     raise InputError(f"{step.name} cannot run per tile")
 
 
-def tile_neighbour_distances(grid: TileGrid, t, halo: float, k: int, held: list[PointCloud]) -> np.ndarray:
-    """Mean distance to the k nearest neighbours of each point the tile owns (statistical outliers)."""
+def tile_neighbour_distances(grid: TileGrid, t, halo: float, k: int, held: list, out_path: str | None = None):
+    """Mean distance to the k nearest neighbours of each point the tile owns (statistical outliers); with
+    ``out_path`` written there (its path returned) and only their moments go to the client."""
+    d = _neighbour_distances(grid, t, halo, k, held)
+    if out_path is None:
+        return d
+    Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+    np.save(out_path, d)
+    return out_path
+
+
+def _load_distances(d) -> np.ndarray:
+    return np.load(d) if isinstance(d, str) else d
+
+
+def distance_moments(d) -> tuple[int, float, float]:
+    """Count, mean and sum of squared deviations of one tile's distances (combined on the client)."""
+    d = _load_distances(d)
+    if len(d) == 0:
+        return 0, 0.0, 0.0
+    m = float(d.mean())
+    return len(d), m, float(((d - m) ** 2).sum())
+
+
+def _neighbour_distances(grid: TileGrid, t, halo: float, k: int, held: list) -> np.ndarray:
     cloud = _gather(grid, t, halo, held)
     core = cloud.extra[CORE] if len(cloud) else np.zeros(0, bool)
     if not core.any():
@@ -202,12 +270,13 @@ def tile_neighbour_distances(grid: TileGrid, t, halo: float, k: int, held: list[
 @dataclass
 class TiledResult:
     grid: TileGrid
-    futures: dict  # tile -> future of the points it holds after the chain
+    futures: dict  # tile -> future of the points it holds after the chain (or of its SpilledTile)
     report: list[dict]
+    workdir: Path | None = None  # the tiles' files between steps (spilled mode); ``cleanup`` removes it
 
     def gather(self, client) -> PointCloud:
         """The whole filtered cloud in the single-process order (small clouds; large ones: ``write``)."""
-        held = [c for c in client.gather(list(self.futures.values())) if len(c)]
+        held = [_load(c) for c in client.gather(list(self.futures.values())) if len(c)]
         if not held:
             raise InputError("the tiled filter chain removed every point")
         out = _sorted(PointCloud.concatenate(held))
@@ -221,14 +290,20 @@ class TiledResult:
                 for t, f in self.futures.items()]
         return [Path(p) for p in client.gather(futs) if p]
 
+    def cleanup(self) -> None:
+        """Drop the futures and the spilled tiles' work folder."""
+        self.futures = {}
+        if self.workdir is not None:
+            shutil.rmtree(self.workdir, ignore_errors=True)
 
-def _write_tile(cloud: PointCloud, path: str) -> str | None:
+
+def _write_tile(held, path: str) -> str | None:
     from mapfuse.io import write_cloud
     from mapfuse.io.atomic import atomic_path
 
-    if len(cloud) == 0:
+    if len(held) == 0:
         return None
-    cloud = _sorted(cloud)
+    cloud = _sorted(_load(held))
     cloud.extra.pop(ORDER)
     with atomic_path(path) as tmp:
         write_cloud(tmp, cloud, Path(path).suffix.lstrip("."))
@@ -244,8 +319,12 @@ def _initial_tiles(client, cloud: PointCloud, grid: TileGrid) -> dict:
     return out
 
 
-def _read_core(index_dict: dict, grid: TileGrid, t) -> PointCloud:
+def _read_core(index_dict: dict, grid: TileGrid, t, out_path: str | None = None):
     """The points of grid tile ``t`` read from the survey's files on the worker; order = (file, point)."""
+    return _spill(_read_core_points(index_dict, grid, t), out_path)
+
+
+def _read_core_points(index_dict: dict, grid: TileGrid, t) -> PointCloud:
     from mapfuse.distributed.tiles import TileIndex, read_tile_box
 
     index = TileIndex.from_dict(index_dict)
@@ -262,14 +341,12 @@ def _read_core(index_dict: dict, grid: TileGrid, t) -> PointCloud:
     return PointCloud.concatenate(parts) if parts else _empty(2)
 
 
-def _combined_moments(parts: list[np.ndarray]) -> tuple[float, float]:
+def _combined_moments(parts: list[tuple[int, float, float]]) -> tuple[float, float]:
     """Mean and (population) standard deviation over all parts from per-part moments (Chan et al.)."""
     n, mean, m2 = 0, 0.0, 0.0
-    for x in parts:
-        if len(x) == 0:
+    for nb, mb, m2b in parts:
+        if nb == 0:
             continue
-        nb, mb = len(x), float(x.mean())
-        m2b = float(((x - mb) ** 2).sum())
         delta = mb - mean
         tot = n + nb
         mean += delta * nb / tot
@@ -280,19 +357,37 @@ def _combined_moments(parts: list[np.ndarray]) -> tuple[float, float]:
     return mean, float(np.sqrt(m2 / n))
 
 
-def tiled_filter(cloud, pipeline: FilterPipeline, cfg: TiledConfig, client) -> TiledResult:
+def tiled_filter(cloud, pipeline: FilterPipeline, cfg: TiledConfig, client, workdir: str | Path | None = None
+                 ) -> TiledResult:
     """Run ``pipeline`` over ``cloud`` cut into tiles of ``cfg.tile_size`` with ``cfg.halo``, on ``client``.
 
     ``cloud`` is a PointCloud (scattered from here) or a TileIndex: then every worker reads its own tile's
     points from the survey files and this process never holds the cloud. The untiled equivalent of an
-    index is its files read one after the other, in index order."""
+    index is its files read one after the other, in index order. With ``workdir`` (a folder every worker
+    can write; it must not exist yet or be empty) each step's tiles go through files there instead of the
+    workers' memory; ``TiledResult.cleanup`` removes it."""
+    check_pipeline(pipeline, cfg)
+    work = _workdir(workdir)
+    try:
+        grid, held, report = _run_chain(cloud, pipeline, cfg, client, work)
+    except BaseException:
+        if work is not None:  # nothing half-written stays behind
+            shutil.rmtree(work, ignore_errors=True)
+        raise
+    return TiledResult(grid, held, report, work)
+
+
+def _run_chain(cloud, pipeline: FilterPipeline, cfg: TiledConfig, client, work: Path | None):
     from mapfuse.distributed.tiles import TileIndex
 
-    check_pipeline(pipeline, cfg)
+    def spot(step: int, t, kind: str = "tile") -> str | None:
+        return None if work is None else str(work / f"step_{step:02d}" / f"{kind}_{t[0]}_{t[1]}.pkl")
+
     if isinstance(cloud, TileIndex):
         grid = TileGrid.covering(cloud.mins, cloud.maxs, cfg.tile_size)
         spec = cloud.to_dict()
-        held = {t: client.submit(_read_core, spec, grid, t, pure=False) for t in grid.tiles()}
+        held = _settle(client, {t: client.submit(_read_core, spec, grid, t, spot(0, t), pure=False)
+                                for t in grid.tiles()}, work)
     else:
         if len(cloud) == 0:
             raise InputError("tiled filtering of an empty cloud")
@@ -301,28 +396,50 @@ def tiled_filter(cloud, pipeline: FilterPipeline, cfg: TiledConfig, client) -> T
     report = []
     for i, step in enumerate(pipeline.steps):
         nb = {t: [held[n] for n in grid.neighbours(t)] for t in grid.tiles()}
-        ctx = {}
+        ctx = {t: {} for t in grid.tiles()}
         if step.name == "voxel":
             mins = client.gather([client.submit(tile_min, held[t], pure=False) for t in grid.tiles()])
-            ctx["origin"] = np.min(mins, axis=0) - float(step.params["size"]) / 2.0
+            origin = np.min(mins, axis=0) - float(step.params["size"]) / 2.0
+            ctx = {t: {"origin": origin} for t in grid.tiles()}
         if step.name == "statistical_outlier":
             k, ratio = int(step.params.get("k", 16)), float(step.params.get("std_ratio", 2.0))
-            md = dict(zip(grid.tiles(), client.gather([
-                client.submit(tile_neighbour_distances, grid, t, cfg.halo, k, nb[t], pure=False)
-                for t in grid.tiles()])))
-            mean, std = _combined_moments(list(md.values()))
-            ctx = {"mean_distance": md, "threshold": mean + ratio * std}
-        new = {}
-        for t in grid.tiles():
-            tctx = ctx if step.name != "statistical_outlier" else {"mean_distance": {t: ctx["mean_distance"][t]},
-                                                                   "threshold": ctx["threshold"]}
-            new[t] = client.submit(tile_step, grid, t, cfg.halo, step, nb[t], tctx, pure=False)
-        held = new
-        counts = client.gather([client.submit(len, f, pure=False) for f in held.values()])
+            md = {t: client.submit(tile_neighbour_distances, grid, t, cfg.halo, k, nb[t],
+                                   None if work is None else spot(i + 1, t, "distances")[:-4] + ".npy", pure=False)
+                  for t in grid.tiles()}
+            md = _settle(client, md, work)
+            mean, std = _combined_moments(client.gather([client.submit(distance_moments, md[t], pure=False)
+                                                         for t in grid.tiles()]))
+            # the distances stay where they were computed (a future or a file) until the step reads them
+            ctx = {t: {"mean_distance": md[t], "threshold": mean + ratio * std} for t in grid.tiles()}
+        new = _settle(client, {t: client.submit(tile_step, grid, t, cfg.halo, step, nb[t], ctx[t], spot(i + 1, t),
+                                                pure=False) for t in grid.tiles()}, work)
+        counts = ([len(f) for f in new.values()] if work is not None
+                  else client.gather([client.submit(len, f, pure=False) for f in new.values()]))
+        held, nb, ctx = new, None, None
+        if work is not None:  # the step before is read by nobody any more
+            shutil.rmtree(work / f"step_{i:02d}", ignore_errors=True)
         report.append({"filter": step.name, "points_out": int(sum(counts))})
         if sum(counts) == 0:
             raise InputError(f"filters[{i}] ({step.name}) removed every point")
-    return TiledResult(grid, held, report)
+    return grid, held, report
 
 
-__all__ = ["TiledConfig", "TileGrid", "TiledResult", "tiled_filter", "check_pipeline"]
+def _settle(client, futures: dict, work: Path | None) -> dict:
+    """Spilled mode: the tasks' small results (file paths) brought here, so that the next step depends on
+    files, not on futures whose loss would make Dask recompute them from the step files already removed."""
+    if work is None:
+        return futures
+    return dict(zip(futures, client.gather(list(futures.values()))))
+
+
+def _workdir(workdir) -> Path | None:
+    if workdir is None:
+        return None
+    work = Path(workdir)
+    if work.exists() and (not work.is_dir() or any(work.iterdir())):
+        raise InputError(f"{work}: the tiled work folder must be new or empty")
+    work.mkdir(parents=True, exist_ok=True)
+    return work.resolve()
+
+
+__all__ = ["TiledConfig", "TileGrid", "TiledResult", "SpilledTile", "tiled_filter", "check_pipeline"]
