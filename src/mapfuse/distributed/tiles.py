@@ -172,10 +172,12 @@ def _inside(cloud: PointCloud, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def read_tile_box(path: str | Path, lo, hi, copc: bool | None = None, chunk_size: int = 1_000_000,
-                  return_index: bool = False):
+                  return_index: bool = False, stats: dict | None = None):
     """Points of one tile inside [lo, hi], file order kept: COPC through its octree, else chunk by chunk.
 
-    With ``return_index`` also each point's position in the file (LAS/LAZ) or in the octree query (COPC)."""
+    With ``return_index`` also each point's position in the file (LAS/LAZ) or in the octree query (COPC).
+    ``stats`` (a dict) receives ``points_decoded``: the points read before the exact cut to the box (a
+    COPC query decodes only the octree nodes touching the box; a plain tile, all of its points)."""
     import laspy
 
     lo, hi = _box(lo, hi)
@@ -193,6 +195,7 @@ def read_tile_box(path: str | Path, lo, hi, copc: bool | None = None, chunk_size
                 cloud = record_cloud(rec, set(rec.point_format.dimension_names))
                 keep = np.nonzero(_inside(cloud, lo, hi))[0]
                 parts, index = [cloud.select(keep)], [keep]
+                decoded = len(cloud)
         else:
             with laspy.open(str(path)) as r:
                 dims = set(r.header.point_format.dimension_names)
@@ -203,8 +206,11 @@ def read_tile_box(path: str | Path, lo, hi, copc: bool | None = None, chunk_size
                     parts.append(c.select(keep))
                     index.append(keep + start)
                     start += len(c)
+                decoded = start
     except (laspy.errors.LaspyException, OSError) as exc:
         raise FileFormatError(f"{path}: cannot read tile ({exc})") from None
+    if stats is not None:
+        stats["points_decoded"] = stats.get("points_decoded", 0) + int(decoded)
     keep_parts = [i for i, p in enumerate(parts) if len(p)] or list(range(min(1, len(parts))))
     cloud = PointCloud.concatenate([parts[i] for i in keep_parts]) if keep_parts else PointCloud(np.empty((0, 3)))
     if not return_index:
