@@ -7,7 +7,7 @@ import sys
 
 from mapfuse import __version__
 from mapfuse.cli import (batch, defaults, demo, eval_, filter_, fuse, georef, index, localize, lod, map_, obstacles,
-                         posegraph, register, relpose, stereo, view, vo)
+                         posegraph, register, relpose, stereo, tiled, view, vo)
 from mapfuse.cli.common import EXIT_CODES_HELP, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, CliParser, setup_logging
 from mapfuse.errors import MapfuseError
 
@@ -20,7 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="only errors on stderr (no progress or timings)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for module in (demo, georef, register, eval_, filter_, stereo, map_, posegraph, localize, vo, relpose, obstacles,
-                   lod, view, index, batch, fuse, defaults):
+                   lod, view, index, batch, fuse, tiled, defaults):
         module.add_parser(sub)
     return p
 
