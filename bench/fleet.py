@@ -1,7 +1,8 @@
 """Fleet benchmarks (issue 16): batch speed-up of 2 workers over 1, per-task scheduler overhead, a 100-job
 synthetic fleet's peak memory per worker, and the largest tiled cloud filtered.
 
-    python bench/fleet.py speedup  [--jobs 8]             # same jobs on 1 worker, then on 2
+    python bench/fleet.py speedup  [--jobs 8] [--warm] [--moving-points 6000] [--native-threads 2]
+                                                          # same jobs on 1 worker, then on 2
     python bench/fleet.py overhead [--tasks 400]          # empty tasks and one small job: Dask vs in-process
     python bench/fleet.py fleet    [--jobs 100]           # 100 jobs (the real tiles reused), peak RSS per worker
     python bench/fleet.py tiled    [--copies 200]         # the real tile repeated on a grid, filtered per tile
@@ -37,8 +38,9 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def make_fleet(root: Path, n_jobs: int):
-    """n_jobs drone flights over the real urban tile (cut in 4 LAS tiles), seeds reused round-robin."""
+def make_fleet(root: Path, n_jobs: int, points: int = 3000):
+    """n_jobs drone flights over the real urban tile (cut in 4 LAS tiles), seeds reused round-robin; each
+    moving map holds up to ``points`` points (at most the ~6,700 the tile has under a 60 ft flight)."""
     import yaml
 
     from fleet_cases import cut_tiles, drone_job, read_urban
@@ -49,7 +51,7 @@ def make_fleet(root: Path, n_jobs: int):
     (root / "index.json").write_text(json.dumps(build_index(root / "tiles").to_dict()))
     ref = read_urban(DATA)
     seeds = (0, 1, 2, 3, 7, 8, 11)
-    base = [drone_job(ref, s, root / f"flight_{s:02d}", with_init=True) for s in seeds]
+    base = [drone_job(ref, s, root / f"flight_{s:02d}", with_init=True, points=points) for s in seeds]
     jobs = []
     for i in range(n_jobs):
         j = dict(base[i % len(base)])
@@ -59,29 +61,37 @@ def make_fleet(root: Path, n_jobs: int):
     return load_jobs(root / "jobs.yaml"), root / "index.json"
 
 
-def batch_on(workers: int, jobs, index, out: Path, memory_limit="2GiB") -> dict:
-    from mapfuse.distributed.batch import run_batch
-    from mapfuse.distributed.cluster import ClusterConfig, dask_client
+def batch_on(workers: int, jobs, index, out: Path, memory_limit="2GiB", warm: bool = False,
+             native_threads: int = 0) -> dict:
+    from mapfuse.distributed.batch import run_batch, run_job, with_threads
+    from mapfuse.distributed.cluster import ClusterConfig, dask_client, task_threads
 
-    with dask_client(ClusterConfig(workers=workers, memory_limit=memory_limit)) as client:
+    cfg = ClusterConfig(workers=workers, memory_limit=memory_limit, native_threads=native_threads)
+    with dask_client(cfg) as client:
         client.run(lambda: None)  # workers up before the clock starts
+        threads = task_threads(client, cfg)
+        if warm:  # a long-running cluster's state: imports done, numba kernels compiled, on every worker
+            client.run(run_job, jobs[0], str(index), str(out.with_name(out.name + "_warm")),
+                       with_threads(GEOREF, threads))
         t0 = time.perf_counter()
-        res = run_batch(jobs, index, out, GEOREF, client=client)
+        res = run_batch(jobs, index, out, GEOREF, client=client, cluster_config=cfg)
         wall = time.perf_counter() - t0
         rss = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     ok = sum(r["status"] == "ok" for r in res.rows)
     job_times = sorted(r["time_s"] for r in res.rows if r.get("time_s"))
-    return {"workers": workers, "jobs": len(jobs), "ok": ok, "wall_s": round(wall, 2),
+    return {"workers": workers, "native_threads_per_task": threads, "warm": warm, "jobs": len(jobs), "ok": ok,
+            "wall_s": round(wall, 2),
             "median_job_s": round(job_times[len(job_times) // 2], 3),
             "peak_rss_mb_per_worker": sorted(round(v, 1) for v in rss.values())}
 
 
 def bench_speedup(args) -> dict:
     with tempfile.TemporaryDirectory() as d:
-        jobs, index = make_fleet(Path(d), args.jobs)
-        one = batch_on(1, jobs, index, Path(d) / "out1")
-        two = batch_on(2, jobs, index, Path(d) / "out2")
-    return {"one_worker": one, "two_workers": two, "speedup": round(one["wall_s"] / two["wall_s"], 2)}
+        jobs, index = make_fleet(Path(d), args.jobs, args.moving_points)
+        one = batch_on(1, jobs, index, Path(d) / "out1", warm=args.warm, native_threads=args.native_threads)
+        two = batch_on(2, jobs, index, Path(d) / "out2", warm=args.warm, native_threads=args.native_threads)
+    return {"moving_points": args.moving_points, "one_worker": one, "two_workers": two,
+            "speedup": round(one["wall_s"] / two["wall_s"], 2)}
 
 
 def bench_overhead(args) -> dict:
@@ -191,6 +201,10 @@ def main() -> None:
     p.add_argument("case", choices=("speedup", "overhead", "fleet", "tiled"))
     p.add_argument("--jobs", type=int)
     p.add_argument("--tasks", type=int, default=400)
+    p.add_argument("--moving-points", type=int, default=3000, help="speedup/fleet: points per drone map")
+    p.add_argument("--warm", action="store_true", help="speedup: one job on every worker before the clock starts")
+    p.add_argument("--native-threads", type=int, default=0,
+                   help="speedup: registration threads per task (0: cores / task slots, the default)")
     p.add_argument("--copies", type=int, default=200)
     p.add_argument("--tile-size", type=float, default=600.0)
     p.add_argument("--memory-limit", default="2GiB")

@@ -40,7 +40,7 @@ def cut_tiles(data_dir: Path, folder: Path, nx: int = 2, ny: int = 2) -> list[Pa
     return out
 
 
-def drone_job(reference, seed: int, folder: Path, with_init: bool) -> dict:
+def drone_job(reference, seed: int, folder: Path, with_init: bool, points: int = 3000) -> dict:
     """A drone flight 60 ft above a random spot of the tile: its metric map in its own frame, its drifting
     trajectory, the ground truth, and (optionally) a rough fix a few degrees and feet off."""
     rng = np.random.default_rng(seed)
@@ -55,7 +55,7 @@ def drone_job(reference, seed: int, folder: Path, with_init: bool) -> dict:
     gt = Trajectory(np.arange(n) * 0.5, poses)
     near = reference.select(np.linalg.norm(reference.points[:, :2] - c[:2], axis=1) < 60)
     T_slam_world = tf.invert(random_similarity(rng, np.pi, 0, (1, 1)) @ tf.translation_matrix(-(c + [0, 0, 60])))
-    moving = monocular_map(near, T_slam_world, 3000, 0.05, 0.0, rng)
+    moving = monocular_map(near, T_slam_world, points, 0.05, 0.0, rng)
     est = drifting(gt, 0.02, rng).transformed(T_slam_world)
     folder.mkdir(parents=True, exist_ok=True)
     write_cloud(folder / "map.ply", moving)

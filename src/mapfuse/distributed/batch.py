@@ -239,7 +239,7 @@ def run_batch(jobs: list[GeorefJob], index_path: str | Path, outdir: str | Path,
     ``on_row(row, client)`` is called as each job finishes. Writes OUT/summary.csv and summary.html."""
     from distributed import as_completed
 
-    from mapfuse.distributed.cluster import ClusterConfig, dask_client
+    from mapfuse.distributed.cluster import ClusterConfig, dask_client, task_threads
 
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
@@ -250,6 +250,7 @@ def run_batch(jobs: list[GeorefJob], index_path: str | Path, outdir: str | Path,
         with dask_client(cfg) as c:
             return run_batch(jobs, index_path, out, georef_config, c, cfg, window_config, on_row)
     retries = (cluster_config.retries if cluster_config is not None else 2)
+    georef_config = with_threads(georef_config, task_threads(client, cluster_config))
     by_future = {}
     for job in jobs:
         fut = client.submit(run_job, job, index_path, str(out), georef_config, window_config, pure=False,
@@ -267,6 +268,14 @@ def run_batch(jobs: list[GeorefJob], index_path: str | Path, outdir: str | Path,
         if on_row is not None:
             on_row(row, client)
     return finish_batch([rows[j.name] for j in jobs], out)
+
+
+def with_threads(georef_config: dict | None, threads: int) -> dict:
+    """The georef config with ``threads`` native threads for its registrations, unless it sets its own."""
+    gc = dict(georef_config or {})
+    for stage in ("global_config", "fine_config"):
+        gc[stage] = {"num_threads": threads, **(gc.get(stage) or {})}
+    return gc
 
 
 def run_local(jobs: list[GeorefJob], index_path: str | Path, outdir: str | Path, georef_config: dict | None = None,
@@ -322,4 +331,4 @@ def summary_html(rows: list[dict]) -> str:
 
 
 __all__ = ["GeorefJob", "JobWindowConfig", "BatchResult", "load_jobs", "run_job", "run_batch", "run_local",
-           "georeference_job", "publish_output_set", "search_windows", "moving_box"]
+           "georeference_job", "publish_output_set", "search_windows", "moving_box", "with_threads"]

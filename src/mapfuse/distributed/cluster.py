@@ -20,6 +20,9 @@ class ClusterConfig:
     threads_per_worker: int = 1  # one job per process: registration already uses native threads
     memory_limit: str = "2GiB"  # per local worker; above it the nanny restarts the worker, its task moves on
     retries: int = 2  # re-runs of a task that raised an unexpected error (a lost worker is rescheduled anyway)
+    # native threads of one task (registration's KD-trees and compiled loops); 0: the host's cores shared by
+    # the task slots on it (2 workers x 1 slot on 2 cores: 1 each), so that workers do not oversubscribe it
+    native_threads: int = 0
     connect_timeout_s: float = 20.0
 
     def to_dict(self) -> dict:
@@ -32,6 +35,29 @@ class ClusterConfig:
             raise InputError(f"threads_per_worker must be >= 1, got {self.threads_per_worker}")
         if self.retries < 0:
             raise InputError(f"retries must be >= 0, got {self.retries}")
+        if self.native_threads < 0:
+            raise InputError(f"native_threads must be >= 0, got {self.native_threads}")
+
+
+def _host_cores() -> tuple[str, int]:
+    import socket
+
+    return socket.gethostname(), os.cpu_count() or 1
+
+
+def task_threads(client, cfg: ClusterConfig | None = None) -> int:
+    """Native threads per task: ``cfg.native_threads``, else the fewest cores per task slot over the hosts
+    (cores of a host / the threads of all workers on it)."""
+    if cfg is not None and cfg.native_threads > 0:
+        return cfg.native_threads
+    hosts = client.run(_host_cores)  # worker address -> (host, cores)
+    slots: dict[str, int] = {}
+    nthreads = client.nthreads()
+    for addr, (host, _) in hosts.items():
+        slots[host] = slots.get(host, 0) + nthreads.get(addr, 1)
+    if not slots:
+        return 1
+    return max(1, min(cores // slots[host] for host, cores in hosts.values()))
 
 
 @contextlib.contextmanager
@@ -76,4 +102,4 @@ def dask_client(cfg: ClusterConfig):
                 os.environ[k] = v
 
 
-__all__ = ["ClusterConfig", "dask_client"]
+__all__ = ["ClusterConfig", "dask_client", "task_threads"]
