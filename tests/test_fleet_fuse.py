@@ -16,6 +16,7 @@ from mapfuse import transforms as tf
 from mapfuse.cli.main import main
 from mapfuse.distributed.fuse import FuseConfig, PairResult, fuse_sessions, load_sessions, solve_pose_graph, write_fusion
 from mapfuse.cloud import PointCloud
+from mapfuse.errors import InputError
 from mapfuse.io import read_cloud, read_trajectory, write_cloud, write_trajectory
 from mapfuse.io.transforms import write_transform
 from mapfuse.trajectory import Trajectory
@@ -120,3 +121,40 @@ def test_fused_outputs_and_cli(sessions, fused, client, tmp_path, capsys):
     (tmp_path / "bad.yaml").write_text("sessions:\n  - {name: a, map: nope.ply}\n  - {name: b, map: nope.ply}\n")
     assert main(["fuse", str(tmp_path / "bad.yaml"), "-o", str(tmp_path / "bad")]) == 2
     assert "sessions[0] (a): map file" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_session_of_unknown_scale_is_placed_by_a_similarity(sessions, client, tmp_path):
+    """bun090 handed in scaled by a random factor (as a monocular VO map would be), `scale: unknown`, its rough
+    pose a few degrees off and its scale 4 % off: the Similarity3 graph recovers the scale and the placement."""
+    root, specs, gt = sessions
+    rng = np.random.default_rng(11)
+    k = float(rng.uniform(0.3, 3.0))
+    entries = yaml.safe_load((root / "sessions.yaml").read_text())["sessions"]
+    keep = [e for e in entries if e["name"] in ("bun000", "bun045", "bun090", "bun315")]
+    scaled = next(e for e in keep if e["name"] == "bun090")
+    pts = read_cloud(scaled["map"]).points
+    write_cloud(tmp_path / "bun090_scaled.ply", PointCloud(pts * k))
+    rough = np.loadtxt(root / scaled["rough"]) @ tf.make_transform(scale=1.04 / k)
+    write_transform(tmp_path / "bun090_scaled_rough.txt", rough)
+    scaled.update(map=str(tmp_path / "bun090_scaled.ply"), rough=str(tmp_path / "bun090_scaled_rough.txt"),
+                  scale="unknown")
+    for e in keep:
+        for f in ("trajectory", "rough"):
+            e[f] = str(root / e[f]) if not str(e[f]).startswith("/") else e[f]
+    (tmp_path / "four.yaml").write_text(yaml.safe_dump({"sessions": keep}))
+    four = load_sessions(tmp_path / "four.yaml")
+    assert [s.free_scale for s in four] == [False, False, True, False]
+    res = fuse_sessions(four, FuseConfig(), client)
+    assert res.unplaced == []
+    assert all(p.with_scale == ("bun090" in (p.target, p.source)) for p in res.pairs)
+    s_est = tf.sim3_decompose(res.T_common_session["bun090"])[0]
+    assert abs(s_est * k - 1.0) < 2e-3, (s_est, 1 / k)  # the 4 % rough scale error corrected
+    gt_scaled = gt["bun090"] @ tf.make_transform(scale=1.0 / k)
+    assert placement_rms(pts * k, res.T_common_session["bun090"], gt_scaled) < 2e-3
+    for name in ("bun045", "bun315"):  # sessions of known scale stay rigid and in place
+        T = res.T_common_session[name]
+        assert abs(tf.sim3_decompose(T)[0] - 1.0) < 1e-5
+        assert placement_rms(read_cloud(root / f"{name}.ply").points, T, gt[name]) < 2e-3
+    with pytest.raises(InputError, match="scale must be one of known, unknown"):
+        (tmp_path / "bad.yaml").write_text(yaml.safe_dump({"sessions": [dict(keep[0], scale="metric"), keep[1]]}))
+        load_sessions(tmp_path / "bad.yaml")
