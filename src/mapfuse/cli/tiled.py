@@ -92,9 +92,9 @@ def run_filter(args: argparse.Namespace) -> int:
                                             "steps": res.report, "files": sorted(f.name for f in files)})
     for r in res.report:
         status(f"{r['filter']:20s} -> {r['points_out']:>10d} points")
-    extra = f", LOD of {len(lod.folders)} tiles in {args.output}/lod" if args.lod else ""
+    extra = f", LOD of {len(lod.folders)} tiles in {Path(args.output) / 'lod'}" if args.lod else ""
     print(f"{res.report[-1]['points_out']} points in {len(files)} tiles ({res.grid.shape[0]} x {res.grid.shape[1]} "
-          f"grid) written to {args.output}/tiles{extra}")
+          f"grid) written to {Path(args.output) / 'tiles'}{extra}")
     return 0
 
 
@@ -121,5 +121,5 @@ def run_lod(args: argparse.Namespace) -> int:
         shutil.rmtree(folder / WORK_DIR, ignore_errors=True)
     t = res.tileset
     print(f"{t['points']} points in {len(t['tiles'])} tile octrees ({', '.join(args.format)}) -> "
-          f"{args.output}/tileset.json")
+          f"{Path(args.output) / 'tileset.json'}")
     return 0
