@@ -155,6 +155,7 @@ class SpilledTile:
 
     path: str | None  # None: the tile holds no points
     count: int
+    mins: tuple[float, float, float] = (np.inf, np.inf, np.inf)  # the voxel step's grid corner without a read
 
     def __len__(self) -> int:
         return self.count
@@ -180,11 +181,12 @@ def _spill(cloud: PointCloud, path: str | None):
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a retried task rewrites it whole
         pickle.dump(cloud, fh, protocol=pickle.HIGHEST_PROTOCOL)
-    return SpilledTile(str(path), len(cloud))
+    return SpilledTile(str(path), len(cloud), tuple(float(v) for v in cloud.points.min(axis=0)))
 
 
 def tile_min(held) -> np.ndarray:
-    held = _load(held)
+    if isinstance(held, SpilledTile):
+        return np.asarray(held.mins, float)
     return held.points.min(axis=0) if len(held) else np.full(3, np.inf)
 
 
