@@ -16,7 +16,9 @@ WORK_DIR = ".tiled-work"  # the tiles between filter steps, inside the output se
 def add_parser(sub) -> None:
     p = sub.add_parser("tiled", help="filter chain / LOD build per tile in parallel (large clouds, tile indexes)",
                        description="Cut a cloud (or a survey's tile index from `mapfuse index`) into square tiles "
-                       "and run the filter chain or the LOD build per tile on Dask workers.")
+                       "and run the filter chain or the LOD build per tile on Dask workers. The workers write "
+                       "into the output folder's staging folder beside it: with --scheduler it must lie on a file "
+                       "system every worker sees.")
     tsub = p.add_subparsers(dest="tiled_command", metavar="STEP", required=True)
     f = tsub.add_parser("filter", help="the YAML filter chain per tile with halos (= the single-process result)",
                         epilog=examples("mapfuse tiled filter survey_index.json --config chain.yaml -o clean/ "
