@@ -87,3 +87,14 @@ def test_tiles_through_files_between_steps_give_the_same_result(data_dir, client
         tiled_filter(index, FilterPipeline.from_dict({"filters": [{"statistical_outlier": {"k": 8}}]}),
                      TiledConfig(70.0, 0.5), client, workdir=work)
     assert not work.exists()
+
+
+def test_a_tile_without_points_of_its_own_beside_full_ones(urban, client):
+    """The real tile with one quarter removed: that grid tile holds nothing but sees its neighbours' halos."""
+    mid = 0.5 * (urban.points.min(axis=0) + urban.points.max(axis=0))
+    part = urban.select(~np.all(urban.points[:, :2] > mid[:2], axis=1))
+    pipe = FilterPipeline.from_dict({"filters": [{"voxel": {"size": 1.3}},
+                                                 {"statistical_outlier": {"k": 8, "std_ratio": 1.5}}]})
+    expected, _ = pipe.run(part)
+    got = tiled_filter(part, pipe, TiledConfig(tile_size=100.0, halo=12.0), client).gather(client)
+    assert np.array_equal(got.points, expected.points)

@@ -110,7 +110,8 @@ def check_pipeline(pipeline: FilterPipeline, cfg: TiledConfig) -> None:
 def _with_order(cloud: PointCloud, order: np.ndarray) -> PointCloud:
     out = PointCloud(cloud.points, colors=cloud.colors, normals=cloud.normals, intensity=cloud.intensity,
                      labels=cloud.labels, timestamps=cloud.timestamps)
-    out.extra[ORDER] = np.asarray(order, np.int64).reshape(len(cloud), -1)
+    order = np.asarray(order, np.int64)
+    out.extra[ORDER] = order[:, None] if order.ndim == 1 else order  # (N, columns), N may be 0
     return out
 
 
@@ -431,7 +432,11 @@ def _settle(client, futures: dict, work: Path | None) -> dict:
     files, not on futures whose loss would make Dask recompute them from the step files already removed."""
     if work is None:
         return futures
-    return dict(zip(futures, client.gather(list(futures.values()))))
+    try:
+        return dict(zip(futures, client.gather(list(futures.values()))))
+    except BaseException:
+        client.cancel(list(futures.values()))  # the others would go on reading a work folder about to go
+        raise
 
 
 def _workdir(workdir) -> Path | None:
