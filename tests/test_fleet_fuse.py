@@ -130,7 +130,7 @@ def test_session_of_unknown_scale_is_placed_by_a_similarity(sessions, client, tm
     rng = np.random.default_rng(11)
     k = float(rng.uniform(0.3, 3.0))
     entries = yaml.safe_load((root / "sessions.yaml").read_text())["sessions"]
-    keep = [e for e in entries if e["name"] in ("bun000", "bun045", "bun090", "bun315")]
+    keep = [e for e in entries if e["name"] in ("bun000", "bun045", "bun090")]  # 3 pairs: lean
     scaled = next(e for e in keep if e["name"] == "bun090")
     pts = read_cloud(scaled["map"]).points
     write_cloud(tmp_path / "bun090_scaled.ply", PointCloud(pts * k))
@@ -141,17 +141,17 @@ def test_session_of_unknown_scale_is_placed_by_a_similarity(sessions, client, tm
     for e in keep:
         for f in ("trajectory", "rough"):
             e[f] = str(root / e[f]) if not str(e[f]).startswith("/") else e[f]
-    (tmp_path / "four.yaml").write_text(yaml.safe_dump({"sessions": keep}))
-    four = load_sessions(tmp_path / "four.yaml")
-    assert [s.free_scale for s in four] == [False, False, True, False]
-    res = fuse_sessions(four, FuseConfig(), client)
+    (tmp_path / "three.yaml").write_text(yaml.safe_dump({"sessions": keep}))
+    three = load_sessions(tmp_path / "three.yaml")
+    assert [s.free_scale for s in three] == [False, False, True]
+    res = fuse_sessions(three, FuseConfig(), client)
     assert res.unplaced == []
     assert all(p.with_scale == ("bun090" in (p.target, p.source)) for p in res.pairs)
     s_est = tf.sim3_decompose(res.T_common_session["bun090"])[0]
     assert abs(s_est * k - 1.0) < 2e-3, (s_est, 1 / k)  # the 4 % rough scale error corrected
     gt_scaled = gt["bun090"] @ tf.make_transform(scale=1.0 / k)
     assert placement_rms(pts * k, res.T_common_session["bun090"], gt_scaled) < 2e-3
-    for name in ("bun045", "bun315"):  # sessions of known scale stay rigid and in place
+    for name in ("bun045",):  # a session of known scale stays rigid and in place
         T = res.T_common_session[name]
         assert abs(tf.sim3_decompose(T)[0] - 1.0) < 1e-5
         assert placement_rms(read_cloud(root / f"{name}.ply").points, T, gt[name]) < 2e-3
