@@ -1,10 +1,12 @@
 """Fleet benchmarks (issue 16): batch speed-up of 2 workers over 1, per-task scheduler overhead, a 100-job
 synthetic fleet's peak memory per worker, and the largest tiled cloud filtered.
 
-    python bench/fleet.py speedup  [--jobs 8]             # same jobs on 1 worker, then on 2
+    python bench/fleet.py speedup  [--jobs 8] [--warm] [--moving-points 6000] [--native-threads 2]
+                                                          # same jobs on 1 worker, then on 2
     python bench/fleet.py overhead [--tasks 400]          # empty tasks and one small job: Dask vs in-process
     python bench/fleet.py fleet    [--jobs 100]           # 100 jobs (the real tiles reused), peak RSS per worker
     python bench/fleet.py tiled    [--copies 200]         # the real tile repeated on a grid, filtered per tile
+        [--from-index --file-side 5] [--spill]              # ... read from LAS files; tiles through files
 
 Every run prints one JSON line (also appended to bench/fleet_results.jsonl) with the load average at the
 start and the end: times taken on a shared machine are inflated by whatever else runs.
@@ -36,8 +38,9 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def make_fleet(root: Path, n_jobs: int):
-    """n_jobs drone flights over the real urban tile (cut in 4 LAS tiles), seeds reused round-robin."""
+def make_fleet(root: Path, n_jobs: int, points: int = 3000):
+    """n_jobs drone flights over the real urban tile (cut in 4 LAS tiles), seeds reused round-robin; each
+    moving map holds up to ``points`` points (at most the ~6,700 the tile has under a 60 ft flight)."""
     import yaml
 
     from fleet_cases import cut_tiles, drone_job, read_urban
@@ -48,7 +51,7 @@ def make_fleet(root: Path, n_jobs: int):
     (root / "index.json").write_text(json.dumps(build_index(root / "tiles").to_dict()))
     ref = read_urban(DATA)
     seeds = (0, 1, 2, 3, 7, 8, 11)
-    base = [drone_job(ref, s, root / f"flight_{s:02d}", with_init=True) for s in seeds]
+    base = [drone_job(ref, s, root / f"flight_{s:02d}", with_init=True, points=points) for s in seeds]
     jobs = []
     for i in range(n_jobs):
         j = dict(base[i % len(base)])
@@ -58,29 +61,37 @@ def make_fleet(root: Path, n_jobs: int):
     return load_jobs(root / "jobs.yaml"), root / "index.json"
 
 
-def batch_on(workers: int, jobs, index, out: Path, memory_limit="2GiB") -> dict:
-    from mapfuse.distributed.batch import run_batch
-    from mapfuse.distributed.cluster import ClusterConfig, dask_client
+def batch_on(workers: int, jobs, index, out: Path, memory_limit="2GiB", warm: bool = False,
+             native_threads: int = 0) -> dict:
+    from mapfuse.distributed.batch import run_batch, run_job, with_threads
+    from mapfuse.distributed.cluster import ClusterConfig, dask_client, task_threads
 
-    with dask_client(ClusterConfig(workers=workers, memory_limit=memory_limit)) as client:
+    cfg = ClusterConfig(workers=workers, memory_limit=memory_limit, native_threads=native_threads)
+    with dask_client(cfg) as client:
         client.run(lambda: None)  # workers up before the clock starts
+        threads = task_threads(client, cfg)
+        if warm:  # a long-running cluster's state: imports done, numba kernels compiled, on every worker
+            client.run(run_job, jobs[0], str(index), str(out.with_name(out.name + "_warm")),
+                       with_threads(GEOREF, threads))
         t0 = time.perf_counter()
-        res = run_batch(jobs, index, out, GEOREF, client=client)
+        res = run_batch(jobs, index, out, GEOREF, client=client, cluster_config=cfg)
         wall = time.perf_counter() - t0
         rss = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     ok = sum(r["status"] == "ok" for r in res.rows)
     job_times = sorted(r["time_s"] for r in res.rows if r.get("time_s"))
-    return {"workers": workers, "jobs": len(jobs), "ok": ok, "wall_s": round(wall, 2),
+    return {"workers": workers, "native_threads_per_task": threads, "warm": warm, "jobs": len(jobs), "ok": ok,
+            "wall_s": round(wall, 2),
             "median_job_s": round(job_times[len(job_times) // 2], 3),
             "peak_rss_mb_per_worker": sorted(round(v, 1) for v in rss.values())}
 
 
 def bench_speedup(args) -> dict:
     with tempfile.TemporaryDirectory() as d:
-        jobs, index = make_fleet(Path(d), args.jobs)
-        one = batch_on(1, jobs, index, Path(d) / "out1")
-        two = batch_on(2, jobs, index, Path(d) / "out2")
-    return {"one_worker": one, "two_workers": two, "speedup": round(one["wall_s"] / two["wall_s"], 2)}
+        jobs, index = make_fleet(Path(d), args.jobs, args.moving_points)
+        one = batch_on(1, jobs, index, Path(d) / "out1", warm=args.warm, native_threads=args.native_threads)
+        two = batch_on(2, jobs, index, Path(d) / "out2", warm=args.warm, native_threads=args.native_threads)
+    return {"moving_points": args.moving_points, "one_worker": one, "two_workers": two,
+            "speedup": round(one["wall_s"] / two["wall_s"], 2)}
 
 
 def bench_overhead(args) -> dict:
@@ -132,38 +143,54 @@ def bench_tiled(args) -> dict:
     tile = read_cloud(DATA / "lidar_urban_las_pdal/4_6_crop.las")
     side = int(np.ceil(np.sqrt(args.copies)))
     offs = [(200.0 * (i % side), 200.0 * (i // side)) for i in range(args.copies)]
-    tmp = tempfile.TemporaryDirectory()
-    if args.from_index:  # one LAS file per copy; the workers read them, this process never holds the cloud
-        import laspy
+    tmp = tempfile.TemporaryDirectory(dir=args.tmp)
+    t_prep = time.perf_counter()
+    if args.from_index:  # LAS files of file_side x file_side copies; the workers read them, this process never
+        import laspy  # holds the cloud
 
         from mapfuse.distributed.tiles import build_index
 
         las = laspy.read(str(DATA / "lidar_urban_las_pdal/4_6_crop.las"))
+        fs = max(1, args.file_side)
+        blocks: dict = {}
         for i, (dx, dy) in enumerate(offs):
+            blocks.setdefault((int(dx // (200.0 * fs)), int(dy // (200.0 * fs))), []).append((dx, dy))
+        for b, (key, group) in enumerate(sorted(blocks.items())):
             out = laspy.LasData(las.header)
-            out.points = las.points.copy()
-            out.X = np.asarray(las.X) + int(round(dx / las.header.scales[0]))  # whole survey steps: exact
-            out.Y = np.asarray(las.Y) + int(round(dy / las.header.scales[1]))
+            out.points = laspy.ScaleAwarePointRecord(np.concatenate([las.points.array] * len(group)),
+                                                     las.header.point_format, las.header.scales, las.header.offsets)
+            n = len(las.points)
+            X, Y = np.asarray(out.X), np.asarray(out.Y)
+            for g, (dx, dy) in enumerate(group):  # whole survey steps: exact
+                X[g * n:(g + 1) * n] += int(round(dx / las.header.scales[0]))
+                Y[g * n:(g + 1) * n] += int(round(dy / las.header.scales[1]))
+            out.X, out.Y = X, Y
             out.update_header()
-            out.write(f"{tmp.name}/copy_{i:05d}.las")
+            out.write(f"{tmp.name}/block_{b:05d}.las")
         cloud = build_index(tmp.name)
         n_points = cloud.point_count
     else:
         cloud = PointCloud(np.vstack([tile.points + [dx, dy, 0.0] for dx, dy in offs]))
         n_points = len(cloud)
+    prep_s = time.perf_counter() - t_prep
     pipe = FilterPipeline.from_dict({"filters": [{"voxel": {"size": 1.3}},
                                                  {"radius_outlier": {"radius": 2.9, "min_neighbors": 3}},
                                                  {"statistical_outlier": {"k": 8, "std_ratio": 1.5}}]})
     with dask_client(ClusterConfig(workers=2, memory_limit=args.memory_limit)) as client:
         client.run(lambda: None)
         t0 = time.perf_counter()
-        res = tiled_filter(cloud, pipe, TiledConfig(tile_size=args.tile_size, halo=args.halo), client)
-        with tempfile.TemporaryDirectory() as d:
-            files = res.write(client, Path(d))
+        with tempfile.TemporaryDirectory(dir=args.tmp) as d:
+            res = tiled_filter(cloud, pipe, TiledConfig(tile_size=args.tile_size, halo=args.halo), client,
+                               workdir=Path(d) / "work" if args.spill else None)
+            files = res.write(client, Path(d) / "out")
+            res.cleanup()
         wall = time.perf_counter() - t0
         rss = client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
     tmp.cleanup()
-    return {"points": n_points, "source": "tile index" if args.from_index else "in memory", "tiles": res.grid.shape[0] * res.grid.shape[1], "tile_size": args.tile_size, "halo": args.halo,
+    return {"points": n_points, "source": "tile index" if args.from_index else "in memory",
+            "between_steps": "files" if args.spill else "worker memory", "prepare_s": round(prep_s, 1),
+            "file_side": args.file_side if args.from_index else None,
+            "tiles": res.grid.shape[0] * res.grid.shape[1], "tile_size": args.tile_size, "halo": args.halo,
             "files": len(files), "points_out": res.report[-1]["points_out"], "wall_s": round(wall, 2),
             "peak_rss_mb_per_worker": sorted(round(v, 1) for v in rss.values()),
             "client_peak_rss_mb": round(peak_rss_mb(), 1)}
@@ -174,11 +201,18 @@ def main() -> None:
     p.add_argument("case", choices=("speedup", "overhead", "fleet", "tiled"))
     p.add_argument("--jobs", type=int)
     p.add_argument("--tasks", type=int, default=400)
+    p.add_argument("--moving-points", type=int, default=3000, help="speedup/fleet: points per drone map")
+    p.add_argument("--warm", action="store_true", help="speedup: one job on every worker before the clock starts")
+    p.add_argument("--native-threads", type=int, default=0,
+                   help="speedup: registration threads per task (0: cores / task slots, the default)")
     p.add_argument("--copies", type=int, default=200)
     p.add_argument("--tile-size", type=float, default=600.0)
     p.add_argument("--memory-limit", default="2GiB")
     p.add_argument("--halo", type=float, default=30.0, help="tiled: halo (ft); covers the k-NN of sparse edges")
     p.add_argument("--from-index", action="store_true", help="tiled: the copies as LAS files read by the workers")
+    p.add_argument("--file-side", type=int, default=1, help="tiled --from-index: one LAS file per N x N copies")
+    p.add_argument("--spill", action="store_true", help="tiled: tiles go through files between steps (bounded memory)")
+    p.add_argument("--tmp", default=None, help="folder for the bench's temporary files (default: the system's)")
     args = p.parse_args()
     if args.jobs is None:
         args.jobs = 100 if args.case == "fleet" else 8
