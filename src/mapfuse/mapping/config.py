@@ -15,9 +15,10 @@ class Odometry2DConfig:
     voxel_size: float = 0.05  # m; local-map voxel
     max_points_per_voxel: int = 2
     map_radius: float = 30.0  # m; voxels farther from the robot are forgotten
+    forget_step_m: float = 1.0  # m travelled between two forgetting passes over the local map
+    grid_cell: float = 0.25  # m; cell of the local map's nearest-neighbour grid (searches visit rings of cells)
     keyframe_distance: float = 0.10  # m travelled since the last keyframe
     keyframe_angle_deg: float = 3.0
-    normal_max_gap: float = 0.25  # m between neighbouring beams for a line normal
     normal_neighbours: int = 7  # map points in each normal's PCA
     normal_radius: float = 0.5  # m
     normal_max_flatness: float = 0.2  # smaller / larger eigenvalue; above it the neighbourhood is no line

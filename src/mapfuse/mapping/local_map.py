@@ -33,6 +33,7 @@ class VoxelHashMap:
         self.normals = np.empty((0, dim))
         self.keys = np.empty(0, dtype=np.int64)
         self._tree: cKDTree | None = None
+        self._sorted_keys: np.ndarray | None = None  # self.keys sorted, kept across insertions
 
     def __len__(self) -> int:
         return len(self.points)
@@ -56,16 +57,21 @@ class VoxelHashMap:
         start = np.maximum.accumulate(np.where(first, np.arange(len(sk)), 0))
         rank = np.arange(len(sk)) - start  # position of each new point inside its voxel
         if len(self.keys):
-            uk, cnt = np.unique(self.keys, return_counts=True)
-            pos = np.clip(np.searchsorted(uk, sk), 0, len(uk) - 1)
-            existing = np.where(uk[pos] == sk, cnt[pos], 0)
+            if self._sorted_keys is None:
+                self._sorted_keys = np.sort(self.keys)
+            existing = (np.searchsorted(self._sorted_keys, sk, "right")
+                        - np.searchsorted(self._sorted_keys, sk, "left"))
         else:
             existing = 0
-        keep = order[rank + existing < self.max_points_per_voxel]
+        stays = rank + existing < self.max_points_per_voxel
+        keep = order[stays]
         if len(keep):
             self.points = np.vstack([self.points, points[keep]])
             self.normals = np.vstack([self.normals, normals[keep]])
             self.keys = np.concatenate([self.keys, keys[keep]])
+            # two sorted runs: the stable (merge) sort joins them in linear time, no full re-sort per insertion
+            old = self._sorted_keys if self._sorted_keys is not None else np.empty(0, np.int64)
+            self._sorted_keys = np.sort(np.concatenate([old, sk[stays]]), kind="stable")
             self._tree = None
         return len(keep)
 
@@ -78,4 +84,5 @@ class VoxelHashMap:
         if dropped:
             self.points, self.normals, self.keys = self.points[keep], self.normals[keep], self.keys[keep]
             self._tree = None
+            self._sorted_keys = None
         return dropped

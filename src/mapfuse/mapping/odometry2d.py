@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapfuse.mapping.config import Odometry2DConfig
+from mapfuse.mapping.grid2d import PointGrid2D
+from mapfuse.mapping.keyframe_scans import KeyframeScans
 from mapfuse.mapping.local_map import VoxelHashMap
-from mapfuse.mapping.planar_icp import between, compose, knn_normals, register_planar, scan_normals
+from mapfuse.mapping.planar_icp import between, compose, knn_normals, register_planar
 from mapfuse.mapping.sequences import LaserLog
 
 
@@ -24,9 +26,7 @@ class Odometry2DResult:
     poses: np.ndarray  # (N, 3) x, y, yaw per scan
     covariances: np.ndarray  # (N, 3, 3) of each scan's registration (map frame increments)
     keyframes: np.ndarray  # indices of the scans that entered the map
-    scan_points: list  # per scan its (M, 2) points in the sensor frame (kept for loops and the map)
-    scan_normals: list  # per scan its (M, 2) normals in the sensor frame
-    scan_normal_valid: list
+    scan_points: KeyframeScans  # keyframe index -> its (M, 2) points in the sensor frame (loops, the map)
     times_s: np.ndarray  # per scan processing time
     events: dict = field(default_factory=dict)  # counted failures, degeneracies, skipped scans
     max_map_points: int = 0
@@ -54,7 +54,9 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None) -> Odome
     covs = np.zeros((n, 3, 3))
     times = np.zeros(n)
     keyframes = []
-    pts_all, nrm_all, val_all = [], [], []
+    scans = KeyframeScans(2)
+    grid = None  # the local map's search grid, rebuilt when the map changes (at keyframes)
+    last_forget = None
     events = {"registration_failed": 0, "degenerate": 0, "too_few_points": 0}
     lmap = VoxelHashMap(2, cfg.voxel_size, cfg.max_points_per_voxel, cfg.map_radius)
     deviations: list[float] = []
@@ -65,10 +67,6 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None) -> Odome
     for i in range(n):
         t0 = time.perf_counter()
         pts = log.points(i, cfg.min_range, cfg.max_range)
-        nrm, valid = scan_normals(pts, cfg.normal_max_gap)
-        pts_all.append(pts)
-        nrm_all.append(nrm)
-        val_all.append(valid)
         if i == 0:
             poses[0] = log.odometry[0] if have_odo else 0.0
             pred = poses[0]
@@ -84,7 +82,7 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None) -> Odome
             else:
                 thr = adaptive_threshold_update(deviations, cfg)
                 info = odometry_information(log.odometry[i - 1], log.odometry[i], pred[2], cfg) if have_odo and cfg.odometry_prior else None
-                res = register_planar(pts, lmap.points, lmap.normals, lmap.tree, pred, thr, cfg.icp, info)
+                res = register_planar(pts, lmap.points, lmap.normals, grid, pred, thr, cfg.icp, info)
                 if res.failed:
                     events["registration_failed"] += 1
                     poses[i], covs[i] = pred, np.diag([0.05, 0.05, 0.01]) ** 2
@@ -108,19 +106,25 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None) -> Odome
             c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
             R = np.array([[c, -s], [s, c]])
             lmap.add(pts @ R.T + poses[i, :2])  # new points arrive with zero normals
-            lmap.forget_far(poses[i, :2])
+            # forgetting needs a pass over the whole map: only after some travel (the radius is a bound anyway)
+            if last_forget is None or np.hypot(*(poses[i, :2] - last_forget)) >= cfg.forget_step_m:
+                lmap.forget_far(poses[i, :2])
+                last_forget = poses[i, :2].copy()
+            grid = PointGrid2D(lmap.points, cfg.grid_cell)
             # normals of the new points from the map around them (denser than one scan's neighbours)
             new = (lmap.normals[:, 0] == 0) & (lmap.normals[:, 1] == 0)
             if new.any():
-                nn, nv = knn_normals(lmap.points[new], lmap.tree, cfg.normal_neighbours, cfg.normal_radius,
+                nn, nv = knn_normals(lmap.points[new], grid, cfg.normal_neighbours, cfg.normal_radius,
                                      cfg.normal_max_flatness)
                 nn[~nv] = np.nan  # marks "no line here" so it is not recomputed as new next time
                 lmap.normals[new] = nn
+            # only points on a line are matched, so a point without a direction never hides a good one
+            grid.usable = lmap.normals[:, 0] ** 2 + lmap.normals[:, 1] ** 2 > 0.5
+            scans.add(i, pts)
             max_map = max(max_map, len(lmap))
             keyframes.append(i)
             last_kf = i
         times[i] = time.perf_counter() - t0
         if progress is not None:
             progress(1)
-    return Odometry2DResult(poses, covs, np.asarray(keyframes, dtype=int), pts_all, nrm_all, val_all, times,
-                            events, max_map)
+    return Odometry2DResult(poses, covs, np.asarray(keyframes, dtype=int), scans, times, events, max_map)

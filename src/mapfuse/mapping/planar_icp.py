@@ -1,6 +1,7 @@
 """Planar (x, y, yaw) point-to-line ICP against a map with normals: Gauss-Newton with a robust kernel.
 
-Vectorised over the points; one KD-tree query per iteration. The covariance is sigma^2 H^-1 of the
+Against a PointGrid2D (the odometry's local map) the whole Gauss-Newton runs compiled (grid2d); against
+a scipy KD-tree it is vectorised numpy with one query per iteration. The covariance is sigma^2 H^-1 of the
 final linearisation; directions the geometry does not constrain (a corridor) are held at the
 prediction by a prior and reported as degenerate.
 """
@@ -76,9 +77,21 @@ def register_planar(source: np.ndarray, map_points: np.ndarray, map_normals: np.
     lam = np.zeros((3, 3)) if prior_information is None else np.asarray(prior_information, float)
     s2 = config.point_sigma ** 2
     initial = np.asarray(initial, dtype=float)
+    n_src = len(source)
+    from mapfuse.mapping.grid2d import PointGrid2D, icp_gauss_newton
+
+    if isinstance(tree, PointGrid2D):  # compiled inner loop (the odometry's local map)
+        pose, H, stats, it, failed = icp_gauss_newton(
+            np.ascontiguousarray(source, dtype=np.float64), initial, float(max_distance), config.max_iterations,
+            config.convergence_step, config.min_correspondences, lam, s2, tree.data,
+            np.ascontiguousarray(map_normals, dtype=np.float64), tree.usable, tree.start, tree.order, tree.ox,
+            tree.oy, tree.cell, tree.nx, tree.ny)
+        if failed:
+            return PlanarICPResult(np.array(initial, float), np.diag([1.0, 1.0, 0.1]), int(stats[0]),
+                                   stats[0] / max(n_src, 1), np.inf, it, False, True)
+        return _finish(pose, H, stats, it, initial, lam, n_src, max_distance / 3.0, config)
     pose = np.array(initial, dtype=float)
     kernel = max_distance / 3.0  # Geman-McClure scale, as KISS-ICP ties it to the threshold
-    n_src = len(source)
     H = np.eye(3)
     it = 0
     r = w = None
@@ -111,10 +124,19 @@ def register_planar(source: np.ndarray, map_points: np.ndarray, map_normals: np.
         pose[2] = wrap(pose[2] + dx[2])
         if np.linalg.norm(dx) < config.convergence_step:
             break
-    inl = int(np.sum(np.abs(r) < kernel))
+    inlier = np.abs(r) < kernel
+    stats = np.array([len(r), np.sum(w * r ** 2), np.sum(w), inlier.sum(), np.sum(r[inlier] ** 2)])
+    return _finish(pose, H, stats, it, initial, lam, n_src, kernel, config)
+
+
+def _finish(pose, H, stats, it, initial, lam, n_src, kernel, config: PlanarICPConfig) -> PlanarICPResult:
+    """Covariance, degeneracy and fit figures of a converged Gauss-Newton; stats = (correspondences,
+    sum w r^2, sum w, inliers, sum of the inliers' r^2) of the final linearisation."""
+    n_corr, swr2, sw, inl, sr2_inl = stats
+    inl = int(inl)
     frac = inl / max(n_src, 1)
-    dof = max(len(r) - 3, 1)
-    sigma2 = float(np.sum(w * r ** 2) / max(np.sum(w), 1e-12) * len(r) / dof)
+    dof = max(n_corr - 3, 1)
+    sigma2 = float(swr2 / max(sw, 1e-12) * n_corr / dof)
     # degeneracy: eigen-directions of the translation block too weakly observed
     evals, evecs = np.linalg.eigh(H[:2, :2])
     degenerate = bool(evals[0] < config.degeneracy_ratio * evals[-1])
@@ -133,7 +155,7 @@ def register_planar(source: np.ndarray, map_points: np.ndarray, map_normals: np.
     if degenerate:
         cov[:2, :2] += np.outer(evecs[:, 0], evecs[:, 0]) * config.prediction_sigma_m ** 2
     failed = frac < config.min_inlier_fraction
-    rmse = float(np.sqrt(np.mean(r[np.abs(r) < kernel] ** 2))) if inl else np.inf
+    rmse = float(np.sqrt(sr2_inl / inl)) if inl else np.inf
     return PlanarICPResult(pose, cov, inl, frac, rmse, it, degenerate, failed)
 
 
@@ -178,14 +200,19 @@ def planar_to_se3(poses: np.ndarray) -> np.ndarray:
     return T
 
 
-def knn_normals(points: np.ndarray, tree: cKDTree, k: int, radius: float,
+def knn_normals(points: np.ndarray, tree, k: int, radius: float,
                 max_flatness: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Normals of 2D points from the PCA of their ``k`` nearest neighbours within ``radius``.
 
-    Valid where at least 3 neighbours exist and the neighbourhood is line-like (smaller eigenvalue below
+    ``tree`` is a scipy cKDTree or a PointGrid2D. Valid where at least 3 neighbours exist and the neighbourhood is line-like (smaller eigenvalue below
     ``max_flatness`` times the larger).
     """
-    d, idx = tree.query(points, k=k, distance_upper_bound=radius)
+    from mapfuse.mapping.grid2d import PointGrid2D
+
+    if isinstance(tree, PointGrid2D):
+        idx, d = tree.knn(points, k, radius)
+    else:
+        d, idx = tree.query(points, k=k, distance_upper_bound=radius)
     have = np.isfinite(d)
     cnt = have.sum(axis=1)
     idx = np.where(have, idx, 0)
