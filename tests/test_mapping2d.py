@@ -246,3 +246,48 @@ def test_localize_on_the_prior_map_of_the_same_area(data_dir, aces_mapped, aces_
     # relations: tracking in a fixed map is worse than scan-to-local-map odometry here (an open issue)
     assert loc.translation["mean_m"] < 0.1 and loc.rotation["mean_deg"] < 1.0
     assert odo.translation["mean_m"] < loc.translation["mean_m"] + 0.05
+
+
+def test_map_ground_truth_and_eval_on_a_log_whose_stamps_step_back(data_dir, tmp_path, capsys):
+    """The first 300 scans of the Intel log (real: its host clock steps back 13 times in them, up to 0.7 s):
+    `mapfuse map --ground-truth` and `mapfuse eval --assoc index` run on the map's own trajectory, which
+    keeps the scans' stamps in log order; time association refuses it with a clear error."""
+    from mapfuse.cli.main import main
+    from mapfuse.io import write_trajectory
+
+    lines = []
+    with bz2.open(data_dir / LOGS / "intel.clf.bz2", "rt") as fh:
+        for line in fh:
+            if line.startswith("FLASER"):
+                lines.append(line.rstrip("\n"))
+                if len(lines) == 300:
+                    break
+    log = read_carmen(_write_log(tmp_path / "intel300.clf", lines))
+    assert log.stamp_backsteps == 13
+    # the log's wheel odometry, one pose per scan with the scan's stamp, as the reference
+    wheel = Trajectory(log.stamps, planar_to_se3(log.odometry))
+    write_trajectory(tmp_path / "wheel.tum", wheel, "tum")
+    out = tmp_path / "intel"
+    rc = main(["map", str(tmp_path / "intel300.clf"), "-o", str(out), "--no-loops", "--no-progress",
+               "--ground-truth", str(tmp_path / "wheel.tum")])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ate"]["association"] == "index" and m["ate"]["matched_poses"] == 300
+    assert m["ate"]["ate"]["rmse_m"] < 0.5  # scan matching vs wheel odometry over ~300 scans
+    tum = np.loadtxt(out / "trajectory.tum")
+    assert np.array_equal(tum[:, 0], np.round(log.stamps, 6)) or np.allclose(tum[:, 0], log.stamps, atol=1e-6)
+    # a reference at another rate (every 3rd pose, in stamp order) pairs by time with the scans sorted
+    order = np.argsort(log.stamps, kind="stable")[::3]
+    write_trajectory(tmp_path / "wheel_sorted.tum", Trajectory(log.stamps[order], planar_to_se3(log.odometry[order])),
+                     "tum")
+    rc = main(["map", str(tmp_path / "intel300.clf"), "-o", str(tmp_path / "intel_t"), "--no-loops",
+               "--no-progress", "--ground-truth", str(tmp_path / "wheel_sorted.tum")])
+    assert rc == 0
+    mt = json.loads((tmp_path / "intel_t" / "metrics.json").read_text())["ate"]
+    assert mt["association"].startswith("time") and mt["matched_poses"] >= 90
+    assert mt["ate"]["rmse_m"] == pytest.approx(m["ate"]["ate"]["rmse_m"], abs=0.05)
+    capsys.readouterr()
+    rc = main(["eval", str(tmp_path / "wheel.tum"), str(out / "trajectory.tum"), "--assoc", "index"])
+    assert rc == 0
+    rc = main(["eval", str(tmp_path / "wheel.tum"), str(out / "trajectory.tum")])
+    assert rc != 0 and "not non-decreasing" in capsys.readouterr().err

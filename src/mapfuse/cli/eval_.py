@@ -52,9 +52,11 @@ def run(args: argparse.Namespace) -> int:
     if args.output:
         OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     times = _read_times(args.gt_times) if args.gt_times else None
-    gt = read_trajectory(args.ground_truth, args.format, timestamps=times)
-    ests = [read_trajectory(e, args.format, timestamps=times if args.assoc == "index" else None)
-            for e in args.estimates]
+    # pairing by index needs no stamp order (a laser log's jittering host clock: `mapfuse map` keeps its stamps)
+    ordered = args.assoc != "index"
+    gt = read_trajectory(args.ground_truth, args.format, timestamps=times, ordered_stamps=ordered)
+    ests = [read_trajectory(e, args.format, timestamps=times if args.assoc == "index" else None,
+                            ordered_stamps=ordered) for e in args.estimates]
     results = []
     per = {}
     for path, est in zip(args.estimates, ests):

@@ -113,8 +113,23 @@ def ate_for(result, path: str) -> dict:
     from mapfuse.mapping.planar_icp import planar_to_se3
     from mapfuse.trajectory import Trajectory
 
-    gt = read_trajectory(path)
-    return ate(gt, Trajectory(result.stamps, planar_to_se3(result.poses)), align="se3").to_dict()
+    import numpy as np
+
+    est = Trajectory(result.stamps, planar_to_se3(result.poses))
+    if not np.any(np.diff(result.stamps) < 0):
+        return {**ate(read_trajectory(path), est, align="se3").to_dict(), "association": "time"}
+    # the log's stamps step back (host clock jitter): a reference with one pose per scan pairs by index;
+    # any other pairs by time with the scans in stamp order (a stable sort: jittered neighbours swap)
+    gt = read_trajectory(path, ordered_stamps=False)
+    if len(gt) == len(est):
+        return {**ate(gt, est, align="se3", assoc="index").to_dict(), "association": "index"}
+    try:
+        gt.check_monotonic()
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}; with stamps out of order the ground truth needs one pose per scan "
+                         f"({len(est)}, paired by index)") from None
+    order = np.argsort(result.stamps, kind="stable")
+    return {**ate(gt, est.select(order), align="se3").to_dict(), "association": "time (scans in stamp order)"}
 
 
 def write_map_viewer(folder: Path, result, cfg) -> None:

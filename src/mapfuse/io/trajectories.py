@@ -136,8 +136,12 @@ def _check_rotations(path: Path, R: np.ndarray, linenos: list, tol: float) -> No
                               f"det {det[i]:.3g})")
 
 
-def read_trajectory(path: str | Path, fmt: str | None = None, timestamps: np.ndarray | None = None) -> Trajectory:
-    """Read a trajectory; ``timestamps`` gives KITTI poses their times (index otherwise)."""
+def read_trajectory(path: str | Path, fmt: str | None = None, timestamps: np.ndarray | None = None,
+                    ordered_stamps: bool = True) -> Trajectory:
+    """Read a trajectory; ``timestamps`` gives KITTI poses their times (index otherwise).
+
+    Stamps that step back are an error unless ``ordered_stamps`` is False (poses paired by index, e.g.
+    a laser log whose host clock jitters, as the Intel log's does)."""
     path = Path(path)
     from mapfuse.io.bags import is_bag, read_bag_trajectory
 
@@ -162,6 +166,8 @@ def read_trajectory(path: str | Path, fmt: str | None = None, timestamps: np.nda
         table, linenos = _table(path, (8, 64), delimiter=",")
         _check_quaternions(path, table[:, 4:8], linenos, tol)
         traj = Trajectory.from_positions_quats(table[:, 0] * 1e-9, table[:, 1:4], table[:, 4:8], order="wxyz")
+    if not ordered_stamps:
+        return traj
     try:
         traj.check_monotonic()
     except Exception as exc:
