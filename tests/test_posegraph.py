@@ -65,9 +65,12 @@ def test_sphere2500_without_vertices_converges_near_its_ground_truth():
     assert np.median(err) < 0.35 * np.median(np.linalg.norm(init - ref, axis=1))
 
 
-def test_isam2_matches_batch_lm(garage):
+@pytest.mark.parametrize("batch", [1, 100])
+def test_isam2_matches_batch_lm(garage, batch):
+    """Vertex by vertex (online) and 100 vertices per update (a batch file) reach LM's result."""
     lm = optimize(garage, "lm")
-    isam = optimize(garage, "isam2")
+    isam = optimize(garage, "isam2", isam2_batch=batch)
+    assert isam.iterations <= -(-len(garage.poses) // batch) + 10  # one update per batch, a few to finish
     d = [np.linalg.norm(lm.graph.poses[k][:3, 3] - isam.graph.poses[k][:3, 3]) for k in garage.poses]
     assert np.max(d) < 0.05
     assert isam.final_cost == pytest.approx(lm.final_cost, rel=0.05)

@@ -2,7 +2,7 @@
 
 Examples:
   mapfuse posegraph ../shared/data/laser2d_radish_freiburg_slam_eval/g2o/parking-garage.g2o -o pg_opt.g2o
-  mapfuse posegraph w10000.graph -o w10000_opt.g2o --method isam2 --json summary.json
+  mapfuse posegraph w10000.graph -o w10000_opt.g2o --method isam2 --isam2-batch 100 --json summary.json
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ def add_parser(sub) -> None:
                    help="robust kernel on the non-consecutive (loop) edges")
     p.add_argument("--robust-scale", type=float, default=1.0, help="kernel width in sigmas")
     p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--isam2-batch", type=int, default=100,
+                   help="vertices per iSAM2 update (1: vertex by vertex, as an online mapper)")
     p.add_argument("--json", help="write the summary (costs, iterations) here")
     p.set_defaults(func=run)
 
@@ -34,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
         if abs(e.j - e.i) != 1:
             e.kind = "loop"
             e.robust, e.robust_scale = args.robust, args.robust_scale
-    res = optimize(g, args.method, args.max_iterations)
+    res = optimize(g, args.method, args.max_iterations, isam2_batch=args.isam2_batch)
     write_g2o(args.output, res.graph)
     s = res.summary()
     status(f"{s['vertices']} vertices, {s['edges']} edges: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g} "

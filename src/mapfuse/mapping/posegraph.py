@@ -284,8 +284,9 @@ class OptimizationResult:
 
 
 def optimize(graph: PoseGraph, method: str = "lm", max_iterations: int = 100, relative_error_tol: float = 1e-8,
-             absolute_error_tol: float = 1e-8) -> OptimizationResult:
-    """Optimise with gtsam: ``lm`` (batch Levenberg-Marquardt) or ``isam2`` (vertices fed in id order).
+             absolute_error_tol: float = 1e-8, isam2_batch: int = 1) -> OptimizationResult:
+    """Optimise with gtsam: ``lm`` (batch Levenberg-Marquardt) or ``isam2`` (vertices fed in id order,
+    ``isam2_batch`` vertices with their complete factors per update).
 
     The cost is gtsam's graph error (half the sum of squared whitened residuals, robust-weighted).
     """
@@ -302,7 +303,7 @@ def optimize(graph: PoseGraph, method: str = "lm", max_iterations: int = 100, re
         result = opt.optimize()
         iterations = int(opt.iterations())
     elif method == "isam2":
-        result, iterations = _isam2_batches(graph, fg, values)
+        result, iterations = _isam2_batches(graph, fg, values, isam2_batch)
     else:
         raise InputError(f"unknown optimiser {method!r}; known: lm, isam2")
     final_cost = float(fg.error(result))
@@ -312,11 +313,18 @@ def optimize(graph: PoseGraph, method: str = "lm", max_iterations: int = 100, re
     return OptimizationResult(out, initial_cost, final_cost, iterations, method)
 
 
-def _isam2_batches(graph: PoseGraph, fg, values):
-    """Feed iSAM2 vertex by vertex with the factors that become complete, as an online mapper would."""
+def _isam2_batches(graph: PoseGraph, fg, values, batch: int = 1, final_updates: int = 10):
+    """Feed iSAM2 ``batch`` vertices at a time with the factors that become complete, as an online mapper
+    would (batch 1: one update per vertex). Each update relinearises and re-eliminates the affected part of
+    the Bayes tree, so on a dense file (w10000: 64k edges) batching cuts the run time by about the batch."""
     import gtsam
 
-    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    if batch < 1:
+        raise InputError(f"iSAM2 batch must be at least 1 vertex, got {batch}")
+    params = gtsam.ISAM2Params()
+    # gtsam's default relinearises every 10th update, tuned for one update per vertex; batches are fewer
+    params.relinearizeSkip = 1 if batch > 1 else 10
+    isam = gtsam.ISAM2(params)
     keys = sorted(graph.poses)
     rank = {k: r for r, k in enumerate(keys)}
     # factor 0 is the prior on keys[0]; the edges follow in order
@@ -324,20 +332,38 @@ def _isam2_batches(graph: PoseGraph, fg, values):
     by_vertex: dict[int, list[int]] = {}
     for f, r in enumerate(last_of):
         by_vertex.setdefault(r, []).append(f)
+    # a new vertex starts at the current estimate of its predecessor composed with their edge (the file's
+    # own initial values drift, and a batch of them far off slows iSAM2's convergence); else the file's value
+    chain = {}
+    for e in graph.edges:
+        if e.i in rank and e.j in rank and rank[e.j] == rank[e.i] + 1 and e.j not in chain:
+            chain[e.j] = (e.i, _gtsam_pose(gtsam, graph.dim, e.measurement))
+    at = (lambda v, k: v.atPose2(k)) if graph.dim == 2 else (lambda v, k: v.atPose3(k))
     updates = 0
-    estimate = None
+    new_f, new_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    current = gtsam.Values()
     for r, k in enumerate(keys):
-        new_f = gtsam.NonlinearFactorGraph()
         for f in by_vertex.get(r, []):
             new_f.add(fg.at(f))
-        new_v = gtsam.Values()
-        if estimate is not None and r > 0:
-            # initialise the new vertex from the previous estimate and the odometry edge when there is one
-            new_v.insert(k, values.atPose2(k) if graph.dim == 2 else values.atPose3(k))
+        if k in chain and (new_v.exists(chain[k][0]) or current.exists(chain[k][0])):
+            prev, m = chain[k]
+            start = (at(new_v, prev) if new_v.exists(prev) else at(current, prev)).compose(m)
         else:
-            new_v.insert(k, values.atPose2(k) if graph.dim == 2 else values.atPose3(k))
-        isam.update(new_f, new_v)
+            start = at(values, k)
+        new_v.insert(k, start)
+        if (r + 1) % batch == 0 or r == len(keys) - 1:
+            isam.update(new_f, new_v)
+            updates += 1
+            new_f, new_v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            current = isam.calculateEstimate()
+    # a few updates without new factors finish the relinearisation of what the last batches moved
+    cost = fg.error(current)
+    for _ in range(final_updates):
+        isam.update()
         updates += 1
-        estimate = True
-    isam.update()
-    return isam.calculateEstimate(), updates
+        current = isam.calculateEstimate()
+        new_cost = fg.error(current)
+        if cost - new_cost <= 1e-6 * max(cost, 1e-12):
+            break
+        cost = new_cost
+    return current, updates
