@@ -217,3 +217,24 @@ def icp_gauss_newton(src, initial, max_distance, max_iterations, convergence_ste
         if math.sqrt(dx[0] ** 2 + dx[1] ** 2 + dx[2] ** 2) < convergence_step:
             break
     return pose, H, stats, it, False
+
+
+@numba.njit(cache=True)
+def field_scores(score_grid, ox, oy, res, source, hyps):
+    """Mean of ``score_grid`` (a per-cell match score, e.g. exp(-d^2 / 2 sigma^2) of the distance field;
+    cells of ``res`` from (ox, oy)) over ``source`` under each (x, y, yaw) hypothesis; outside scores 0."""
+    nh, ns = hyps.shape[0], source.shape[0]
+    nx, ny = score_grid.shape
+    out = np.zeros(nh)
+    for h in range(nh):
+        c, s = math.cos(hyps[h, 2]), math.sin(hyps[h, 2])
+        acc = 0.0
+        for k in range(ns):
+            x = c * source[k, 0] - s * source[k, 1] + hyps[h, 0]
+            y = s * source[k, 0] + c * source[k, 1] + hyps[h, 1]
+            i = int(math.floor((x - ox) / res))
+            j = int(math.floor((y - oy) / res))
+            if 0 <= i < nx and 0 <= j < ny:
+                acc += score_grid[i, j]
+        out[h] = acc / ns
+    return out

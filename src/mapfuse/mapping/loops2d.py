@@ -13,9 +13,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from mapfuse.mapping.config import Loop2DConfig
+from mapfuse.mapping.grid2d import PointGrid2D
 from mapfuse.mapping.planar_icp import (PlanarICPConfig, between, compose, knn_normals, register_planar, wrap)
 
 
@@ -62,9 +62,20 @@ class DistanceField:
         occ[ij[:, 0], ij[:, 1]] = False
         self.dist = ndimage.distance_transform_edt(occ) * resolution
         self.shape = shape
+        self._score_grids: dict[float, np.ndarray] = {}
 
     def score(self, source: np.ndarray, hyps: np.ndarray, sigma: float) -> np.ndarray:
-        """Mean Gaussian match score of ``source`` under each hypothesis (H, 3) in one vectorised pass."""
+        """Mean Gaussian match score of ``source`` under each hypothesis (H, 3), compiled (grid2d)."""
+        from mapfuse.mapping.grid2d import field_scores
+
+        if sigma not in self._score_grids:  # the per-cell score once, so each hypothesis only looks up
+            self._score_grids[sigma] = np.exp(-0.5 * (self.dist / sigma) ** 2)
+        return field_scores(self._score_grids[sigma], float(self.origin[0]), float(self.origin[1]), self.res,
+                            np.ascontiguousarray(source, dtype=np.float64),
+                            np.ascontiguousarray(hyps, dtype=np.float64))
+
+    def score_numpy(self, source: np.ndarray, hyps: np.ndarray, sigma: float) -> np.ndarray:
+        """The same score in one vectorised numpy pass (reference for the compiled one)."""
         c, s = np.cos(hyps[:, 2])[:, None], np.sin(hyps[:, 2])[:, None]
         x = c * source[None, :, 0] - s * source[None, :, 1] + hyps[:, 0:1]
         y = s * source[None, :, 0] + c * source[None, :, 1] + hyps[:, 1:2]
@@ -75,12 +86,13 @@ class DistanceField:
         return np.where(inside, np.exp(-0.5 * (d / sigma) ** 2), 0.0).mean(axis=1)
 
 
-def line_points(points: np.ndarray, k: int, radius: float, max_flatness: float):
-    """(normals, points, tree) of the points that lie on a line; ICP matches only those, so a point
+def line_points(points: np.ndarray, k: int, radius: float, max_flatness: float, cell: float = 0.25):
+    """(normals, points, search grid) of the points that lie on a line; ICP matches only those, so a point
     without a direction never hides a good neighbour."""
-    n, valid = knn_normals(points, cKDTree(points), k, radius, max_flatness)
-    pts = points[valid]
-    return n[valid], pts, cKDTree(pts)
+    grid = PointGrid2D(points, cell)
+    n, valid = knn_normals(points, grid, k, radius, max_flatness)
+    pts = np.ascontiguousarray(points[valid], dtype=np.float64)
+    return n[valid], pts, PointGrid2D(pts, cell)
 
 
 def verify_loop(query_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarray, radius: float,
@@ -109,8 +121,7 @@ def verify_loop(query_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarr
     dx, dy, dyaw = np.meshgrid(steps, steps, yaws, indexing="ij")
     keep = dx ** 2 + dy ** 2 <= r ** 2
     hyps = np.column_stack([initial[0] + dx[keep], initial[1] + dy[keep], wrap(initial[2] + dyaw[keep])])
-    scores = np.concatenate([coarse.score(sub, h, cfg.coarse_step_m)
-                             for h in np.array_split(hyps, max(1, len(hyps) // 2000))])
+    scores = coarse.score(sub, hyps, cfg.coarse_step_m)
     best = int(np.argmax(scores))
     far = np.hypot(hyps[:, 0] - hyps[best, 0], hyps[:, 1] - hyps[best, 1]) > cfg.ambiguity_distance_m
     check.second_score = float(scores[far].max()) if far.any() else 0.0
@@ -142,8 +153,8 @@ def verify_loop(query_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarr
     # inliers: query points with a target point within the inlier distance at the verified pose
     c, s = np.cos(pose[2]), np.sin(pose[2])
     moved = query_pts @ np.array([[c, s], [-s, c]]) + pose[:2]
-    d, _ = cKDTree(crop).query(moved, k=1, distance_upper_bound=cfg.inlier_distance)
-    check.inlier_fraction = float(np.isfinite(d).mean())
+    near, _ = PointGrid2D(crop, cfg.inlier_distance).nearest(moved, cfg.inlier_distance)
+    check.inlier_fraction = float((near >= 0).mean())
     check.rmse_m = res.rmse
     check.relative_pose = tuple(float(v) for v in pose)
     check.covariance = tuple(float(v) for v in res.covariance.ravel())
