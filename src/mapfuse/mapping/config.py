@@ -64,7 +64,9 @@ class Loop2DConfig:
     max_ambiguity: float = 0.95  # ... scoring above this fraction of the best makes the match ambiguous
     icp_min_inlier_fraction: float = 0.1
     robust_kernel: str = "cauchy"  # cauchy | huber | none
-    robust_scale: float = 1.0  # in sigmas (whitened residual)
+    # in sigmas (whitened residual); measured on ACES: 1 sigma ignores true loops that correct 0.85 m of
+    # drift (their residual starts at ~85 sigma), 10 keeps them (long relations 0.15 -> 0.06 m), 30 lets bad ones pull
+    robust_scale: float = 10.0
     covariance_inflation: float = 4.0  # loops are weighted less than their registration claims
 
 
@@ -77,6 +79,14 @@ class PoseGraphConfig:
     # the odometry is far less certain, and loops can only pull when the chain is weighted honestly
     odometry_sigma_floor_m: float = 0.005
     odometry_sigma_floor_rad: float = 0.002
+    # the log's wheel odometry as a second factor on each scan increment, fused with the scan match by
+    # information: locally its translation is good (the Freiburg relations are built on it), its yaw is not
+    # (0.86 deg vs 0.35 deg for scan matching on ACES's short relations), hence the loose yaw sigma
+    wheel_odometry: bool = True
+    wheel_sigma_floor_m: float = 0.002
+    wheel_sigma_per_m: float = 0.02
+    wheel_sigma_floor_rad: float = 0.01
+    wheel_sigma_rad_per_rad: float = 0.2
 
 
 @dataclass

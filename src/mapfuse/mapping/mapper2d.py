@@ -16,7 +16,7 @@ import numpy as np
 from mapfuse.mapping.config import MapConfig
 from mapfuse.mapping.loops2d import LoopCheck, submap, verify_loop
 from mapfuse.mapping.odometry2d import Odometry2DResult, run_odometry2d
-from mapfuse.mapping.planar_icp import between, compose
+from mapfuse.mapping.planar_icp import between, compose, wrap
 from mapfuse.mapping.posegraph import Edge, OptimizationResult, PoseGraph, optimize
 from mapfuse.mapping.sequences import LaserLog
 
@@ -44,13 +44,34 @@ def _relative_information(cov_world: np.ndarray, yaw_prev: float, floor_m: float
     return np.linalg.inv(cov)
 
 
-def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig) -> PoseGraph:
-    g = PoseGraph(2, {i: poses[i].copy() for i in range(len(poses))})
+def wheel_information(step: np.ndarray, pg) -> np.ndarray:
+    """Information of one wheel-odometry increment (x, y, yaw in the previous pose's frame)."""
+    st = pg.wheel_sigma_floor_m + pg.wheel_sigma_per_m * np.hypot(step[0], step[1])
+    sr = pg.wheel_sigma_floor_rad + pg.wheel_sigma_rad_per_rad * abs(step[2])
+    return np.diag([1 / st ** 2, 1 / st ** 2, 1 / sr ** 2])
+
+
+def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: np.ndarray | None = None) -> PoseGraph:
+    """The chain of scan increments; with ``wheel`` (N, 3 wheel odometry poses) each edge is the
+    information-weighted fusion of the scan match and the wheel increment (the optimum of the two parallel
+    factors), and the vertices start at the fused chain."""
     pg = cfg.posegraph
+    edges = []
+    chain = poses.copy()
     for i in range(1, len(poses)):
         info = _relative_information(covs[i], poses[i - 1, 2], pg.odometry_sigma_floor_m, pg.odometry_sigma_floor_rad)
-        g.edges.append(Edge(i - 1, i, between(poses[i - 1], poses[i]), info))
-    return g
+        z = between(poses[i - 1], poses[i])
+        if wheel is not None:
+            zw = between(wheel[i - 1], wheel[i])
+            iw = wheel_information(zw, pg)
+            dz = zw - z
+            dz[2] = wrap(dz[2])
+            z = z + np.linalg.solve(info + iw, iw @ dz)
+            z[2] = wrap(z[2])
+            info = info + iw
+            chain[i] = compose(chain[i - 1], z)
+        edges.append(Edge(i - 1, i, z, info))
+    return PoseGraph(2, {i: chain[i].copy() for i in range(len(poses))}, edges)
 
 
 def _path_length(poses: np.ndarray) -> np.ndarray:
@@ -150,10 +171,12 @@ def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DRes
     t0 = time.perf_counter()
     odo = run_odometry2d(log_, cfg.odometry2d, progress)
     t1 = time.perf_counter()
-    graph = odometry_graph(odo.poses, odo.covariances, cfg)
+    wheel = log_.odometry if cfg.posegraph.wheel_odometry and log_.odometry is not None else None
+    graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel)
     loops: list[LoopCheck] = []
     opt = None
-    poses = odo.poses.copy()
+    odometry_poses = np.array([graph.poses[i] for i in range(len(odo.poses))])  # fused with the wheels when given
+    poses = odometry_poses.copy()
     if cfg.loops2d.enabled:
         loops = search_loops(odo, graph, cfg)
     t2 = time.perf_counter()
@@ -163,5 +186,5 @@ def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DRes
         poses = np.array([opt.graph.poses[i] for i in range(len(poses))])
     t3 = time.perf_counter()
     out_graph = opt.graph if opt is not None else graph
-    return Mapping2DResult(log_.stamps, odo.poses, poses, odo, loops, out_graph, opt,
+    return Mapping2DResult(log_.stamps, odometry_poses, poses, odo, loops, out_graph, opt,
                            {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2})
