@@ -291,3 +291,63 @@ def test_map_ground_truth_and_eval_on_a_log_whose_stamps_step_back(data_dir, tmp
     assert rc == 0
     rc = main(["eval", str(tmp_path / "wheel.tum"), str(out / "trajectory.tum")])
     assert rc != 0 and "not non-decreasing" in capsys.readouterr().err
+
+
+def _flaser_slice(data_dir, name, start, stop):
+    out, k = [], 0
+    with bz2.open(data_dir / LOGS / f"{name}.clf.bz2", "rt") as fh:
+        for line in fh:
+            if line.startswith("FLASER"):
+                if start <= k < stop:
+                    out.append(line.rstrip("\n"))
+                k += 1
+                if k >= stop:
+                    break
+    return out
+
+
+@pytest.fixture(scope="session")
+def aces_one_pass_map(aces_mapped, tmp_path_factory):
+    """The map of one pass of the corridor (keyframes 1500-2999 placed by the odometry), as a prior map."""
+    import dataclasses
+
+    from mapfuse.io import write_cloud
+    from mapfuse.mapping.outputs import map_cloud_2d
+
+    log, res = aces_mapped
+    kf = res.odometry.keyframes
+    one_pass = dataclasses.replace(res, poses=res.odometry_poses,
+                                   odometry=dataclasses.replace(res.odometry, keyframes=kf[kf >= 1500]))
+    path = tmp_path_factory.mktemp("prior") / "prior.ply"
+    write_cloud(path, map_cloud_2d(one_pass, 0.05))
+    return path
+
+
+def test_localize_without_initial_pose_searches_the_whole_map(data_dir, aces_mapped, aces_one_pass_map, tmp_path):
+    """No --initial: the first pose of ACES scans 2000-2199 is found over the whole prior map (~50 x 80 m,
+    every heading) and the track follows the mapping's own poses."""
+    from mapfuse.cli.main import main
+
+    log, res = aces_mapped
+    sub = _write_log(tmp_path / "part.clf", _flaser_slice(data_dir, "aces", 2000, 2200))
+    out = tmp_path / "loc"
+    assert main(["localize", "--map", str(aces_one_pass_map), str(sub), "-o", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    found = np.array(m["initial_search"]["pose"])
+    ref = res.odometry_poses[2000]
+    # measured: 4.5 cm, 0.1 deg from the mapping's pose; the second-best place scores 0.60 of 0.96
+    assert np.hypot(*(found[:2] - ref[:2])) < 0.15 and abs(np.rad2deg(found[2] - ref[2])) < 1.5
+    assert m["initial_search"]["second_score"] < 0.9 * m["initial_search"]["score"]
+    tum = np.loadtxt(out / "trajectory.tum")
+    d = np.hypot(tum[:, 1] - res.odometry_poses[2000:2200, 0], tum[:, 2] - res.odometry_poses[2000:2200, 1])
+    assert np.median(d) < 0.1
+
+
+def test_global_localisation_refuses_a_place_the_map_does_not_hold(data_dir, aces_one_pass_map, tmp_path, capsys):
+    """Intel's first scans (another building) on the ACES map: an error, never a confidently wrong pose."""
+    from mapfuse.cli.main import main
+
+    sub = _write_log(tmp_path / "intel.clf", _flaser_slice(data_dir, "intel", 0, 20))
+    out = tmp_path / "loc"
+    assert main(["localize", "--map", str(aces_one_pass_map), str(sub), "-o", str(out)]) != 0
+    assert "global localisation" in capsys.readouterr().err and not out.exists()

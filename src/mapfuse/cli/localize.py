@@ -4,6 +4,7 @@ Examples:
   mapfuse map aces.clf.bz2 -o out/aces --max-scans 1500
   mapfuse localize --map out/aces/map.ply aces.clf.bz2 --max-scans 1500 --initial 0 0 -1.5708 -o out/loc
   mapfuse localize --map out/aces/map.ply aces.clf.bz2 --initial 0.5 0.3 -1.4 --search-radius 1.5 -o out/loc
+  mapfuse localize --map out/aces/map.ply aces.clf.bz2 -o out/loc   (first pose searched over the whole map)
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ def add_parser(sub) -> None:
                        description=__doc__)
     p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2)")
     p.add_argument("--map", required=True, help="prior map cloud (its x, y are used), e.g. map.ply of `mapfuse map`")
-    p.add_argument("--initial", nargs=3, type=float, metavar=("X", "Y", "YAW"), required=True,
-                   help="pose of the first scan in the map (yaw in rad)")
+    p.add_argument("--initial", nargs=3, type=float, metavar=("X", "Y", "YAW"),
+                   help="pose of the first scan in the map (yaw in rad); without it the first pose is searched "
+                   "over the whole map (an error when the map does not say it unambiguously)")
     p.add_argument("--search-radius", type=float, default=0.0,
                    help="search the first pose this far around --initial (m) before tracking")
     p.add_argument("--max-scans", type=int, help="localise only the first N scans (default: all)")
@@ -49,7 +51,10 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--max-scans must be positive")
         log_ = log_.subset(slice(0, args.max_scans))
     prior = read_cloud(args.map)
-    res = localize_log(log_, prior.points[:, :2], cfg, np.array(args.initial), args.search_radius)
+    if args.initial is None and args.search_radius:
+        raise InputError("--search-radius searches around --initial; without --initial the whole map is searched")
+    res = localize_log(log_, prior.points[:, :2], cfg, None if args.initial is None else np.array(args.initial),
+                       args.search_radius)
     out = Path(args.output)
     with OutputSet(out, inputs=inputs, overwrite=args.overwrite) as tmp:
         _write(tmp, args, log_, res, cfg)

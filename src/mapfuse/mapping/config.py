@@ -71,6 +71,22 @@ class Loop2DConfig:
 
 
 @dataclass
+class GlobalLocalization2DConfig:
+    query_scans: int = 10  # first scans fused by the wheel odometry into the query (1 s of ACES)
+    query_points: int = 150  # of them scored per coarse hypothesis
+    coarse_step_m: float = 0.4  # exhaustive grid over the map's free cells ...
+    coarse_step_deg: float = 3.0  # ... and every heading
+    min_clearance_m: float = 0.2  # a candidate position this far from any map point (free space)
+    refine_peaks: int = 20  # best coarse peaks refined ...
+    peak_separation_m: float = 1.0  # ... at least this far apart
+    fine_step_m: float = 0.1
+    fine_step_deg: float = 1.0
+    min_score: float = 0.5  # fine score of the best peak (mean Gaussian match of the query points)
+    max_ambiguity: float = 0.9  # a second place scoring above this fraction of the best: refuse
+    min_inlier_fraction: float = 0.8  # of the query within the loop inlier distance after ICP
+
+
+@dataclass
 class PoseGraphConfig:
     max_iterations: int = 100
     relative_error_tol: float = 1e-8

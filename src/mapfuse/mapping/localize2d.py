@@ -30,12 +30,13 @@ class Localization2DResult:
     initial_search: dict | None = None
 
 
-def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, initial_pose: np.ndarray,
-                 search_radius: float = 0.0, progress=None) -> Localization2DResult:
+def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, initial_pose: np.ndarray | None,
+                 search_radius: float = 0.0, progress=None, global_config=None) -> Localization2DResult:
     """Track ``log`` in the map (M, 2) from ``initial_pose`` (x, y, yaw of the first scan in the map).
 
     With ``search_radius`` > 0 the first pose is first searched around ``initial_pose`` (correlative
-    grid + ICP, the loop verification), for a rough initial guess.
+    grid + ICP, the loop verification), for a rough initial guess. Without ``initial_pose`` the first
+    pose is searched over the whole map (global_localize2d), which refuses rather than guess.
     """
     if len(map_points) < cfg.icp.min_correspondences:
         raise InputError(f"the prior map has {len(map_points)} points; too few to localise in")
@@ -49,8 +50,15 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
     times = np.zeros(n)
     events = {"registration_failed": 0, "degenerate": 0}
     search = None
-    start = np.asarray(initial_pose, float)
-    if search_radius > 0:
+    if initial_pose is None:
+        from mapfuse.mapping.global_localize2d import global_localize
+
+        found = global_localize(log, map_points, cfg, global_config)
+        search = {"global": True, "accepted": True, **found.to_dict()}
+        start = found.pose
+    else:
+        start = np.asarray(initial_pose, float)
+    if initial_pose is not None and search_radius > 0:
         from mapfuse.mapping.config import Loop2DConfig
 
         chk = verify_loop(log.points(0, cfg.min_range, cfg.max_range), map_points, start, search_radius,
