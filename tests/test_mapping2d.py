@@ -351,3 +351,29 @@ def test_global_localisation_refuses_a_place_the_map_does_not_hold(data_dir, ace
     out = tmp_path / "loc"
     assert main(["localize", "--map", str(aces_one_pass_map), str(sub), "-o", str(out)]) != 0
     assert "global localisation" in capsys.readouterr().err and not out.exists()
+
+
+def test_point_grid_searches_equal_the_kd_tree_on_a_real_map(aces_mapped):
+    """The compiled grid searches (odometry, loops, localisation) are exact: the same neighbours as scipy's
+    KD-tree, on the ACES map and the points of scans placed near it, at the radii the matcher uses."""
+    from scipy.spatial import cKDTree
+
+    from mapfuse.mapping.grid2d import PointGrid2D
+    from mapfuse.mapping.loops2d import DistanceField
+    from mapfuse.mapping.outputs import map_cloud_2d
+
+    log, res = aces_mapped
+    pts = map_cloud_2d(res, 0.05).points[:, :2]
+    q = np.vstack([res.odometry.scan_points[k] for k in res.odometry.keyframes[::50]]).astype(float)
+    q = q + np.array([0.03, -0.02])  # off the map points themselves
+    tree, grid = cKDTree(pts), PointGrid2D(pts, 0.25)
+    for r in (0.1, 0.3, 1.0):
+        d_ref, i_ref = tree.query(q, distance_upper_bound=r)
+        i, d = grid.nearest(q, r)
+        assert np.array_equal(i, np.where(np.isfinite(d_ref), i_ref, -1))
+    d_ref, _ = tree.query(q, k=7, distance_upper_bound=0.5)
+    _, d = grid.knn(q, 7, 0.5)
+    assert np.allclose(np.where(np.isfinite(d), d, -1), np.where(np.isfinite(d_ref), d_ref, -1))
+    field = DistanceField(pts, 0.1, 1.0)
+    hyps = np.column_stack([res.poses[::300, 0], res.poses[::300, 1], res.poses[::300, 2]])
+    assert np.allclose(field.score(q[:300], hyps, 0.2), field.score_numpy(q[:300], hyps, 0.2))

@@ -53,6 +53,7 @@ def metrics_2d(result, log_) -> dict:
         "events": {**odo.events, "corrupt_log_lines": len(log_.skipped_lines),
                    "stamp_backsteps": log_.stamp_backsteps},
         "max_local_map_points": odo.max_map_points,
+        "keyframe_scans_mb": odo.scan_points.nbytes / 2 ** 20 if hasattr(odo.scan_points, "nbytes") else None,
     }
 
 
