@@ -59,7 +59,7 @@ def test_defaults_are_the_models_dump_and_load_back(capsys):
     assert main(["defaults"]) == 0
     dumped = yaml.safe_load(capsys.readouterr().out)
     assert dumped == defaults()
-    assert set(dumped) == {"fine", "global", "georef", "vo", "obstacles", "lod"}
+    assert set(dumped) == {"fine", "global", "georef", "vo", "obstacles", "lod", "mapping"}
     tree = load_config(dumped)
     assert isinstance(tree, MapfuseConfig)
     assert tree.global_ == GlobalConfig() and tree.fine == FineConfig() and tree.georef == GeorefConfig()
@@ -68,6 +68,9 @@ def test_defaults_are_the_models_dump_and_load_back(capsys):
     from mapfuse.vo.config import VOConfig
 
     assert tree.vo == VOConfig() and tree.obstacles == ObstacleConfig() and tree.lod == LodConfig()
+    from mapfuse.mapping.config import MapConfig
+
+    assert tree.mapping == MapConfig()
     # every value derived from the data is None in the defaults
     assert dumped["fine"]["voxel_size"] is None and dumped["global"]["voxel_size"] is None
 

@@ -1,5 +1,5 @@
 """One configuration tree for every stage (KISS-ICP's habit): ``fine``, ``global``, ``georef``, ``vo``,
-``obstacles`` and ``lod``.
+``obstacles``, ``lod`` and ``mapping``.
 
 Each branch is a validated config of its own module (:class:`FineConfig`, :class:`GlobalConfig`,
 :class:`GeorefConfig`), so a YAML file, Python code and ``mapfuse defaults`` all see one schema.
@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 from mapfuse.errors import InputError
 from mapfuse.georef import GeorefConfig
 from mapfuse.lod.config import LodConfig
+from mapfuse.mapping.config import MapConfig
 from mapfuse.maps.config import ObstacleConfig
 from mapfuse.registration.config import FineConfig, GlobalConfig, error_line
 from mapfuse.vo.config import VOConfig
@@ -29,10 +30,11 @@ class MapfuseConfig(BaseModel):
     vo: VOConfig = Field(default_factory=VOConfig)
     obstacles: ObstacleConfig = Field(default_factory=ObstacleConfig)
     lod: LodConfig = Field(default_factory=LodConfig)
+    mapping: MapConfig = Field(default_factory=MapConfig)
 
 
 BRANCHES = {"fine": FineConfig, "global": GlobalConfig, "georef": GeorefConfig, "vo": VOConfig,
-            "obstacles": ObstacleConfig, "lod": LodConfig}
+            "obstacles": ObstacleConfig, "lod": LodConfig, "mapping": MapConfig}
 
 
 def load_config(data: dict | None, source: str = "config") -> MapfuseConfig:

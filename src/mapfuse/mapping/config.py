@@ -118,7 +118,20 @@ def to_dict(cfg) -> dict:
 
 
 def from_dict(cls, data: dict | None):
-    """Build a config dataclass from nested dicts; an unknown key is an error that names it."""
+    """Build a config dataclass from nested dicts: an unknown key is an error that names it, and the values
+    are validated (types, as the `mapping` branch of the pydantic tree in mapfuse.config does)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from mapfuse.registration.config import error_line
+
+    obj = _from_dict(cls, data)
+    try:
+        return TypeAdapter(cls).validate_python(asdict(obj))
+    except ValidationError as exc:
+        raise InputError(error_line(exc, cls.__name__)) from None
+
+
+def _from_dict(cls, data: dict | None):
     data = data or {}
     if not isinstance(data, dict):
         raise InputError(f"config for {cls.__name__} must be a mapping")
@@ -129,7 +142,7 @@ def from_dict(cls, data: dict | None):
             raise InputError(f"unknown config key {k!r} for {cls.__name__}; known: {', '.join(known)}")
         default = known[k].default_factory() if known[k].default_factory is not MISSING else None
         if is_dataclass(default):
-            kwargs[k] = from_dict(type(default), v)
+            kwargs[k] = _from_dict(type(default), v)
         else:
             kwargs[k] = v
     return cls(**kwargs)
