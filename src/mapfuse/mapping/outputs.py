@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 
 from mapfuse.cloud import PointCloud
-from mapfuse.filters.grid import voxel_grid
 from mapfuse.io.atomic import write_text
 from mapfuse.io.clouds import write_cloud
 from mapfuse.io.trajectories import write_trajectory
@@ -22,15 +21,46 @@ def _json(path: Path, data) -> None:
     write_text(path, json.dumps(jsonable(data), indent=2) + "\n")
 
 
-def map_cloud_2d(result, voxel: float) -> PointCloud:
-    """The keyframe scans placed by the final poses, voxelised, in the z = 0 plane."""
-    pts = []
-    for k in result.odometry.keyframes:
+def _placed(result, members) -> np.ndarray:
+    out = []
+    for k in members:
         p = result.odometry.scan_points[k]
         x, y, a = result.poses[k]
         c, s = np.cos(a), np.sin(a)
-        pts.append(np.column_stack([c * p[:, 0] - s * p[:, 1] + x, s * p[:, 0] + c * p[:, 1] + y, np.zeros(len(p))]))
-    return voxel_grid(PointCloud(np.vstack(pts)), voxel)
+        out.append(np.column_stack([c * p[:, 0] - s * p[:, 1] + x, s * p[:, 0] + c * p[:, 1] + y]))
+    return np.vstack(out) if out else np.empty((0, 2))
+
+
+def map_cloud_2d(result, voxel: float, chunk_keyframes: int = 500) -> PointCloud:
+    """The keyframe scans placed by the final poses, voxelised (the mean per voxel, as voxel_grid), in the
+    z = 0 plane. Built ``chunk_keyframes`` at a time with per-voxel sums, so the peak memory is the
+    voxelised map plus one chunk, not every keyframe's points at once (Intel: 7,000 keyframes)."""
+    kfs = np.asarray(result.odometry.keyframes)
+    chunks = [kfs[i:i + chunk_keyframes] for i in range(0, len(kfs), chunk_keyframes)]
+    if not chunks:
+        return PointCloud(np.empty((0, 3)))
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for ch in chunks:  # the grid's corner as voxel_grid puts it: min - voxel / 2
+        p = _placed(result, ch)
+        if len(p):
+            lo, hi = np.minimum(lo, p.min(axis=0)), np.maximum(hi, p.max(axis=0))
+    if not np.all(np.isfinite(lo)):
+        return PointCloud(np.empty((0, 3)))
+    lo = lo - voxel / 2.0
+    ny = int(np.floor((hi[1] - lo[1]) / voxel)) + 1
+    keys, sums, counts = np.empty(0, np.int64), np.empty((0, 2)), np.empty(0)
+    for ch in chunks:
+        p = _placed(result, ch)
+        ij = np.floor((p - lo) / voxel).astype(np.int64)
+        k = np.concatenate([keys, ij[:, 0] * ny + ij[:, 1]])
+        w = np.concatenate([counts, np.ones(len(p))])
+        v = np.vstack([sums, p])
+        keys, inv = np.unique(k, return_inverse=True)
+        inv = inv.ravel()
+        sums = np.column_stack([np.bincount(inv, weights=v[:, j], minlength=len(keys)) for j in range(2)])
+        counts = np.bincount(inv, weights=w, minlength=len(keys))
+    xy = sums / counts[:, None]
+    return PointCloud(np.column_stack([xy, np.zeros(len(xy))]))
 
 
 def time_stats(times_s: np.ndarray) -> dict:
