@@ -16,9 +16,10 @@ class Odometry2DConfig:
     voxel_size: float = 0.05  # m; local-map voxel
     max_points_per_voxel: int = 2
     map_radius: float = 30.0  # m; voxels farther from the robot are forgotten
+    forget_step_m: float = 1.0  # m travelled between two forgetting passes over the local map
+    grid_cell: float = 0.25  # m; cell of the local map's nearest-neighbour grid (searches visit rings of cells)
     keyframe_distance: float = 0.10  # m travelled since the last keyframe
     keyframe_angle_deg: float = 3.0
-    normal_max_gap: float = 0.25  # m between neighbouring beams for a line normal
     normal_neighbours: int = 7  # map points in each normal's PCA
     normal_radius: float = 0.5  # m
     normal_max_flatness: float = 0.2  # smaller / larger eigenvalue; above it the neighbourhood is no line
@@ -64,8 +65,26 @@ class Loop2DConfig:
     max_ambiguity: float = 0.95  # ... scoring above this fraction of the best makes the match ambiguous
     icp_min_inlier_fraction: float = 0.1
     robust_kernel: str = "cauchy"  # cauchy | huber | none
-    robust_scale: float = 1.0  # in sigmas (whitened residual)
+    # in sigmas (whitened residual); measured on ACES: 1 sigma ignores true loops that correct 0.85 m of
+    # drift (their residual starts at ~85 sigma), 10 keeps them (long relations 0.15 -> 0.06 m), 30 lets bad ones pull
+    robust_scale: float = 10.0
     covariance_inflation: float = 4.0  # loops are weighted less than their registration claims
+
+
+@dataclass
+class GlobalLocalization2DConfig:
+    query_scans: int = 10  # first scans fused by the wheel odometry into the query (1 s of ACES)
+    query_points: int = 150  # of them scored per coarse hypothesis
+    coarse_step_m: float = 0.4  # exhaustive grid over the map's free cells ...
+    coarse_step_deg: float = 3.0  # ... and every heading
+    min_clearance_m: float = 0.2  # a candidate position this far from any map point (free space)
+    refine_peaks: int = 20  # best coarse peaks refined ...
+    peak_separation_m: float = 1.0  # ... at least this far apart
+    fine_step_m: float = 0.1
+    fine_step_deg: float = 1.0
+    min_score: float = 0.5  # fine score of the best peak (mean Gaussian match of the query points)
+    max_ambiguity: float = 0.9  # a second place scoring above this fraction of the best: refuse
+    min_inlier_fraction: float = 0.8  # of the query within the loop inlier distance after ICP
 
 
 @dataclass
@@ -77,6 +96,14 @@ class PoseGraphConfig:
     # the odometry is far less certain, and loops can only pull when the chain is weighted honestly
     odometry_sigma_floor_m: float = 0.005
     odometry_sigma_floor_rad: float = 0.002
+    # the log's wheel odometry as a second factor on each scan increment, fused with the scan match by
+    # information: locally its translation is good (the Freiburg relations are built on it), its yaw is not
+    # (0.86 deg vs 0.35 deg for scan matching on ACES's short relations), hence the loose yaw sigma
+    wheel_odometry: bool = True
+    wheel_sigma_floor_m: float = 0.002
+    wheel_sigma_per_m: float = 0.02
+    wheel_sigma_floor_rad: float = 0.01
+    wheel_sigma_rad_per_rad: float = 0.2
 
 
 @dataclass
@@ -98,7 +125,20 @@ def to_dict(cfg) -> dict:
 
 
 def from_dict(cls, data: dict | None):
-    """Build a config dataclass from nested dicts; an unknown key is an error that names it."""
+    """Build a config dataclass from nested dicts: an unknown key is an error that names it, and the values
+    are validated (types, as the `mapping` branch of the pydantic tree in mapfuse.config does)."""
+    from pydantic import TypeAdapter, ValidationError
+
+    from mapfuse.registration.config import error_line
+
+    obj = _from_dict(cls, data)
+    try:
+        return TypeAdapter(cls).validate_python(asdict(obj))
+    except ValidationError as exc:
+        raise InputError(error_line(exc, cls.__name__)) from None
+
+
+def _from_dict(cls, data: dict | None):
     data = data or {}
     if not isinstance(data, dict):
         raise InputError(f"config for {cls.__name__} must be a mapping")
@@ -109,7 +149,7 @@ def from_dict(cls, data: dict | None):
             raise InputError(f"unknown config key {k!r} for {cls.__name__}; known: {', '.join(known)}")
         default = known[k].default_factory() if known[k].default_factory is not MISSING else None
         if is_dataclass(default):
-            kwargs[k] = from_dict(type(default), v)
+            kwargs[k] = _from_dict(type(default), v)
         else:
             kwargs[k] = v
     return cls(**kwargs)
