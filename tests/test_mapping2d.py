@@ -91,6 +91,19 @@ def test_too_many_corrupt_lines_or_stamps_going_back_is_an_error(data_dir, tmp_p
         read_carmen(_write_log(tmp_path / "empty.clf", ["# nothing", "PARAM a 1 nohost 0"]))
 
 
+def test_bz2_log_without_newlines_is_refused_before_it_is_held_whole(data_dir, tmp_path):
+    # a real log's first scans, then 64 MB of one newline-free line packed into ~100 bytes of bz2
+    lines = _first_flaser_lines(data_dir, 5)
+    bomb = tmp_path / "bomb.clf.bz2"
+    with bz2.open(bomb, "wb") as fh:
+        fh.write(("\n".join(lines) + "\n").encode())
+        for _ in range(64):
+            fh.write(b"0" * (1 << 20))
+    assert bomb.stat().st_size < 10_000
+    with pytest.raises(FileFormatError, match="line 6 is longer"):
+        read_carmen(bomb)
+
+
 def test_relation_metric_is_zero_for_the_relations_themselves(aces_relations):
     # a trajectory built by chaining relations that share stamps reproduces those relations exactly:
     # take two relations as a 3-pose trajectory (synthetic poses, real relations)

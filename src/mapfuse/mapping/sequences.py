@@ -66,6 +66,24 @@ def _open_text(path: Path):
     return path.open("rt", errors="replace")
 
 
+# A FLASER line of 1,000 beams is ~10 kB; a line without a newline far beyond that is a corrupt (or
+# decompression-bomb) log, refused before it is held in memory whole.
+MAX_LINE_CHARS = 1 << 20
+
+
+def _bounded_lines(fh, path: Path):
+    lineno = 0
+    while True:
+        line = fh.readline(MAX_LINE_CHARS + 1)
+        if not line:
+            return
+        lineno += 1
+        if len(line) > MAX_LINE_CHARS:
+            raise FileFormatError(f"{path}: line {lineno} is longer than {MAX_LINE_CHARS} characters "
+                                  "(not a CARMEN log?)")
+        yield lineno, line
+
+
 def read_carmen(path: str | Path, max_bad_fraction: float = 0.01, max_stamp_backstep_s: float = 1.0) -> LaserLog:
     """Read the FLASER scans of a CARMEN log (plain, .gz or .bz2) in log order.
 
@@ -81,7 +99,7 @@ def read_carmen(path: str | Path, max_bad_fraction: float = 0.01, max_stamp_back
     beams = None
     try:
         with _open_text(path) as fh:
-            for lineno, line in enumerate(fh, 1):
+            for lineno, line in _bounded_lines(fh, path):
                 if not line.startswith("FLASER"):
                     continue
                 tok = line.split()
