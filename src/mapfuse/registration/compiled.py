@@ -2,31 +2,24 @@
 
 One kernel runs every method; each method has its own residual function (``_res_*``), picked per
 point by an integer the factor passes (a predictable branch, one compiled and cached function).
-Points are split into one range per thread, each reduced into its own (H, b) by the kernel with the
-GIL released, summed at the end. Why Python threads and not numba's ``prange``: its OpenMP pool
-spin-waits beside small_gicp's own OpenMP pool (the neighbour search), which made a 2-thread run 3-4x
-slower than one thread on a busy 2-core machine; its workqueue pool aborts on concurrent calls.
+Points are split into one range per thread (pool.py), each reduced into its own (H, b) by the kernel
+with the GIL released, summed at the end. ``search_linearize_range`` first finds each source point's
+nearest target point in the compiled k-d tree (kdtree.py) within the maximum distance, in the same
+thread, so an iteration is one pass with no index arrays crossing into Python.
 Parameters are ``dx = [rotation, translation(, log-scale)]`` of a left perturbation ``Exp(dx) T``,
 except FGICP, which differentiates its own ``x = [translation, Euler zyx]`` (see factors.py).
 """
 
 from __future__ import annotations
 
-import os
-
-import threading
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 from numba import njit
 
+from mapfuse.registration.kdtree import _STACK, knn_one, nearest_one
+from mapfuse.registration.pool import MIN_POINTS_PER_THREAD, resolve_threads, run_ranges  # noqa: F401
+
 P2P, P2PLANE, PLANE2PLANE, GICP, FGICP = 0, 1, 2, 3, 4
 KERNEL_IDS = {"none": 0, "huber": 1, "cauchy": 2, "geman_mcclure": 3, "tls": 4}
-
-
-def resolve_threads(num_threads: int) -> int:
-    """0 -> all cores (for the C++ neighbour search, which takes an explicit count)."""
-    return int(num_threads) if num_threads > 0 else (os.cpu_count() or 1)
 
 
 @njit(cache=True, inline="always")
@@ -228,28 +221,89 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
     return H, b, e, cnt
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-_POOL_LOCK = threading.Lock()
+@njit(cache=True, nogil=True)
+def search_linearize_range(lo, hi, max_d2, tree_pts, perm, start, end, tdim, split, left, right, d2, method, T, src,
+                           idx, valid, tgt, src_normals, tgt_normals, src_covs, tgt_covs, dR, kernel, kernel_scale,
+                           weights, reuse_weights, infos, reuse_infos, dof, want_h):
+    """Nearest target point of source points lo..hi-1 moved by T (idx, d2, valid written; beyond the
+    maximum distance: -1, inf, False), then ``linearize_range`` over them."""
+    stack_node = np.empty(_STACK, np.int64)
+    stack_bound = np.empty(_STACK)
+    sR = T[:3, :3]
+    t = T[:3, 3]
+    for i in range(lo, hi):
+        p = src[i]
+        q0 = sR[0, 0] * p[0] + sR[0, 1] * p[1] + sR[0, 2] * p[2] + t[0]
+        q1 = sR[1, 0] * p[0] + sR[1, 1] * p[1] + sR[1, 2] * p[2] + t[1]
+        q2 = sR[2, 0] * p[0] + sR[2, 1] * p[1] + sR[2, 2] * p[2] + t[2]
+        j, d = nearest_one(q0, q1, q2, max_d2, tree_pts, perm, start, end, tdim, split, left, right,
+                           stack_node, stack_bound)
+        idx[i] = j if j >= 0 else 0
+        d2[i] = d
+        valid[i] = j >= 0
+    return linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_normals, src_covs, tgt_covs,
+                           dR, kernel, kernel_scale, weights, reuse_weights, infos, reuse_infos, dof, want_h)
 
 
-def _pool(n: int) -> ThreadPoolExecutor:
-    with _POOL_LOCK:
-        if n not in _POOLS:
-            _POOLS[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="mapfuse-linearize")
-        return _POOLS[n]
+@njit(cache=True, nogil=True)
+def covariance_range(lo, hi, points, k, tree_pts, perm, start, end, tdim, split, left, right, out):
+    """3x3 covariance of each point's k nearest neighbours (itself included), about their mean, computed
+    relative to the point and divided by k (as ``geometry.compiled.covariance_kernel``)."""
+    stack_node = np.empty(_STACK, np.int64)
+    stack_bound = np.empty(_STACK)
+    nb = np.empty(k, np.int64)
+    nd = np.empty(k)
+    for i in range(lo, hi):
+        x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
+        cnt = knn_one(x0, x1, x2, k, tree_pts, perm, start, end, tdim, split, left, right, stack_node, stack_bound,
+                      nb, nd)
+        m0 = m1 = m2 = 0.0
+        for a in range(cnt):
+            j = nb[a]
+            m0 += points[j, 0] - x0
+            m1 += points[j, 1] - x1
+            m2 += points[j, 2] - x2
+        m0 /= k
+        m1 /= k
+        m2 /= k
+        s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+        for a in range(cnt):
+            j = nb[a]
+            d0 = points[j, 0] - x0 - m0
+            d1 = points[j, 1] - x1 - m1
+            d2 = points[j, 2] - x2 - m2
+            s00 += d0 * d0
+            s01 += d0 * d1
+            s02 += d0 * d2
+            s11 += d1 * d1
+            s12 += d1 * d2
+            s22 += d2 * d2
+        out[i, 0, 0] = s00 / k
+        out[i, 0, 1] = out[i, 1, 0] = s01 / k
+        out[i, 0, 2] = out[i, 2, 0] = s02 / k
+        out[i, 1, 1] = s11 / k
+        out[i, 1, 2] = out[i, 2, 1] = s12 / k
+        out[i, 2, 2] = s22 / k
 
 
-MIN_POINTS_PER_THREAD = 2048  # below this a thread costs more than it saves
+def _reduce(parts):
+    H = sum(p[0] for p in parts)
+    b = sum(p[1] for p in parts)
+    return H, b, float(sum(p[2] for p in parts)), int(sum(p[3] for p in parts))
 
 
 def linearize(num_threads: int, *args):
     """``linearize_range`` over all source points (args[2]), split across ``num_threads`` (0: all cores)."""
-    n = len(args[2])
-    threads = max(1, min(resolve_threads(num_threads), n // MIN_POINTS_PER_THREAD))
-    if threads == 1:
-        return linearize_range(0, n, *args)
-    bounds = [(k * n // threads, (k + 1) * n // threads) for k in range(threads)]
-    parts = list(_pool(threads).map(lambda lh: linearize_range(lh[0], lh[1], *args), bounds))
-    H = sum(p[0] for p in parts)
-    b = sum(p[1] for p in parts)
-    return H, b, float(sum(p[2] for p in parts)), int(sum(p[3] for p in parts))
+    return _reduce(run_ranges(num_threads, len(args[2]), linearize_range, *args))
+
+
+def search_linearize(num_threads: int, max_d2: float, tree, d2, *args):
+    """``search_linearize_range`` over all source points (args[2]) with the target's :class:`KdTree`."""
+    return _reduce(run_ranges(num_threads, len(args[2]), search_linearize_range, max_d2, *tree.arrays, d2, *args))
+
+
+def covariances(num_threads: int, points, k: int, tree) -> np.ndarray:
+    """(n, 3, 3) k-NN covariances of ``points`` (those the tree was built on)."""
+    out = np.empty((len(points), 3, 3))
+    run_ranges(num_threads, len(points), covariance_range, points, int(k), *tree.arrays, out)
+    return out

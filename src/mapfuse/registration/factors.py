@@ -75,11 +75,25 @@ class Factor:
                                    ck.KERNEL_IDS[s.kernel], float(s.kernel_scale), self.weights, reuse,
                                    self.infos, reuse, self.dof, want_h)
 
+    def _search_run(self, T, method):
+        """Correspondences at T and the system in one compiled pass (beyond the distance: d2 = inf)."""
+        s = self.settings
+        sn, tn, sc, tc = self._arrays()
+        n = len(self.source)
+        # fresh arrays: a caller may hold the previous search's
+        self.idx, self.d2, self.valid = np.empty(n, np.int64), np.empty(n), np.empty(n, bool)
+        return ck.search_linearize(self.num_threads, float(s.max_distance) ** 2, self.target.tree, self.d2, method,
+                                   np.ascontiguousarray(T, dtype=np.float64), self.source.points, self.idx,
+                                   self.valid, self.target.points, sn, tn, sc, tc, self._dR(T),
+                                   ck.KERNEL_IDS[s.kernel], float(s.kernel_scale), self.weights, False, self.infos,
+                                   False, self.dof, True)
+
     def linearize(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, np.ndarray, float]:
         """(H, b, e) at T; ``search=False`` keeps the current correspondences."""
         if search:
-            self.correspond(T)
-        H, b, e, self.rows = self._run(T, self.method_id, False, True)
+            H, b, e, self.rows = self._search_run(T, self.method_id)
+        else:
+            H, b, e, self.rows = self._run(T, self.method_id, False, True)
         return H, b, float(e)
 
     def error(self, T: np.ndarray) -> float:
@@ -95,9 +109,10 @@ class Factor:
         H, b, _ = self.linearize(T)
         return self.retract(T, -solve(H, b))
 
-    def information(self, T: np.ndarray) -> tuple[np.ndarray, float, int]:
-        """(H, cost, residual rows) of the left perturbation at T, for the covariance."""
-        H, _, e = self.linearize(T)
+    def information(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, float, int]:
+        """(H, cost, residual rows) of the left perturbation at T, for the covariance (``search=False``:
+        with the correspondences of the last search, e.g. ``correspond(T)``'s)."""
+        H, _, e = self.linearize(T, search)
         return H, e, int(self.rows)
 
 
@@ -159,9 +174,10 @@ class FGICPFactor(Factor):
         x = np.concatenate([T[:3, 3], tf.matrix_to_euler_zyx(T[:3, :3])]) + dx
         return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
 
-    def information(self, T: np.ndarray) -> tuple[np.ndarray, float, int]:
+    def information(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, float, int]:
         # the covariance is reported for the left perturbation, as for every other method
-        self.correspond(T)
+        if search:
+            self.correspond(T)
         H, _, e, rows = self._run(T, ck.GICP, False, True)
         return H, float(e), int(rows)
 

@@ -168,7 +168,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     if m < max(cfg.min_correspondences, factor.dof):
         raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")
     ok = factor.valid
-    H, chi2, nres = factor.information(T_c)
+    H, chi2, nres = factor.information(T_c, search=False)  # on the correspondences just found
     sigma2 = chi2 / max(nres - factor.dof, 1)
     try:
         cov_c = np.linalg.inv(H) * sigma2

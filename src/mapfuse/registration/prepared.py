@@ -13,14 +13,15 @@ import numpy as np
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import InputError
 from mapfuse.geometry.neighbors import (
-    NeighborIndex,
     local_covariances,
     normals_from_covariances,
     orient_normals,
     symmetric_eigenvalues,
 )
 from mapfuse.geometry.voxel import voxel_downsample
-from mapfuse.registration.compiled import resolve_threads
+from mapfuse.registration import compiled as ck
+from mapfuse.registration.kdtree import KdTree
+from mapfuse.registration.pool import resolve_threads
 
 
 class PreparedCloud:
@@ -44,7 +45,7 @@ class PreparedCloud:
         self.num_threads = resolve_threads(num_threads)
         self.voxel_size = float(voxel_size)
         self._raw = raw  # the points before downsampling, from which coarser levels are made
-        self._tree: NeighborIndex | None = None
+        self._tree: KdTree | None = None
         self._spacing: float | None = None
         self._covs: np.ndarray | None = None
         self._eig: np.ndarray | None = None
@@ -69,9 +70,9 @@ class PreparedCloud:
         return self.points + self.offset
 
     @property
-    def tree(self) -> NeighborIndex:
+    def tree(self) -> KdTree:
         if self._tree is None:
-            self._tree = NeighborIndex(self.points, self.num_threads)
+            self._tree = KdTree(self.points, self.num_threads)
         return self._tree
 
     @property
@@ -92,8 +93,10 @@ class PreparedCloud:
             need = 3 if self.normal_radius is not None else max(self.k_neighbors, 3)
             if len(self) < need:
                 raise InputError(f"cloud has {len(self)} points; normals/covariances need at least {need} (k_neighbors)")
-            index = self.tree if self.normal_radius is None else None
-            self._covs = local_covariances(self.points, k=self.k_neighbors, radius=self.normal_radius, index=index)
+            if self.normal_radius is None:
+                self._covs = ck.covariances(self.num_threads, self.points, self.k_neighbors, self.tree)
+            else:
+                self._covs = local_covariances(self.points, radius=self.normal_radius)
         return self._covs
 
     @property
