@@ -1,6 +1,7 @@
 """Registration engine v2 against its peers, ratios in one run (issue 10's speed goals).
 
     python bench/engine.py [--repeats 7] [--threads 2] [--json bench/engine.json]
+    python bench/engine.py --threads 1     # less sensitive to a busy machine; adds CPU-time medians
 
 Fine registration from 5 deg + 3 voxels off the reference on the real pairs: every mapfuse method vs
 small_gicp GICP (the GICP/FGICP goal: <= 1.0x) and Open3D's symmetric ICP (plane-to-plane: <= 1.0x),
@@ -15,12 +16,24 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import THREADS, interleaved, pin_threads  # noqa: E402
 
-pin_threads()
+
+def _threads_arg() -> int:
+    # the thread count must reach OMP_NUM_THREADS before numpy / small_gicp / Open3D start their pools
+    for i, a in enumerate(sys.argv):
+        if a == "--threads" and i + 1 < len(sys.argv):
+            return int(sys.argv[i + 1])
+        if a.startswith("--threads="):
+            return int(a.split("=", 1)[1])
+    return THREADS
+
+
+pin_threads(_threads_arg())
 
 import numpy as np  # noqa: E402
 
@@ -54,11 +67,22 @@ def fine_rows(repeats: int, threads: int) -> list[dict]:
         if peers.available("open3d"):
             fn = peers.open3d_icp("symmetric", voxel, max_dist)
             cands["open3d symmetric"] = (lambda fn=fn: fn(src, tgt, init))
-        res = interleaved(cands, repeats=repeats)
+        cpu = {k: [] for k in cands}
+
+        def cpu_timed(label, fn):
+            def run():
+                t0 = time.process_time()
+                out = fn()
+                cpu[label].append(time.process_time() - t0)
+                return out
+            return run
+
+        res = interleaved({k: cpu_timed(k, fn) for k, fn in cands.items()}, repeats=repeats)
         base = {k: res[k]["median_s"] for k in ("small_gicp GICP", "open3d symmetric") if k in res}
         for label, rec in res.items():
+            ts = sorted(cpu[label][1:])  # without the warm-up call
             row = {"data": name, "method": label, "time_ms": None if rec["median_s"] is None else 1e3 * rec["median_s"],
-                   "error": rec["error"]}
+                   "cpu_ms": 1e3 * ts[len(ts) // 2] if ts else None, "error": rec["error"]}
             v = rec["value"]
             if v is not None and rec["error"] is None:
                 T = v.T_target_source if hasattr(v, "T_target_source") else v
@@ -70,6 +94,13 @@ def fine_rows(repeats: int, threads: int) -> list[dict]:
                 if rec["median_s"] and t:
                     row[f"x_{k.split()[0]}"] = rec["median_s"] / t
             rows.append(row)
+        cpu_base = {k: r["cpu_ms"] for r in rows if r["data"] == name
+                    for k in ("small_gicp GICP", "open3d symmetric") if r["method"] == k}
+        for r in rows:
+            if r["data"] == name and r["cpu_ms"]:
+                for k, t in cpu_base.items():
+                    if t:
+                        r[f"cpu_x_{k.split()[0]}"] = r["cpu_ms"] / t
         print(f"fine {name}: done", file=sys.stderr)
     return rows
 
@@ -85,14 +116,20 @@ def main() -> int:
     load_after = os.getloadavg()
     print(f"load average before {load_before[0]:.2f}, after {load_after[0]:.2f} ({os.cpu_count()} cores), "
           f"{args.threads} threads")
-    print("| data | method | err_r [deg] | err_t [m] | iterations | time [ms] | / small_gicp GICP | / Open3D symmetric |")
-    print("|---|---|---|---|---|---|---|---|")
+    one = args.threads == 1  # CPU time is only a load-insensitive measure of a single-threaded run
+    cpu_head = " CPU [ms] | CPU / small_gicp GICP | CPU / Open3D symmetric |" if one else ""
+    print("| data | method | err_r [deg] | err_t [m] | iterations | time [ms] | / small_gicp GICP | / Open3D symmetric |"
+          + cpu_head)
+    print("|---|---|---|---|---|---|---|---|" + ("---|---|---|" if one else ""))
+    nan = float("nan")
     for r in rows:
         if r["error"]:
             print(f"| {r['data']} | {r['method']} | error: {r['error']} |||||")
             continue
+        cpu_cols = (f" {r['cpu_ms']:.1f} | {r.get('cpu_x_small_gicp', nan):.2f}x | {r.get('cpu_x_open3d', nan):.2f}x |"
+                    if one else "")
         print(f"| {r['data']} | {r['method']} | {r['err_r_deg']:.3f} | {r['err_t']:.4f} | {r.get('iterations', '')} | "
-              f"{r['time_ms']:.1f} | {r.get('x_small_gicp', float('nan')):.2f}x | {r.get('x_open3d', float('nan')):.2f}x |")
+              f"{r['time_ms']:.1f} | {r.get('x_small_gicp', nan):.2f}x | {r.get('x_open3d', nan):.2f}x |" + cpu_cols)
     if args.json:
         Path(args.json).write_text(json.dumps({"load": [load_before, load_after], "threads": args.threads,
                                                "rows": rows}, indent=1))

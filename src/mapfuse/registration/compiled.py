@@ -222,11 +222,12 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
 
 
 @njit(cache=True, nogil=True)
-def search_linearize_range(lo, hi, max_d2, tree_pts, perm, start, end, tdim, split, left, right, d2, method, T, src,
-                           idx, valid, tgt, src_normals, tgt_normals, src_covs, tgt_covs, dR, kernel, kernel_scale,
-                           weights, reuse_weights, infos, reuse_infos, dof, want_h):
+def search_linearize_range(lo, hi, max_d2, tree_pts, perm, start, end, tdim, split, left, right, hints, d2, method,
+                           T, src, idx, valid, tgt, src_normals, tgt_normals, src_covs, tgt_covs, dR, kernel,
+                           kernel_scale, weights, reuse_weights, infos, reuse_infos, dof, want_h):
     """Nearest target point of source points lo..hi-1 moved by T (idx, d2, valid written; beyond the
-    maximum distance: -1, inf, False), then ``linearize_range`` over them."""
+    maximum distance: -1, inf, False), then ``linearize_range`` over them. ``hints``: the previous
+    search's matches (-1: none), which only speed the search up."""
     stack_node = np.empty(_STACK, np.int64)
     stack_bound = np.empty(_STACK)
     sR = T[:3, :3]
@@ -236,8 +237,13 @@ def search_linearize_range(lo, hi, max_d2, tree_pts, perm, start, end, tdim, spl
         q0 = sR[0, 0] * p[0] + sR[0, 1] * p[1] + sR[0, 2] * p[2] + t[0]
         q1 = sR[1, 0] * p[0] + sR[1, 1] * p[1] + sR[1, 2] * p[2] + t[1]
         q2 = sR[2, 0] * p[0] + sR[2, 1] * p[1] + sR[2, 2] * p[2] + t[2]
+        h = hints[i]
+        hd = np.inf
+        if h >= 0:
+            y = tgt[h]
+            hd = (q0 - y[0]) ** 2 + (q1 - y[1]) ** 2 + (q2 - y[2]) ** 2
         j, d = nearest_one(q0, q1, q2, max_d2, tree_pts, perm, start, end, tdim, split, left, right,
-                           stack_node, stack_bound)
+                           stack_node, stack_bound, h, hd)
         idx[i] = j if j >= 0 else 0
         d2[i] = d
         valid[i] = j >= 0
@@ -253,7 +259,9 @@ def covariance_range(lo, hi, points, k, tree_pts, perm, start, end, tdim, split,
     stack_bound = np.empty(_STACK)
     nb = np.empty(k, np.int64)
     nd = np.empty(k)
-    for i in range(lo, hi):
+    for s in range(lo, hi):
+        # in the tree's order: consecutive queries are neighbours and walk the same branches (cache)
+        i = perm[s]
         x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
         cnt = knn_one(x0, x1, x2, k, tree_pts, perm, start, end, tdim, split, left, right, stack_node, stack_bound,
                       nb, nd)
@@ -287,6 +295,9 @@ def covariance_range(lo, hi, points, k, tree_pts, perm, start, end, tdim, split,
 
 
 def _reduce(parts):
+    if len(parts) == 1:
+        H, b, e, rows = parts[0]
+        return H, b, float(e), int(rows)
     H = sum(p[0] for p in parts)
     b = sum(p[1] for p in parts)
     return H, b, float(sum(p[2] for p in parts)), int(sum(p[3] for p in parts))
@@ -297,9 +308,10 @@ def linearize(num_threads: int, *args):
     return _reduce(run_ranges(num_threads, len(args[2]), linearize_range, *args))
 
 
-def search_linearize(num_threads: int, max_d2: float, tree, d2, *args):
+def search_linearize(num_threads: int, max_d2: float, tree, hints, d2, *args):
     """``search_linearize_range`` over all source points (args[2]) with the target's :class:`KdTree`."""
-    return _reduce(run_ranges(num_threads, len(args[2]), search_linearize_range, max_d2, *tree.arrays, d2, *args))
+    return _reduce(run_ranges(num_threads, len(args[2]), search_linearize_range, max_d2, *tree.arrays, hints, d2,
+                              *args))
 
 
 def covariances(num_threads: int, points, k: int, tree) -> np.ndarray:
@@ -307,3 +319,67 @@ def covariances(num_threads: int, points, k: int, tree) -> np.ndarray:
     out = np.empty((len(points), 3, 3))
     run_ranges(num_threads, len(points), covariance_range, points, int(k), *tree.arrays, out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def eigen_normals(covs):
+    """Ascending eigenvalues (trigonometric closed form) and unit normals (largest cross product of two
+    rows of C - l0 I) of each covariance in one pass, as ``geometry.neighbors.symmetric_eigenvalues`` /
+    ``normals_from_covariances`` compute them; ``weak`` marks repeated smallest eigenvalues, whose
+    normal the caller takes from LAPACK."""
+    n = covs.shape[0]
+    eig = np.empty((n, 3))
+    normals = np.empty((n, 3))
+    weak = np.zeros(n, np.bool_)
+    for i in range(n):
+        a00, a11, a22 = covs[i, 0, 0], covs[i, 1, 1], covs[i, 2, 2]
+        a01, a02, a12 = covs[i, 0, 1], covs[i, 0, 2], covs[i, 1, 2]
+        q = (a00 + a11 + a22) / 3.0
+        p1 = a01 * a01 + a02 * a02 + a12 * a12
+        p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+        p = np.sqrt(max(p2 / 6.0, 0.0))
+        safe = p if p > 1e-300 else 1.0
+        b00, b11, b22 = (a00 - q) / safe, (a11 - q) / safe, (a22 - q) / safe
+        b01, b02, b12 = a01 / safe, a02 / safe, a12 / safe
+        r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+        phi = np.arccos(min(max(r, -1.0), 1.0)) / 3.0
+        l_max = q + 2.0 * p * np.cos(phi)
+        l_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+        eig[i, 0], eig[i, 1], eig[i, 2] = l_min, 3.0 * q - l_max - l_min, l_max
+        m00, m11, m22 = a00 - l_min, a11 - l_min, a22 - l_min
+        # rows of M = C - l0 I: (m00 a01 a02), (a01 m11 a12), (a02 a12 m22)
+        c0 = (a01 * a12 - a02 * m11, a02 * a01 - m00 * a12, m00 * m11 - a01 * a01)
+        c1 = (a01 * m22 - a02 * a12, a02 * a02 - m00 * m22, m00 * a12 - a01 * a02)
+        c2 = (m11 * m22 - a12 * a12, a12 * a02 - a01 * m22, a01 * a12 - m11 * a02)
+        n0 = c0[0] ** 2 + c0[1] ** 2 + c0[2] ** 2
+        n1 = c1[0] ** 2 + c1[1] ** 2 + c1[2] ** 2
+        n2 = c2[0] ** 2 + c2[1] ** 2 + c2[2] ** 2
+        best, nb = c0, n0
+        if n1 > nb:
+            best, nb = c1, n1
+        if n2 > nb:
+            best, nb = c2, n2
+        nn = np.sqrt(nb)
+        scale = max(l_max, 1e-300)
+        if nn <= 1e-10 * scale * scale:
+            weak[i] = True
+            nn = 1.0
+        normals[i, 0], normals[i, 1], normals[i, 2] = best[0] / nn, best[1] / nn, best[2] / nn
+    return eig, normals, weak
+
+
+@njit(cache=True, nogil=True)
+def gicp_regularise(covs, eig, normals, eps):
+    """C / l_max + max(eps - l0 / l_max, 0) n n^T (the GICP covariance of prepared.py); ``line`` marks
+    the points whose middle eigenvalue is below the floor too (the caller lifts both by eigen-decomposition)."""
+    n = covs.shape[0]
+    out = np.empty((n, 3, 3))
+    line = np.zeros(n, np.bool_)
+    for i in range(n):
+        wmax = max(eig[i, 2], 1e-300)
+        lift = max(eps - eig[i, 0] / wmax, 0.0)
+        for a in range(3):
+            for b in range(3):
+                out[i, a, b] = covs[i, a, b] / wmax + lift * normals[i, a] * normals[i, b]
+        line[i] = eig[i, 1] / wmax < eps
+    return out, line

@@ -80,9 +80,11 @@ class Factor:
         s = self.settings
         sn, tn, sc, tc = self._arrays()
         n = len(self.source)
+        hints = np.where(self.valid, self.idx, -1) if len(self.idx) == n else np.full(n, -1, np.int64)
         # fresh arrays: a caller may hold the previous search's
         self.idx, self.d2, self.valid = np.empty(n, np.int64), np.empty(n), np.empty(n, bool)
-        return ck.search_linearize(self.num_threads, float(s.max_distance) ** 2, self.target.tree, self.d2, method,
+        return ck.search_linearize(self.num_threads, float(s.max_distance) ** 2, self.target.tree, hints, self.d2,
+                                   method,
                                    np.ascontiguousarray(T, dtype=np.float64), self.source.points, self.idx,
                                    self.valid, self.target.points, sn, tn, sc, tc, self._dR(T),
                                    ck.KERNEL_IDS[s.kernel], float(s.kernel_scale), self.weights, False, self.infos,

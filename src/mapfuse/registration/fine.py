@@ -24,6 +24,7 @@ from mapfuse.geometry.voxel import AUTO_VOXEL_MAX_POINTS, auto_voxel, voxel_down
 from mapfuse.registration.anderson import AndersonAccelerator
 from mapfuse.registration.config import FineConfig
 from mapfuse.registration.factors import FACTORS, Factor, FactorSettings, make_factor
+from mapfuse.registration.pool import run_pair
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import RegistrationResult, covariance_about
 
@@ -33,9 +34,13 @@ METHODS = tuple(FACTORS)
 
 
 def _delta(T_new, T_old) -> tuple[float, float]:
+    """(rotation angle, translation length) of T_new T_old^-1; the angle from atan2 of the rotation's
+    skew part and trace (precise for small angles, and cheaper than a rotation-vector conversion)."""
     D = T_new @ tf.invert(T_old)
-    _, R, t = tf.sim3_decompose(D)
-    return float(np.linalg.norm(tf.so3_log(R))), float(np.linalg.norm(t))
+    R = D[:3, :3] / np.cbrt(np.linalg.det(D[:3, :3]))
+    sin2 = np.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
+    angle = np.arctan2(0.5 * sin2, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0))
+    return float(angle), float(np.linalg.norm(D[:3, 3]))
 
 
 def _constraint_analysis(src_q: np.ndarray, tgt_normals: np.ndarray, length: float, ratio: float,
@@ -56,6 +61,23 @@ def _constraint_analysis(src_q: np.ndarray, tgt_normals: np.ndarray, length: flo
     w, v = np.linalg.eigh(H)
     free = w < ratio * max(w[-1], 1e-300)
     return w, [v[:, i].tolist() for i in np.nonzero(free)[0]]
+
+
+def _warm(pc: PreparedCloud, cfg: FineConfig, is_target: bool) -> PreparedCloud:
+    """Compute now what the method will read (tree, normals, covariances), so that preparing the source
+    and the target on two threads does all of their work in parallel."""
+    if cfg.pyramid_levels not in (None, 1) or len(pc) < max(cfg.k_neighbors, 3):
+        return pc  # coarser levels come first (prepared from the raw points); too small: the level check says so
+    if is_target:
+        pc.tree
+        pc.normals  # the constraint analysis reads the target's normals
+    if cfg.method == "gicp":
+        pc.gicp_covariances(cfg.gicp_min_eigen_ratio)
+    elif cfg.method == "fgicp":
+        pc.fgicp_covariances(cfg.fgicp_epsilon)
+    elif cfg.method == "plane2plane":
+        pc.normals
+    return pc
 
 
 def _check_cloud(name: str, pts: np.ndarray) -> None:
@@ -128,13 +150,25 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     if voxel == 0 and pyramid_levels > 1:
         levels = [resolution * 2 ** k for k in reversed(range(pyramid_levels))]
         levels[-1] = 0.0
-    # raw clouds are prepared at the finest level; a pyramid level downsamples the prepared cloud
-    src_base = source if isinstance(source, PreparedCloud) else PreparedCloud.prepare(
-        as_points(source), levels[-1] / tf.sim3_decompose(init)[0], k_neighbors=cfg.k_neighbors,
-        normal_radius=cfg.normal_radius, viewpoint=cfg.source_viewpoint, num_threads=cfg.num_threads)
-    tgt_base = target if isinstance(target, PreparedCloud) else PreparedCloud.prepare(
-        as_points(target), levels[-1], k_neighbors=cfg.k_neighbors, normal_radius=cfg.normal_radius,
-        viewpoint=cfg.target_viewpoint, num_threads=cfg.num_threads)
+    # raw clouds are prepared at the finest level (both at once on two threads); a pyramid level
+    # downsamples the prepared cloud
+    def make_source():
+        if isinstance(source, PreparedCloud):
+            return source
+        return _warm(PreparedCloud.prepare(
+            as_points(source), levels[-1] / tf.sim3_decompose(init)[0], k_neighbors=cfg.k_neighbors,
+            normal_radius=cfg.normal_radius, viewpoint=cfg.source_viewpoint, num_threads=cfg.num_threads),
+            cfg, is_target=False)
+
+    def make_target():
+        if isinstance(target, PreparedCloud):
+            return target
+        return _warm(PreparedCloud.prepare(
+            as_points(target), levels[-1], k_neighbors=cfg.k_neighbors, normal_radius=cfg.normal_radius,
+            viewpoint=cfg.target_viewpoint, num_threads=cfg.num_threads), cfg, is_target=True)
+
+    both_raw = not isinstance(source, PreparedCloud) and not isinstance(target, PreparedCloud)
+    src_base, tgt_base = run_pair(make_source, make_target, cfg.num_threads if both_raw else 1)
     # centred frames: T_c = Tr(-o_t) T Tr(o_s), the same offsets at every level (levels are re-centred)
     T_w = init.copy()
     trans_tol = cfg.translation_tolerance or 1e-3 * resolution

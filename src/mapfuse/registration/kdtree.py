@@ -99,10 +99,18 @@ def build_tree(points, leaf_size):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def nearest_one(q0, q1, q2, max_d2, pts, perm, start, end, dim, split, left, right, stack_node, stack_bound):
-    """(original index, squared distance) of the nearest point closer than sqrt(max_d2), else (-1, inf)."""
+def nearest_one(q0, q1, q2, max_d2, pts, perm, start, end, dim, split, left, right, stack_node, stack_bound,
+                hint=-1, hint_d2=np.inf):
+    """(original index, squared distance) of the nearest point closer than sqrt(max_d2), else (-1, inf).
+
+    ``hint`` (an original index, e.g. last iteration's match, at squared distance ``hint_d2``) starts
+    the search with a tight bound, so fewer branches are visited; the answer is the same."""
     best_i = -1
     best_d = max_d2
+    found = -1
+    if hint >= 0 and hint_d2 < best_d:
+        found = hint
+        best_d = hint_d2
     stack_node[0] = 0
     stack_bound[0] = 0.0
     sp = 1
@@ -131,9 +139,11 @@ def nearest_one(q0, q1, q2, max_d2, pts, perm, start, end, dim, split, left, rig
             if d < best_d:
                 best_d = d
                 best_i = p
-    if best_i < 0:
-        return -1, np.inf
-    return perm[best_i], best_d
+    if best_i >= 0:
+        return perm[best_i], best_d
+    if found >= 0:
+        return found, best_d
+    return -1, np.inf
 
 
 @njit(cache=True, nogil=True, inline="always")

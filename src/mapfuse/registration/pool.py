@@ -36,3 +36,16 @@ def run_ranges(num_threads: int, n: int, fn, *args) -> list:
         return [fn(0, n, *args)]
     bounds = [(k * n // threads, (k + 1) * n // threads) for k in range(threads)]
     return list(_pool(threads).map(lambda lh: fn(lh[0], lh[1], *args), bounds))
+
+
+_PAIR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-prepare")
+
+
+def run_pair(first, second, num_threads: int) -> tuple:
+    """``(first(), second())``, at the same time on two threads when ``num_threads`` allows (their
+    compiled kernels release the GIL); a separate pool from the kernels' so neither waits on the other."""
+    if resolve_threads(num_threads) < 2:
+        return first(), second()
+    a = _PAIR.submit(first)
+    b = second()
+    return a.result(), b

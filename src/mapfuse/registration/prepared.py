@@ -12,13 +12,8 @@ import numpy as np
 
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import InputError
-from mapfuse.geometry.neighbors import (
-    local_covariances,
-    normals_from_covariances,
-    orient_normals,
-    symmetric_eigenvalues,
-)
-from mapfuse.geometry.voxel import voxel_downsample
+from mapfuse.geometry.neighbors import local_covariances, orient_normals
+from mapfuse.registration.downsample import voxel_downsample
 from mapfuse.registration import compiled as ck
 from mapfuse.registration.kdtree import KdTree
 from mapfuse.registration.pool import resolve_threads
@@ -99,17 +94,24 @@ class PreparedCloud:
                 self._covs = local_covariances(self.points, radius=self.normal_radius)
         return self._covs
 
+    def _eigen(self) -> None:
+        covs = self.covariances
+        self._eig, normals, weak = ck.eigen_normals(covs)
+        if weak.any():  # a repeated smallest eigenvalue: the cross products vanish
+            normals[weak] = np.linalg.eigh(covs[weak])[1][:, :, 0]
+        self._normals = normals
+
     @property
     def eigenvalues(self) -> np.ndarray:
         if self._eig is None:
-            self._eig = symmetric_eigenvalues(self.covariances)
+            self._eigen()
         return self._eig
 
     @property
     def raw_normals(self) -> np.ndarray:
         """Unit normals with the sign the eigen-solver gave."""
         if self._normals is None:
-            self._normals, _ = normals_from_covariances(self.covariances)
+            self._eigen()
         return self._normals
 
     @property
@@ -124,12 +126,8 @@ class PreparedCloud:
         minimum ratio (only the normal direction needs lifting unless the patch is a line)."""
         key = ("gicp", float(min_eigen_ratio))
         if key not in self._regularised:
-            covs, w, n = self.covariances, self.eigenvalues, self.raw_normals
-            eps = min_eigen_ratio
-            wmax = np.maximum(w[:, 2], 1e-300)
-            nnT = n[:, :, None] * n[:, None, :]
-            out = covs / wmax[:, None, None] + np.maximum(eps - w[:, 0] / wmax, 0.0)[:, None, None] * nnT
-            line = w[:, 1] / wmax < eps
+            covs, eps = self.covariances, float(min_eigen_ratio)
+            out, line = ck.gicp_regularise(covs, self.eigenvalues, self.raw_normals, eps)
             if line.any():
                 lw, lv = np.linalg.eigh(covs[line])
                 diag = np.maximum(lw / np.maximum(lw[:, 2:3], 1e-300), eps)

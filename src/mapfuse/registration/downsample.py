@@ -1,0 +1,68 @@
+"""Voxel-grid centroids compiled (numba, ``nogil``), for the clouds registration prepares.
+
+The same voxels and centroids as ``geometry.voxel.voxel_downsample`` (floor of the centred coordinate
+over the voxel, mean of the points in each), in the order the voxels are first met instead of
+small_gicp's sorted order. Why not small_gicp's: it holds the GIL, so the source and the target
+could not be prepared at the same time on two threads; one pass over a hash table is also faster.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from mapfuse.errors import InputError
+
+MAX_VOXEL_COORD = 1 << 20  # the 21-bit range of small_gicp's voxel coordinates, kept for the same limit
+
+
+@njit(cache=True, nogil=True)
+def voxel_centroids(points, inv_voxel):
+    """Mean of the points in each occupied voxel (open-addressing hash on the integer voxel coordinate)."""
+    n = points.shape[0]
+    cap = 16
+    while cap < 2 * n:
+        cap <<= 1
+    mask = cap - 1
+    keys = np.full(cap, -1, np.int64)
+    slot_id = np.empty(cap, np.int64)
+    sums = np.zeros((n, 3))
+    counts = np.zeros(n, np.int64)
+    m = 0
+    for i in range(n):
+        ix = np.int64(np.floor(points[i, 0] * inv_voxel)) + MAX_VOXEL_COORD
+        iy = np.int64(np.floor(points[i, 1] * inv_voxel)) + MAX_VOXEL_COORD
+        iz = np.int64(np.floor(points[i, 2] * inv_voxel)) + MAX_VOXEL_COORD
+        key = (ix << 42) | (iy << 21) | iz
+        h = ((ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791)) & mask
+        while keys[h] != -1 and keys[h] != key:
+            h = (h + 1) & mask
+        if keys[h] == -1:
+            keys[h] = key
+            slot_id[h] = m
+            m += 1
+        v = slot_id[h]
+        sums[v, 0] += points[i, 0]
+        sums[v, 1] += points[i, 1]
+        sums[v, 2] += points[i, 2]
+        counts[v] += 1
+    out = np.empty((m, 3))
+    for v in range(m):
+        for d in range(3):
+            out[v, d] = sums[v, d] / counts[v]
+    return out
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Voxel-grid centroids of ``points`` (computed on centred coordinates, returned in their frame)."""
+    points = np.asarray(points, dtype=np.float64)
+    if voxel <= 0:
+        return points
+    offset = points.mean(axis=0)
+    centred = points - offset
+    span = max(float(centred.max()), -float(centred.min()))
+    if span / voxel >= MAX_VOXEL_COORD - 1:
+        raise InputError(f"voxel size {voxel} too small for a cloud spanning {span:.1f} units")
+    out = voxel_centroids(centred, 1.0 / voxel)
+    out += offset
+    return out
