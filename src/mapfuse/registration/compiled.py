@@ -102,6 +102,51 @@ def _res_symmetric(q, y, ns, nt, J, dof, r, Jr):
     Jr[0, 2] += ns[0] * u1 - ns[1] * u0
 
 
+@njit(cache=True, inline="always")
+def _gicp_rigid(q, r, M, w, H, b, want_h):
+    """w r^T M r, and w J^T M J / w J^T M r into H / b (upper triangle), for the rigid GICP Jacobian
+    J = [-[q]x, I] in closed form: J_rot^T v = q x v, so b = [q x Mr, Mr], the rotation-translation
+    block K has columns q x M[:, c], the rotation block rows q x K[a, :], the translation block M."""
+    Mr0 = M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]
+    Mr1 = M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]
+    Mr2 = M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2]
+    e = w * (r[0] * Mr0 + r[1] * Mr1 + r[2] * Mr2)
+    if not want_h:
+        return e
+    q0, q1, q2 = q[0], q[1], q[2]
+    b[0] += w * (q1 * Mr2 - q2 * Mr1)
+    b[1] += w * (q2 * Mr0 - q0 * Mr2)
+    b[2] += w * (q0 * Mr1 - q1 * Mr0)
+    b[3] += w * Mr0
+    b[4] += w * Mr1
+    b[5] += w * Mr2
+    K = np.empty((3, 3))
+    for c in range(3):
+        K[0, c] = q1 * M[2, c] - q2 * M[1, c]
+        K[1, c] = q2 * M[0, c] - q0 * M[2, c]
+        K[2, c] = q0 * M[1, c] - q1 * M[0, c]
+        H[0, 3 + c] += w * K[0, c]
+        H[1, 3 + c] += w * K[1, c]
+        H[2, 3 + c] += w * K[2, c]
+    for a in range(3):
+        # row a of the rotation block: q x K[a, :]; only the upper triangle is kept
+        h0 = q1 * K[a, 2] - q2 * K[a, 1]
+        h1 = q2 * K[a, 0] - q0 * K[a, 2]
+        h2 = q0 * K[a, 1] - q1 * K[a, 0]
+        if a == 0:
+            H[0, 0] += w * h0
+        if a <= 1:
+            H[a, 1] += w * h1
+        H[a, 2] += w * h2
+    H[3, 3] += w * M[0, 0]
+    H[3, 4] += w * M[0, 1]
+    H[3, 5] += w * M[0, 2]
+    H[4, 4] += w * M[1, 1]
+    H[4, 5] += w * M[1, 2]
+    H[5, 5] += w * M[2, 2]
+    return e
+
+
 @njit(cache=True, nogil=True)
 def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_normals, src_covs, tgt_covs, dR,
                     kernel, kernel_scale, weights, reuse_weights, infos, reuse_infos, dof, want_h):
@@ -124,6 +169,8 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
     MJ = np.zeros((3, dof))
     Mr = np.zeros(3)
     C = np.empty((3, 3))
+    RC = np.empty((3, 3))
+    s2 = s * s
     H = np.zeros((dof, dof))
     b = np.zeros(dof)
     e = 0.0
@@ -165,14 +212,14 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
             else:
                 Cs = src_covs[i]
                 Ct = tgt_covs[j]
-                # C = Ct + s^2 R Cs R^T
+                # C = Ct + s^2 (R Cs) R^T, symmetric
                 for a in range(3):
-                    for k in range(3):
-                        acc = 0.0
-                        for u in range(3):
-                            for v in range(3):
-                                acc += R[a, u] * Cs[u, v] * R[k, v]
-                        C[a, k] = Ct[a, k] + s * s * acc
+                    for v in range(3):
+                        RC[a, v] = R[a, 0] * Cs[0, v] + R[a, 1] * Cs[1, v] + R[a, 2] * Cs[2, v]
+                for a in range(3):
+                    for k in range(a, 3):
+                        C[a, k] = Ct[a, k] + s2 * (RC[a, 0] * R[k, 0] + RC[a, 1] * R[k, 1] + RC[a, 2] * R[k, 2])
+                        C[k, a] = C[a, k]
                 _inv3(C, M)
                 for a in range(3):
                     for k in range(3):
@@ -190,6 +237,10 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
             w = _weight(np.sqrt(mag), kernel, kernel_scale)
             weights[i] = w
         if w == 0.0:
+            continue
+        if method == GICP and dof == 6:
+            e += _gicp_rigid(q, r, M, w, H, b, want_h)
+            cnt += 3
             continue
         for a in range(nrow):
             acc = 0.0

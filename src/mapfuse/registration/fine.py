@@ -198,11 +198,11 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     reason = "increment below tolerance" if converged else "max iterations reached"
 
     # final statistics on the finest level, in its centred frame
-    m = factor.correspond(T_c)
+    H, chi2, nres = factor.information(T_c)  # searches the correspondences at the final pose
+    m = int(factor.valid.sum())
     if m < max(cfg.min_correspondences, factor.dof):
         raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")
     ok = factor.valid
-    H, chi2, nres = factor.information(T_c, search=False)  # on the correspondences just found
     sigma2 = chi2 / max(nres - factor.dof, 1)
     try:
         cov_c = np.linalg.inv(H) * sigma2
