@@ -147,6 +147,35 @@ def _gicp_rigid(q, r, M, w, H, b, want_h):
     return e
 
 
+@njit(cache=True, inline="always")
+def _fgicp(r, Jr, M, w, H, b, want_h):
+    """As ``_gicp_rigid`` for FGICP's J = [-I | B] (B = Jr[:, 3:]): b = [-Mr, B^T Mr], H = [[M, -MB],
+    [., B^T M B]] (upper triangle)."""
+    Mr0 = M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]
+    Mr1 = M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]
+    Mr2 = M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2]
+    e = w * (r[0] * Mr0 + r[1] * Mr1 + r[2] * Mr2)
+    if not want_h:
+        return e
+    b[0] -= w * Mr0
+    b[1] -= w * Mr1
+    b[2] -= w * Mr2
+    MB = np.empty((3, 3))
+    for k in range(3):
+        B0, B1, B2 = Jr[0, 3 + k], Jr[1, 3 + k], Jr[2, 3 + k]
+        b[3 + k] += w * (B0 * Mr0 + B1 * Mr1 + B2 * Mr2)
+        for a in range(3):
+            MB[a, k] = M[a, 0] * B0 + M[a, 1] * B1 + M[a, 2] * B2
+            H[a, 3 + k] -= w * MB[a, k]
+    for a in range(3):
+        for c in range(a, 3):
+            H[a, c] += w * M[a, c]
+    for k in range(3):
+        for l in range(k, 3):
+            H[3 + k, 3 + l] += w * (Jr[0, 3 + k] * MB[0, l] + Jr[1, 3 + k] * MB[1, l] + Jr[2, 3 + k] * MB[2, l])
+    return e
+
+
 @njit(cache=True, nogil=True)
 def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_normals, src_covs, tgt_covs, dR,
                     kernel, kernel_scale, weights, reuse_weights, infos, reuse_infos, dof, want_h):
@@ -240,6 +269,10 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
             continue
         if method == GICP and dof == 6:
             e += _gicp_rigid(q, r, M, w, H, b, want_h)
+            cnt += 3
+            continue
+        if method == FGICP:
+            e += _fgicp(r, Jr, M, w, H, b, want_h)
             cnt += 3
             continue
         for a in range(nrow):

@@ -179,8 +179,9 @@ class FGICPFactor(Factor):
     def information(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, float, int]:
         # the covariance is reported for the left perturbation, as for every other method
         if search:
-            self.correspond(T)
-        H, _, e, rows = self._run(T, ck.GICP, False, True)
+            H, _, e, rows = self._search_run(T, ck.GICP)
+        else:
+            H, _, e, rows = self._run(T, ck.GICP, False, True)
         return H, float(e), int(rows)
 
 
