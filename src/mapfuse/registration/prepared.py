@@ -12,15 +12,11 @@ import numpy as np
 
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import InputError
-from mapfuse.geometry.neighbors import (
-    NeighborIndex,
-    local_covariances,
-    normals_from_covariances,
-    orient_normals,
-    symmetric_eigenvalues,
-)
-from mapfuse.geometry.voxel import voxel_downsample
-from mapfuse.registration.compiled import resolve_threads
+from mapfuse.geometry.neighbors import local_covariances, orient_normals
+from mapfuse.registration.downsample import voxel_downsample
+from mapfuse.registration import compiled as ck
+from mapfuse.registration.kdtree import KdTree
+from mapfuse.registration.pool import resolve_threads
 
 
 class PreparedCloud:
@@ -44,7 +40,7 @@ class PreparedCloud:
         self.num_threads = resolve_threads(num_threads)
         self.voxel_size = float(voxel_size)
         self._raw = raw  # the points before downsampling, from which coarser levels are made
-        self._tree: NeighborIndex | None = None
+        self._tree: KdTree | None = None
         self._spacing: float | None = None
         self._covs: np.ndarray | None = None
         self._eig: np.ndarray | None = None
@@ -69,9 +65,9 @@ class PreparedCloud:
         return self.points + self.offset
 
     @property
-    def tree(self) -> NeighborIndex:
+    def tree(self) -> KdTree:
         if self._tree is None:
-            self._tree = NeighborIndex(self.points, self.num_threads)
+            self._tree = KdTree(self.points, self.num_threads)
         return self._tree
 
     @property
@@ -92,21 +88,30 @@ class PreparedCloud:
             need = 3 if self.normal_radius is not None else max(self.k_neighbors, 3)
             if len(self) < need:
                 raise InputError(f"cloud has {len(self)} points; normals/covariances need at least {need} (k_neighbors)")
-            index = self.tree if self.normal_radius is None else None
-            self._covs = local_covariances(self.points, k=self.k_neighbors, radius=self.normal_radius, index=index)
+            if self.normal_radius is None:
+                self._covs = ck.covariances(self.num_threads, self.points, self.k_neighbors, self.tree)
+            else:
+                self._covs = local_covariances(self.points, radius=self.normal_radius)
         return self._covs
+
+    def _eigen(self) -> None:
+        covs = self.covariances
+        self._eig, normals, weak = ck.eigen_normals(covs)
+        if weak.any():  # a repeated smallest eigenvalue: the cross products vanish
+            normals[weak] = np.linalg.eigh(covs[weak])[1][:, :, 0]
+        self._normals = normals
 
     @property
     def eigenvalues(self) -> np.ndarray:
         if self._eig is None:
-            self._eig = symmetric_eigenvalues(self.covariances)
+            self._eigen()
         return self._eig
 
     @property
     def raw_normals(self) -> np.ndarray:
         """Unit normals with the sign the eigen-solver gave."""
         if self._normals is None:
-            self._normals, _ = normals_from_covariances(self.covariances)
+            self._eigen()
         return self._normals
 
     @property
@@ -121,12 +126,8 @@ class PreparedCloud:
         minimum ratio (only the normal direction needs lifting unless the patch is a line)."""
         key = ("gicp", float(min_eigen_ratio))
         if key not in self._regularised:
-            covs, w, n = self.covariances, self.eigenvalues, self.raw_normals
-            eps = min_eigen_ratio
-            wmax = np.maximum(w[:, 2], 1e-300)
-            nnT = n[:, :, None] * n[:, None, :]
-            out = covs / wmax[:, None, None] + np.maximum(eps - w[:, 0] / wmax, 0.0)[:, None, None] * nnT
-            line = w[:, 1] / wmax < eps
+            covs, eps = self.covariances, float(min_eigen_ratio)
+            out, line = ck.gicp_regularise(covs, self.eigenvalues, self.raw_normals, eps)
             if line.any():
                 lw, lv = np.linalg.eigh(covs[line])
                 diag = np.maximum(lw / np.maximum(lw[:, 2:3], 1e-300), eps)
