@@ -285,7 +285,8 @@ def test_vo_config_round_trip_and_unknown_key(data_dir, tmp_path, capsys):
     (tmp_path / "bad.yaml").write_text("keyframes:\n  max_gapp: 3\n")
     rc = main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "bad.yaml"),
                "-o", str(tmp_path / "o2")])
-    assert rc == 2 and "bad.yaml: unknown key 'max_gapp'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 2 and "bad.yaml" in err and "keyframes: unknown key 'max_gapp'" in err
     (tmp_path / "bad2.yaml").write_text("keyframes:\n  max_gap: 0\n")
     rc = main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--config", str(tmp_path / "bad2.yaml"),
                "-o", str(tmp_path / "o2")])
