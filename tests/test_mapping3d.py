@@ -232,6 +232,20 @@ def test_deskew_moves_each_point_by_its_share_of_the_sweep_motion(lidar_pair):
     np.testing.assert_allclose(normalized_stamps(pts, t, "auto")[[0, -1]], [0.0, 1.0])
 
 
+def test_azimuth_deskew_undoes_a_clockwise_sweep_of_a_moving_sensor(lidar_pair):
+    """Real points seen from a sensor that moves 1 m forward during one clockwise sweep (as a Velodyne turns):
+    each point is observed at the time its azimuth comes round; deskewing with the sweep's motion puts the
+    points back where a sensor standing at the sweep's middle sees them."""
+    pts = lidar_pair[0].points[::10]
+    v = np.array([1.0, 0.0, 0.0])  # m per sweep
+    s_true = 0.5 * (-np.arctan2(pts[:, 1], pts[:, 0]) / np.pi + 1.0)  # clockwise from behind the sensor
+    seen = pts - (s_true - 0.5)[:, None] * v  # the sensor is (s - 0.5) v further on when it sees the point
+    s = normalized_stamps(seen, None, "azimuth")
+    out = deskew(seen, s, tf.make_transform(np.eye(3), v))
+    before, after = np.linalg.norm(seen - pts, axis=1), np.linalg.norm(out - pts, axis=1)
+    assert np.median(after) < 0.1 * np.median(before)
+
+
 def test_odometry_config_is_checked():
     with pytest.raises(InputError, match="method"):
         Odometry3D(Odometry3DConfig(method="icp"))
@@ -256,9 +270,24 @@ def test_per_point_time_field_is_read_and_deskews(lidar_pair, tmp_path):
     np.testing.assert_allclose(cloud.timestamps, t)
     odo = Odometry3D(Odometry3DConfig(max_range=50.0))
     odo.add(cloud)
-    odo.add(cloud)
-    assert odo.events["deskewed_scans"] == 1  # the first scan has no motion to compensate yet
-    assert _err(odo.poses[1], np.eye(4))[1] < 0.05
+    odo.add(cloud)  # constant velocity from one pose is no motion: nothing to compensate
+    assert odo.events["deskewed_scans"] == 0
+    odo.add(cloud, prior_increment=tf.make_transform(np.eye(3), [0.02, 0.0, 0.0]))
+    assert odo.events["deskewed_scans"] == 1
+    assert _err(odo.poses[2], np.eye(4))[1] < 0.05
+
+
+def test_ply_texture_coordinates_are_not_read_as_stamps(lidar_pair, tmp_path):
+    """'s' / 't' texture coordinates of a mesh export are not a sweep time: no stamps, no deskewing."""
+    from plyfile import PlyData, PlyElement
+
+    from mapfuse.io import read_cloud
+
+    pts = lidar_pair[0].points[::50]
+    v = np.zeros(len(pts), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8"), ("s", "f4"), ("t", "f4")])
+    v["x"], v["y"], v["z"], v["s"], v["t"] = pts[:, 0], pts[:, 1], pts[:, 2], 0.3, np.linspace(0, 1, len(pts))
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(tmp_path / "mesh.ply"))
+    assert read_cloud(tmp_path / "mesh.ply").timestamps is None
 
 
 def test_degenerate_registration_is_replaced_by_the_prediction():

@@ -210,7 +210,8 @@ def _read_ply(path: Path) -> PointCloud:
         if key in names:
             kwargs["labels"] = np.asarray(v[key], dtype=np.int64)
             break
-    for key in ("timestamp", "time", "t"):  # per-point stamps (Ouster 't', Velodyne 'time'): deskewing uses them
+    # per-point stamps (Ouster 't', Velodyne 'time'): deskewing uses them; 't' beside 's' is a texture coordinate
+    for key in ("timestamp", "time") + (() if "s" in names else ("t",)):
         if key in names:
             kwargs["timestamps"] = np.asarray(v[key], dtype=np.float64)
             break

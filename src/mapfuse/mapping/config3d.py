@@ -2,96 +2,101 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
+from typing import Literal, Optional
+
+from pydantic import Field
+
+from mapfuse.registration.config import Bool, Fraction, Int, NonNeg, Num, Pos, typed_config
 
 
-@dataclass
+@typed_config
 class Odometry3DConfig:
-    method: str = "fgicp"  # fgicp | gicp | p2plane (mapfuse.registration methods)
-    voxel_size: float | None = None  # m, local-map voxel; None: max_range / 100 (KISS-ICP's rule)
-    source_voxel_factor: float = 1.0  # the scan registered: factor x voxel (KISS-ICP 1.5; 1.0 halves the ATE) ...
-    map_voxel_factor: float = 0.5  # ... and inserted into the map at factor x voxel (KISS-ICP)
-    min_range: float = 0.0  # m from the sensor; closer points are the platform itself
-    max_range: float | None = None  # m; None: the first scan's 99th-percentile range
-    max_points_per_voxel: int = 20
-    window_keyframes: int = 0  # > 0: the local map holds only the last N keyframes (a sliding window)
-    map_radius_factor: float = 1.0  # voxels farther than factor x max_range from the sensor are forgotten
-    k_neighbors: int = 10  # normals of scan and map (FGICP plane covariances)
-    keyframe_distance: float | None = None  # m since the last keyframe; None: 3 voxels
-    keyframe_angle_deg: float = 10.0  # a new map costs its normals: every few scans, not every scan
+    method: Literal["fgicp", "gicp", "p2plane"] = "fgicp"  # fgicp | gicp | p2plane (mapfuse.registration methods)
+    voxel_size: Optional[Pos] = None  # m, local-map voxel; None: max_range / 100 (KISS-ICP's rule)
+    source_voxel_factor: Pos = 1.0  # the scan registered: factor x voxel (KISS-ICP 1.5; 1.0 halves the ATE) ...
+    map_voxel_factor: Pos = 0.5  # ... and inserted into the map at factor x voxel (KISS-ICP)
+    min_range: NonNeg = 0.0  # m from the sensor; closer points are the platform itself
+    max_range: Optional[Pos] = None  # m; None: the first scan's 99th-percentile range
+    max_points_per_voxel: Int = Field(20, ge=1)
+    window_keyframes: Int = Field(0, ge=0)  # > 0: the local map holds only the last N keyframes (a sliding window)
+    map_radius_factor: Pos = 1.0  # voxels farther than factor x max_range from the sensor are forgotten
+    k_neighbors: Int = Field(10, ge=3)  # normals of scan and map (FGICP plane covariances)
+    keyframe_distance: Optional[Pos] = None  # m since the last keyframe; None: 3 voxels
+    keyframe_angle_deg: Pos = 10.0  # a new map costs its normals: every few scans, not every scan
     # adaptive correspondence threshold (KISS-ICP): 3 sigma of the constant-velocity model's error
-    initial_threshold: float | None = None  # m, before any statistics; None: 2 voxels
-    min_motion_for_threshold: float | None = None  # m; None: 0.1 voxel (standing still says nothing)
-    min_threshold_factor: float = 0.5  # floor of the threshold, x voxel: noise alone must not starve matching
-    max_threshold_factor: float = 10.0  # cap, x voxel: one bad prediction must not open the window to the whole map
-    max_iterations: int = 30
+    initial_threshold: Optional[Pos] = None  # m, before any statistics; None: 2 voxels
+    min_motion_for_threshold: Optional[NonNeg] = None  # m; None: 0.1 voxel (standing still says nothing)
+    min_threshold_factor: Pos = 0.5  # floor of the threshold, x voxel: noise alone must not starve matching
+    max_threshold_factor: Pos = 10.0  # cap, x voxel: one bad prediction must not open the window to the whole map
+    max_iterations: Int = Field(30, ge=1)
     # a registration is accepted only when it explains the scan
-    min_fitness: float = 0.3
-    failed_sigma_m: float = 0.5  # m: a failed registration's stand-in prediction is this uncertain ...
-    failed_sigma_deg: float = 5.0  # ... and this in rotation
+    min_fitness: Fraction = 0.3
+    failed_sigma_m: Pos = 0.5  # m: a failed registration's stand-in prediction is this uncertain ...
+    failed_sigma_deg: Pos = 5.0  # ... and this in rotation
     # global registration (features, no guess) against the local map: "always" for sequences whose
     # steps exceed what a local ICP pulls in (a turntable turned by 45-90 deg), "on_failure" to recover
-    global_registration: str = "on_failure"  # never | on_failure | always
-    global_max_iterations: int = 100  # its fine stage's; large steps of RGB-D frames converge slowly
-    sensor_at_origin: bool = True  # each scan's sensor sits at its frame origin: free-space checks apply
-    deskew: str = "auto"  # auto (per-point stamps when the scan has them) | azimuth (from the beam angle) | none
-    num_threads: int = 2
+    global_registration: Literal["never", "on_failure", "always"] = "on_failure"  # never | on_failure | always
+    global_max_iterations: Int = Field(100, ge=1)  # its fine stage's; large steps of RGB-D frames converge slowly
+    sensor_at_origin: Bool = True  # each scan's sensor sits at its frame origin: free-space checks apply
+    deskew: Literal["auto", "azimuth", "none"] = "auto"  # auto (per-point stamps when the scan has them) | azimuth (from the beam angle) | none
+    num_threads: Int = Field(2, ge=0)
 
 
-@dataclass
+@typed_config
 class Loop3DConfig:
-    enabled: bool = True
-    min_keyframe_gap: int = 2  # keyframes between query and candidate (neighbours overlap trivially)
-    min_travel: float = 0.0  # m along the path; 0 lets a turntable sequence close its loop
-    min_rotation_travel_deg: float = 90.0  # or degrees turned along the path, whichever is reached first
+    enabled: Bool = True
+    min_keyframe_gap: Int = Field(2, ge=1)  # keyframes between query and candidate (neighbours overlap trivially)
+    min_travel: NonNeg = 0.0  # m along the path; 0 lets a turntable sequence close its loop
+    min_rotation_travel_deg: NonNeg = 90.0  # or degrees turned along the path, whichever is reached first
     # candidates: Scan Context (ring key, then column-shift distance) and / or the pose estimate
-    scan_context: bool = True
-    up_axis: int = 2  # the sensor axis that points up (z for LiDAR)
-    sc_rings: int = 20
-    sc_sectors: int = 60
-    sc_max_range: float | None = None  # m; None: the odometry's max range
-    sc_ring_key_candidates: int = 10  # nearest ring keys whose full distance is computed
-    sc_max_distance: float = 0.4  # Scan Context distance for a candidate (Kim and Kim use 0.3-0.5)
-    proximity: bool = True  # also keyframes whose estimated position lies within the search radius
-    search_radius: float | None = None  # m; None: 10 voxels
-    drift_per_metre: float = 0.05
-    max_candidates: int = 3  # verified per query
+    scan_context: Bool = True
+    up_axis: Int = Field(2, ge=0, le=2)  # the sensor axis that points up (z for LiDAR)
+    sc_rings: Int = Field(20, ge=1)
+    sc_sectors: Int = Field(60, ge=4)
+    sc_max_range: Optional[Pos] = None  # m; None: the odometry's max range
+    sc_ring_key_candidates: Int = Field(10, ge=1)  # nearest ring keys whose full distance is computed
+    sc_max_distance: Fraction = 0.4  # Scan Context distance for a candidate (Kim and Kim use 0.3-0.5)
+    proximity: Bool = True  # also keyframes whose estimated position lies within the search radius
+    search_radius: Optional[Pos] = None  # m; None: 10 voxels
+    drift_per_metre: NonNeg = 0.05
+    max_candidates: Int = Field(3, ge=1)  # verified per query
     # verification by registration (the trust checks)
-    min_fitness: float = 0.5
-    max_rmse_factor: float = 0.65  # inlier RMSE <= factor x voxel (voxel centroids: ~0.5 when aligned)
-    correspondence_factor: float = 2.0  # final matching distance = factor x voxel
-    coarse_factor: float = 6.0  # a first pass at factor x voxel pulls the estimate in
-    free_space: bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
-    max_free_space_violation: float = 0.08
-    robust_kernel: str = "cauchy"
+    min_fitness: Fraction = 0.5
+    max_rmse_factor: Pos = 0.65  # inlier RMSE <= factor x voxel (voxel centroids: ~0.5 when aligned)
+    correspondence_factor: Pos = 2.0  # final matching distance = factor x voxel
+    coarse_factor: Pos = 6.0  # a first pass at factor x voxel pulls the estimate in
+    free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
+    max_free_space_violation: Fraction = 0.08
+    robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
     # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;
     # at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres off is still weighted ~1e-3
-    robust_scale: float = 10.0
-    covariance_inflation: float = 4.0
-    sigma_floor_m: float = 0.002  # the odometry edges' floors: a loop is one registration, like an odometry step
-    sigma_floor_deg: float = 0.05
+    robust_scale: Pos = 10.0
+    covariance_inflation: Pos = 4.0
+    sigma_floor_m: NonNeg = 0.002  # the odometry edges' floors: a loop is one registration, like an odometry step
+    sigma_floor_deg: NonNeg = 0.05
 
 
-@dataclass
+@typed_config
 class RGBDConfig:
-    fx: float | None = None
-    fy: float | None = None
-    cx: float | None = None
-    cy: float | None = None
-    depth_scale: float = 5000.0  # TUM: 5000 per metre; Kinect PGM in mm: 1000
-    min_depth: float = 0.3  # m
-    max_depth: float = 4.0  # m; Kinect depth is too noisy beyond
-    stride: int = 2  # every 2nd pixel: 77k points per VGA frame, enough for registration
+    fx: Optional[Pos] = None
+    fy: Optional[Pos] = None
+    cx: Optional[Num] = None
+    cy: Optional[Num] = None
+    depth_scale: Pos = 5000.0  # TUM: 5000 per metre; Kinect PGM in mm: 1000
+    min_depth: NonNeg = 0.3  # m
+    max_depth: Pos = 4.0  # m; Kinect depth is too noisy beyond
+    stride: Int = Field(2, ge=1)  # every 2nd pixel: 77k points per VGA frame, enough for registration
 
 
-@dataclass
+@typed_config
 class PoseGraph3DConfig:
-    odometry_sigma_floor_m: float = 0.002
-    odometry_sigma_floor_deg: float = 0.05
+    odometry_sigma_floor_m: NonNeg = 0.002
+    odometry_sigma_floor_deg: NonNeg = 0.05
 
 
-@dataclass
+@typed_config
 class Map3DConfig:
     odometry3d: Odometry3DConfig = field(default_factory=Odometry3DConfig)
     loops3d: Loop3DConfig = field(default_factory=Loop3DConfig)

@@ -30,8 +30,9 @@ def normalized_stamps(points: np.ndarray, timestamps: np.ndarray | None, mode: s
         if not np.isfinite(span) or span <= 0:
             return None  # one stamp per scan (a bag's message time): nothing to compensate
         return (t - t.min()) / span
-    # azimuth: a counter-clockwise sweep starting behind the sensor (KITTI's HDL-64 convention)
-    az = np.arctan2(points[:, 1], points[:, 0])
+    # azimuth: a clockwise sweep seen from above (Velodyne heads such as KITTI's HDL-64 turn clockwise;
+    # KISS-ICP's KITTI loader uses the same -atan2), starting behind the sensor
+    az = -np.arctan2(points[:, 1], points[:, 0])
     return 0.5 * (az / np.pi + 1.0)
 
 

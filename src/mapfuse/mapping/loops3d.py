@@ -110,10 +110,14 @@ class LoopDetector3D:
             radius0 = float(cfg.search_radius or 10.0 * self.voxel)
             dist = np.linalg.norm(est[old, :3, 3] - est[k, :3, 3], axis=1)
             radius = radius0 + cfg.drift_per_metre * (travel[k] - travel[old])
+            taken = 0
             for n in np.argsort(dist):
-                if dist[n] > radius[n] or len([c for c in out.values() if c[1] == "proximity"]) >= cfg.max_candidates:
+                if taken >= cfg.max_candidates:
                     break
+                if dist[n] > radius[n]:  # an older keyframe farther away may still lie within its larger radius
+                    continue
                 j = int(old[n])
+                taken += 1
                 if j not in out:
                     out[j] = (j, "proximity", None, tf.invert(est[j]) @ est[k])
         return list(out.values())

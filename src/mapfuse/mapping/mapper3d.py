@@ -136,7 +136,7 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
     checks: list[LoopCheck3D] = []
     for qn, k in enumerate(kfs):
         det.describe(int(k), odo.keyframe_points[int(k)])
-        old = kfs[:max(qn - lc.min_keyframe_gap + 1, 0)]
+        old = kfs[:max(qn - lc.min_keyframe_gap, 0)]
         far = (dist[k] - dist[old] >= max(lc.min_travel, 1e-12)) | (rot[k] - rot[old] >= lc.min_rotation_travel_deg)
         old = old[far]
         if not len(old):

@@ -68,6 +68,10 @@ class AdaptiveThreshold:
         return float(np.clip(3.0 * np.sqrt(self.sse / self.n), self.minimum, self.maximum))
 
 
+def _is_identity(T: np.ndarray) -> bool:
+    return bool(np.allclose(T, np.eye(4), atol=1e-12))
+
+
 def _angle(T: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
 
@@ -111,7 +115,7 @@ class Odometry3D:
         self.thresholds: list[float] = []
         self.events = {"global_registrations": 0, "global_untrusted": 0, "registration_failed": 0, "degenerate": 0,
                        "low_fitness": 0, "not_converged": 0,
-                       "skipped_scans": 0, "deskewed_scans": 0}
+                       "skipped_scans": 0, "deskewed_scans": 0, "kept_out_of_map": 0}
         self.max_map_points = 0
         self.map: VoxelHashMap | None = None
         self._target: PreparedCloud | None = None
@@ -167,7 +171,7 @@ class Odometry3D:
             self._init(pts)
         inc = self.delta if prior_increment is None else prior_increment
         s = normalized_stamps(pts, stamps_raw, cfg.deskew)
-        if s is not None and self.poses:
+        if s is not None and self.poses and not _is_identity(inc):
             pts = deskew(pts, s, inc)
             self.events["deskewed_scans"] += 1
         pts = self._crop(pts)
@@ -176,12 +180,13 @@ class Odometry3D:
                              f"(need {MIN_SCAN_POINTS})")
         map_pts = voxel_downsample(pts, cfg.map_voxel_factor * self.voxel)
         if not self.poses:  # the first scan defines the map frame
-            pose, cov = np.eye(4), np.diag([1e-8] * 3 + [1e-8] * 3)
+            pose, cov, ok = np.eye(4), np.diag([1e-8] * 3 + [1e-8] * 3), True
         else:
             pred = self.poses[-1] @ inc
             thr = self.threshold.value
-            pose, cov = self._register(map_pts, pred, thr)  # the registration's cloud is cut from the map's
-            self.threshold.update(tf.invert(pred) @ pose, tf.invert(self.poses[-1]) @ pose)
+            pose, cov, ok = self._register(map_pts, pred, thr)  # the registration's cloud is cut from the map's
+            if ok:  # a fallback's zero correction would shrink the threshold towards the next failure
+                self.threshold.update(tf.invert(pred) @ pose, tf.invert(self.poses[-1]) @ pose)
         self.thresholds.append(self.threshold.value)
         i = len(self.poses)
         if self.poses:
@@ -191,23 +196,26 @@ class Odometry3D:
         rel = tf.invert(self._last_kf) @ pose
         if not self.keyframes or np.linalg.norm(rel[:3, 3]) >= self.kf_distance or \
                 np.degrees(_angle(rel)) >= cfg.keyframe_angle_deg:
-            self._insert(i, map_pts, pose)
+            if ok:  # a scan at its prediction only would corrupt the map every later scan registers against
+                self._insert(i, map_pts, pose)
+            else:
+                self.events["kept_out_of_map"] += 1
         self.times.append(time.perf_counter() - t0)
         return pose
 
-    def _register(self, pts: np.ndarray, pred: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray]:
+    def _register(self, pts: np.ndarray, pred: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray, bool]:
         """``pts``: the scan at the map's insertion voxel (finer than either registration needs)."""
         cfg = self.cfg
         if cfg.global_registration == "always":
             found = self._register_global(pts, pred)
             if found is not None:
-                return found
+                return (*found, True)
         pose, cov, ok = self._register_local(pts, pred, thr)
         if not ok and cfg.global_registration == "on_failure":
             found = self._register_global(pts, pred)
             if found is not None:
-                return found
-        return pose, cov
+                return (*found, True)
+        return pose, cov, ok
 
     def _register_global(self, pts: np.ndarray, pred: np.ndarray):
         """Coarse-to-fine against the local map, the prediction one more start; None unless trusted."""

@@ -186,7 +186,10 @@ class GlobalConfig:
     scale_probe: Fraction = 0.03  # the scale errors seen trusted on a partial room-scale overlap
     # a sensor's positions, given, must lie above the target's lowest surface: a near-flat aerial map
     # fits its flip (surface seen from below) about as well as the truth (urban tile: 96.5 % within 10 ft)
+    # (1.0 turns the check off: a session driven mostly under roofs against an airborne map without a floor)
     max_positions_below_surface: Fraction = 0.5
+    below_surface_cell_voxels: Pos = 2.0  # columns of this many voxels: a voxel-sparse map still has a floor in each
+    below_surface_tolerance_voxels: NonNeg = 1.0  # a sensor this close under the lowest point is noise, not a flip
     seed: Int = Field(0, ge=0)
     num_threads: Int = Field(2, ge=0)  # neighbour search and refinements; 0: every core
 

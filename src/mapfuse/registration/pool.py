@@ -41,6 +41,17 @@ def run_ranges(num_threads: int, n: int, fn, *args) -> list:
 _PAIR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-prepare")
 
 
+def _reset_after_fork() -> None:
+    # a forked child inherits the executors but not their threads: submitting to them would wait forever
+    global _PAIR, _POOL_LOCK
+    _POOLS.clear()
+    _POOL_LOCK = threading.Lock()
+    _PAIR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-prepare")
+
+
+os.register_at_fork(after_in_child=_reset_after_fork)
+
+
 def run_pair(first, second, num_threads: int) -> tuple:
     """``(first(), second())``, at the same time on two threads when ``num_threads`` allows (their
     compiled kernels release the GIL); a separate pool from the kernels' so neither waits on the other."""

@@ -156,9 +156,12 @@ def positions_below_surface(positions: np.ndarray, target: np.ndarray, up_axis: 
 
 
 def sensor_below_surface(positions, target, up_axis: int, voxel: float, cfg: GlobalConfig) -> str | None:
-    """The pipeline's check of the sensor's trajectory against the target's surface (cells of 2 voxels,
-    one voxel of tolerance)."""
-    frac, tested = positions_below_surface(positions, target, up_axis, 2.0 * voxel, voxel)
+    """The pipeline's check of the sensor's trajectory against the target's surface (cells and tolerance
+    in voxels from the config)."""
+    if cfg.max_positions_below_surface >= 1.0:
+        return None
+    frac, tested = positions_below_surface(positions, target, up_axis, cfg.below_surface_cell_voxels * voxel,
+                                           cfg.below_surface_tolerance_voxels * voxel)
     if tested and frac > cfg.max_positions_below_surface:
         return (f"{frac:.0%} of the {tested} sensor positions over the target lie below its surface "
                 f"(max {cfg.max_positions_below_surface:.0%}): the map would be upside down or inside solids")

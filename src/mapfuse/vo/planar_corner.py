@@ -75,6 +75,8 @@ def planar_corner_recovery(log: LaserLog, lo: int, hi: int, config: PlanarCorner
     mapping = mapping or Odometry2DConfig()
     if not 0 <= lo < hi <= len(log) or hi - lo < 2:
         raise InputError(f"scan range {lo}..{hi} is not inside the log's {len(log)} scans (two at least)")
+    if log.odometry is None or len(log.odometry) != len(log):
+        raise InputError(f"{log.source}: the corner rule in planar mode needs the log's wheel odometry")
     scans = [log.points(i, mapping.min_range, mapping.max_range) for i in range(lo, hi)]
     steps = [np.zeros(3)] + [between(log.odometry[i - 1], log.odometry[i]) for i in range(lo + 1, hi)]
     primary = [pose_matrix(s) for s in steps]
