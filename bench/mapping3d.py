@@ -58,8 +58,9 @@ def run_mapfuse(scans, max_range: float, method: str, threads: int, overrides: d
         odo.add(s)
         times.append(time.perf_counter() - t0)
     r = odo.result()
+    stages = {k: round(v * 1e3 / len(scans), 2) for k, v in r.stage_s.items()}  # ms per scan, all scans
     return r.poses, np.array(times), {"max_map_points": r.max_map_points, "events": r.events,
-                                      "keyframes": int(len(r.keyframes))}
+                                      "keyframes": int(len(r.keyframes)), "stage_ms_per_scan": stages}
 
 
 def run_kiss(scans, max_range: float, threads: int):
@@ -115,7 +116,9 @@ def main() -> None:
     print(f"{'':10s} {'median ms':>10s} {'p95 ms':>8s} {'ATE m':>8s} {'RPE m':>8s} {'RPE deg':>8s} {'map pts':>8s}")
     for name, r in rows.items():
         print(f"{name:10s} {r['median_ms']:10.1f} {r['p95_ms']:8.1f} {r['ate_rmse_m']:8.4f} {r['rpe_rmse_m']:8.4f} "
-              f"{r['rpe_rmse_deg']:8.3f} {r['max_map_points']:8d} {r.get('events', '')}")
+              f"{r['rpe_rmse_deg']:8.3f} {r['max_map_points']:8d}")
+        if "stage_ms_per_scan" in r:
+            print(f"{'':10s} ms per scan by stage: {r['stage_ms_per_scan']}; events {r['events']}")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ neighbour structure is rebuilt only when the map changes (at keyframes).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 _OFFSET = np.int64(1 << 20)  # voxel indices within +-1e6 voxels fit 21 bits per axis
@@ -34,6 +35,7 @@ class VoxelHashMap:
         self.keys = np.empty(0, dtype=np.int64)
         self._tree: cKDTree | None = None
         self._sorted_keys: np.ndarray | None = None  # self.keys sorted, kept across insertions
+        self.last_kept: np.ndarray | None = None  # forget_far's mask over the points before it (None: all stayed)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -77,12 +79,94 @@ class VoxelHashMap:
 
     def forget_far(self, origin: np.ndarray) -> int:
         """Drop the points farther than ``max_distance`` from ``origin``; returns how many went."""
+        self.last_kept = None
         if not len(self.points):
             return 0
         keep = np.sum((self.points - origin[: self.dim]) ** 2, axis=1) <= self.max_distance ** 2
         dropped = int(len(keep) - keep.sum())
         if dropped:
+            self.last_kept = keep
             self.points, self.normals, self.keys = self.points[keep], self.normals[keep], self.keys[keep]
             self._tree = None
             self._sorted_keys = None
         return dropped
+
+
+@njit(cache=True, nogil=True)
+def _neighbour_covariances(points, query, idx):
+    """Covariance of each query point's neighbours ``idx`` about their mean, computed relative to the
+    point (precision) and divided by their count, as the registration's compiled kernel does."""
+    m, k = idx.shape
+    out = np.empty((m, 3, 3))
+    for a in range(m):
+        x = points[query[a]]
+        mean = np.zeros(3)
+        for b in range(k):
+            for d in range(3):
+                mean[d] += points[idx[a, b], d] - x[d]
+        mean /= k
+        c = np.zeros((3, 3))
+        for b in range(k):
+            r0 = points[idx[a, b], 0] - x[0] - mean[0]
+            r1 = points[idx[a, b], 1] - x[1] - mean[1]
+            r2 = points[idx[a, b], 2] - x[2] - mean[2]
+            c[0, 0] += r0 * r0
+            c[0, 1] += r0 * r1
+            c[0, 2] += r0 * r2
+            c[1, 1] += r1 * r1
+            c[1, 2] += r1 * r2
+            c[2, 2] += r2 * r2
+        c[1, 0], c[2, 0], c[2, 1] = c[0, 1], c[0, 2], c[1, 2]
+        out[a] = c / k
+    return out
+
+
+def knn_covariances(points: np.ndarray, tree, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(m, 3, 3) covariances of the k nearest ``points`` of each query point (itself included) and the
+    squared distance of each one's k-th neighbour."""
+    idx, d2 = tree.knn(points[query], k)
+    return _neighbour_covariances(points, query, idx), d2[:, -1]
+
+
+class MapCovariances:
+    """k-NN covariances of a 3D local map kept across insertions: only points whose k nearest neighbours
+    can have changed are recomputed (a new point nearer than a point's k-th neighbour, or a forgotten
+    neighbour: one within the k-th distance of the forgetting sphere), the same covariances as a full
+    estimate at a fraction of its cost."""
+
+    def __init__(self, k: int):
+        self.k = int(k)
+        self.covs = np.empty((0, 3, 3))
+        self.kth_d2 = np.empty(0)
+        self.recomputed = 0  # points recomputed at the last update (the rest reused)
+
+    def reset(self) -> None:
+        """Forget the cache: the next update estimates every point."""
+        self.covs, self.kth_d2 = np.empty((0, 3, 3)), np.empty(0)
+
+    def update(self, points: np.ndarray, tree, kept: np.ndarray | None, origin: np.ndarray,
+               max_distance: float, new_tree_factory) -> np.ndarray:
+        """``points``: the map after insertion and forgetting (centred as ``tree``'s, ``origin`` too); its
+        first points are those of the last update, in order, then the new ones, ``kept`` the forgetting
+        mask over old + new (None: none went). ``new_tree_factory(pts)`` builds a k-d tree."""
+        n_old = len(self.covs)
+        n_total = len(points) if kept is None else len(kept)
+        covs = np.concatenate([self.covs, np.zeros((n_total - n_old, 3, 3))])
+        kth = np.concatenate([self.kth_d2, np.full(n_total - n_old, np.inf)])
+        is_new = np.arange(n_total) >= n_old
+        if kept is not None:
+            covs, kth, is_new = covs[kept], kth[kept], is_new[kept]
+        dirty = is_new.copy()
+        old = np.flatnonzero(~is_new)
+        if len(old) and is_new.any():
+            near_tree = new_tree_factory(points[is_new])
+            _, d2 = near_tree.nearest(points[old], float(np.sqrt(kth[old].max())))
+            dirty[old[d2 <= kth[old]]] = True
+        if kept is not None and len(old):
+            r = np.sqrt(np.sum((points[old] - origin) ** 2, axis=1))
+            dirty[old[r + np.sqrt(kth[old]) >= max_distance]] = True
+        q = np.flatnonzero(dirty)
+        if len(q):
+            covs[q], kth[q] = knn_covariances(points, tree, q, self.k)
+        self.covs, self.kth_d2, self.recomputed = covs, kth, len(q)
+        return covs

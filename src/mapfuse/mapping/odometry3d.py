@@ -20,9 +20,11 @@ from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError, MapfuseError
 from mapfuse.geometry.voxel import voxel_downsample
+from mapfuse.registration.downsample import voxel_downsample as compiled_voxel_downsample
+from mapfuse.registration.kdtree import KdTree
 from mapfuse.mapping.config3d import Odometry3DConfig
 from mapfuse.mapping.deskew import deskew, normalized_stamps
-from mapfuse.mapping.local_map import VoxelHashMap
+from mapfuse.mapping.local_map import MapCovariances, VoxelHashMap
 from mapfuse.registration import FineConfig, GlobalConfig, PreparedCloud, register, register_coarse_to_fine
 
 log = logging.getLogger(__name__)
@@ -44,6 +46,7 @@ class Odometry3DResult:
     voxel_size: float = 0.0
     max_range: float = 0.0
     thresholds: np.ndarray | None = None  # the correspondence threshold each scan used
+    stage_s: dict = field(default_factory=dict)  # wall seconds per stage, summed over the scans
 
 
 class AdaptiveThreshold:
@@ -122,6 +125,9 @@ class Odometry3D:
         self._last_kf = np.eye(4)
         self.delta = np.eye(4)
         self.threshold: AdaptiveThreshold | None = None
+        self._map_covs = MapCovariances(self.cfg.k_neighbors)
+        self.stage_s = dict.fromkeys(("deskew_crop", "downsample", "source_prep", "registration", "map_insert",
+                                      "map_prep"), 0.0)
 
     # ------------------------------------------------------------ set-up from the first scan
     def _init(self, pts: np.ndarray) -> None:
@@ -138,8 +144,8 @@ class Odometry3D:
                                            float(cfg.min_motion_for_threshold or 0.1 * self.voxel), self.max_range)
 
     def _crop(self, pts: np.ndarray) -> np.ndarray:
-        r = np.linalg.norm(pts, axis=1)
-        return pts[(r >= self.cfg.min_range) & (r <= self.max_range)]
+        r2 = np.einsum("ij,ij->i", pts, pts)
+        return pts[(r2 >= self.cfg.min_range ** 2) & (r2 <= self.max_range ** 2)]
 
     def _fine_config(self, thr: float) -> FineConfig:
         cfg = self.cfg
@@ -175,10 +181,14 @@ class Odometry3D:
             pts = deskew(pts, s, inc)
             self.events["deskewed_scans"] += 1
         pts = self._crop(pts)
+        t1 = time.perf_counter()
+        self.stage_s["deskew_crop"] += t1 - t0
         if len(pts) < MIN_SCAN_POINTS:
             raise InputError(f"scan has {len(pts)} points within range {cfg.min_range}..{self.max_range:.3g} m "
                              f"(need {MIN_SCAN_POINTS})")
-        map_pts = voxel_downsample(pts, cfg.map_voxel_factor * self.voxel)
+        # compiled centroids (one hash pass, GIL released) instead of small_gicp's sort: ~4x faster per scan
+        map_pts = compiled_voxel_downsample(pts, cfg.map_voxel_factor * self.voxel)
+        self.stage_s["downsample"] += time.perf_counter() - t1
         if not self.poses:  # the first scan defines the map frame
             pose, cov, ok = np.eye(4), np.diag([1e-8] * 3 + [1e-8] * 3), True
         else:
@@ -242,12 +252,18 @@ class Odometry3D:
 
     def _register_local(self, pts: np.ndarray, pred: np.ndarray, thr: float):
         cfg = self.cfg
+        t0 = time.perf_counter()
         src = PreparedCloud.prepare(pts, cfg.source_voxel_factor * self.voxel, k_neighbors=cfg.k_neighbors,
                                     num_threads=cfg.num_threads)
         try:
             if len(src) < max(cfg.k_neighbors, MIN_SCAN_POINTS // 5):
                 raise InputError(f"{len(src)} points after downsampling")
+            if cfg.method != "p2plane":  # (p2plane needs no source surface) timed apart from the iterations
+                src.raw_normals
+            t1 = time.perf_counter()
+            self.stage_s["source_prep"] += t1 - t0
             r = register(src, self._target, init=pred, config=self._fine_config(thr))
+            self.stage_s["registration"] += time.perf_counter() - t1
         except MapfuseError as exc:
             log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
             self.events["registration_failed"] += 1
@@ -263,30 +279,44 @@ class Odometry3D:
         return r.T_target_source, body_covariance(r, r.T_target_source), True
 
     def _insert(self, i: int, map_pts: np.ndarray, pose: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        cfg = self.cfg
         self.keyframes.append(i)
         self.keyframe_points[i] = map_pts
         self._last_kf = pose
-        w = self.cfg.window_keyframes
+        w = cfg.window_keyframes
         if w > 0:  # a sliding window: the map is made again from the last w keyframes
-            self.map = VoxelHashMap(3, self.voxel, self.cfg.max_points_per_voxel, self.map.max_distance)
+            self.map = VoxelHashMap(3, self.voxel, cfg.max_points_per_voxel, self.map.max_distance)
             for k in self.keyframes[-w:][::-1]:  # newest first: a full voxel keeps the newest points
                 self.map.add(tf.apply(self.poses[k], self.keyframe_points[k]))
+            self._map_covs.reset()
         else:
             world = tf.apply(pose, map_pts)
             if self._target is not None and len(self.map):
                 # KISS-ICP's map resolution: a point nearer than the insertion voxel to one already in the
                 # map adds nothing but work (the map stays ~4x smaller than with duplicates up to the cap)
                 _, d2 = self._target.tree.nearest(world - self._target.offset)
-                world = world[d2 >= self.voxel ** 2 / self.cfg.max_points_per_voxel]
+                world = world[d2 >= self.voxel ** 2 / cfg.max_points_per_voxel]
             self.map.add(world)
         self.map.forget_far(pose[:3, 3])
+        kept = None if w > 0 else self.map.last_kept
         self.max_map_points = max(self.max_map_points, len(self.map))
-        self._target = PreparedCloud(self.map.points, k_neighbors=self.cfg.k_neighbors,
-                                     num_threads=self.cfg.num_threads,
-                                     voxel_size=self.cfg.source_voxel_factor * self.voxel)
+        t1 = time.perf_counter()
+        self.stage_s["map_insert"] += t1 - t0
+        self._target = PreparedCloud(self.map.points, k_neighbors=cfg.k_neighbors, num_threads=cfg.num_threads,
+                                     voxel_size=cfg.source_voxel_factor * self.voxel)
+        if len(self.map) >= cfg.k_neighbors:
+            # the unchanged part of the map keeps its covariances: a keyframe re-estimates only what it touched
+            t = self._target
+            covs = self._map_covs.update(t.points, t.tree, kept, pose[:3, 3] - t.offset, self.map.max_distance,
+                                         lambda p: KdTree(p, cfg.num_threads))
+            t.set_covariances(covs)
+        else:  # too few points for k-NN: the registration says so; the next keyframe estimates all
+            self._map_covs.reset()
+        self.stage_s["map_prep"] += time.perf_counter() - t1
 
     def result(self) -> Odometry3DResult:
         return Odometry3DResult(np.array(self.poses), np.array(self.covs), np.array(self.keyframes, int),
                                 self.keyframe_points, np.array(self.times), dict(self.events), self.max_map_points,
                                 getattr(self, "voxel", 0.0), getattr(self, "max_range", 0.0),
-                                np.array(self.thresholds))
+                                np.array(self.thresholds), dict(self.stage_s))

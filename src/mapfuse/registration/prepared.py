@@ -94,6 +94,17 @@ class PreparedCloud:
                 self._covs = local_covariances(self.points, radius=self.normal_radius)
         return self._covs
 
+    def set_covariances(self, covs: np.ndarray) -> None:
+        """Covariances computed elsewhere (an incrementally kept map's), one 3x3 per point, in place of the
+        k-NN estimate; everything derived from them is recomputed on demand."""
+        covs = np.asarray(covs, dtype=np.float64)
+        if covs.shape != (len(self), 3, 3):
+            raise InputError(f"covariances must be ({len(self)}, 3, 3), got {covs.shape}")
+        self._covs = np.ascontiguousarray(covs)
+        self._eig = self._normals = self._oriented = None
+        self._regularised = {}
+        self._levels = {}
+
     def _eigen(self) -> None:
         covs = self.covariances
         self._eig, normals, weak = ck.eigen_normals(covs)
