@@ -301,3 +301,18 @@ def test_degenerate_registration_is_replaced_by_the_prediction():
     assert odo.events["degenerate"] == 1
     np.testing.assert_allclose(odo.poses[1], np.eye(4))  # the constant-velocity prediction (no motion yet)
     assert np.sqrt(odo.covs[1][3, 3]) == pytest.approx(Odometry3DConfig().failed_sigma_m)
+
+
+def test_local_map_covariances_kept_across_keyframes_equal_a_full_estimate(environment):
+    """The odometry re-estimates only the map points a keyframe touched (new neighbours, forgotten ones);
+    after several keyframes with forgetting every covariance must equal the full k-NN estimate."""
+    from mapfuse.registration import compiled as ck
+
+    scans = cut_scans(environment, loop_path(12, 8.0), 30.0, 8000, seed=2)
+    odo = Odometry3D(Odometry3DConfig(max_range=12.0))  # a short range: far voxels are forgotten each keyframe
+    for s in scans:
+        odo.add(s)
+    target = odo._target
+    assert len(odo.keyframes) >= 4 and odo._map_covs.recomputed < len(target)  # some were reused
+    full = ck.covariances(2, target.points, odo.cfg.k_neighbors, target.tree)
+    np.testing.assert_allclose(target.covariances, full, atol=1e-12)
