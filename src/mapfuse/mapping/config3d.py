@@ -30,6 +30,11 @@ class Odometry3DConfig:
     min_threshold_factor: Pos = 0.5  # floor of the threshold, x voxel: noise alone must not starve matching
     max_threshold_factor: Pos = 10.0  # cap, x voxel: one bad prediction must not open the window to the whole map
     max_iterations: Int = Field(30, ge=1)
+    # a step smaller than this ends the iterations: Gauss-Newton's last step is far larger than the error it
+    # leaves, and a scan predicted within its threshold needs 2-3 steps (bench/mapping3d.py: 1e-3 voxel /
+    # 1e-4 rad took a step more per scan for no accuracy, see BENCHMARKS.md)
+    convergence_translation_factor: Pos = 0.03  # x voxel
+    convergence_rotation_deg: Pos = 0.05
     # a registration is accepted only when it explains the scan
     min_fitness: Fraction = 0.3
     failed_sigma_m: Pos = 0.5  # m: a failed registration's stand-in prediction is this uncertain ...

@@ -152,7 +152,9 @@ class Odometry3D:
         # voxel None: the prepared clouds' own (both carry the source voxel), no re-sampling, no spacing estimate
         return FineConfig(method=cfg.method, max_correspondence_distance=thr, voxel_size=None, kernel="none",
                           max_iterations=cfg.max_iterations, k_neighbors=cfg.k_neighbors,
-                          translation_tolerance=1e-3 * self.voxel, num_threads=cfg.num_threads)
+                          translation_tolerance=cfg.convergence_translation_factor * self.voxel,
+                          rotation_tolerance_rad=float(np.deg2rad(cfg.convergence_rotation_deg)),
+                          num_threads=cfg.num_threads)
 
     # ------------------------------------------------------------ one scan
     def skip(self, prior_increment: np.ndarray | None = None) -> None:
