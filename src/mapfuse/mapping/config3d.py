@@ -21,7 +21,7 @@ class Odometry3DConfig:
     max_points_per_voxel: Int = Field(20, ge=1)
     window_keyframes: Int = Field(0, ge=0)  # > 0: the local map holds only the last N keyframes (a sliding window)
     map_radius_factor: Pos = 1.0  # voxels farther than factor x max_range from the sensor are forgotten
-    k_neighbors: Int = Field(6, ge=3)  # normals of scan and map (FGICP plane covariances; 6 of the voxel centroids: see BENCHMARKS.md)
+    k_neighbors: Int = Field(10, ge=3)  # normals of scan and map (FGICP plane covariances; 6: see BENCHMARKS.md)
     keyframe_distance: Optional[Pos] = None  # m since the last keyframe; None: 3 voxels
     keyframe_angle_deg: Pos = 10.0  # a new map costs its normals: every few scans, not every scan
     # adaptive correspondence threshold (KISS-ICP): 3 sigma of the constant-velocity model's error
