@@ -5,6 +5,7 @@ file size. The LAZ and E57 runs are in a subprocess under an address-space limit
 would otherwise end the whole test session instead of failing one test."""
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +42,8 @@ def seeds(tmp_path_factory, data_dir):
     write_bag(d / "r.bag", "ros1", [(100.0, small)], traj_short)
     for comp in ("bz2", "lz4"):  # compressed chunks: the bounded decoders see the mutations
         write_bag(d / f"r_{comp}.bag", "ros1", [(100.0, small)], traj_short, comp)
+    for kind, comp in (("mcap", "storage"), ("sqlite3", None)):  # ROS 2 folders: their one storage file mutates
+        write_bag(d / f"r2_{kind}", kind, [(100.0, small)], traj_short, comp)
     traj = data_dir / "evo_trajectories"
     (d / "k.kitti").write_text("".join((traj / "KITTI_00_gt.txt").read_text().splitlines(True)[:100]))
     (d / "e.csv").write_text("".join((traj / "V102_groundtruth.csv").read_text().splitlines(True)[:200]))
@@ -69,13 +72,32 @@ def seeds(tmp_path_factory, data_dir):
         "ros1_bag_poses": (read_trajectory, d / "r.bag", 0, False),
         "ros1_bag_bz2": (read_cloud, d / "r_bz2.bag", 0, False),
         "ros1_bag_lz4": (read_trajectory, d / "r_lz4.bag", 0, False),
+        "ros2_mcap": _ros2_seed(read_cloud, d / "r2_mcap"),
+        "ros2_sqlite3": _ros2_seed(read_trajectory, d / "r2_sqlite3"),
     }
+
+
+def _ros2_seed(reader, folder: Path):
+    """A ROS 2 bag is a folder (metadata.yaml + one storage file): the storage file is mutated and read back
+    inside a copy of the folder."""
+    (storage,) = [p for p in folder.iterdir() if p.name != "metadata.yaml"]
+    meta = (folder / "metadata.yaml").read_bytes()
+
+    def read_folder(mutated: Path):
+        bag = mutated.parent / "bag2"
+        bag.mkdir(exist_ok=True)
+        (bag / "metadata.yaml").write_bytes(meta)
+        shutil.copyfile(mutated, bag / storage.name)
+        return reader(bag)
+
+    reader(folder)  # the unmutated bag reads
+    return read_folder, storage, 0, False
 
 
 @pytest.mark.parametrize("name", ["ply_binary", "ply_ascii", "pcd_binary", "pcd_ascii", "pcd_binary_compressed",
                                   "npy", "las", "kitti_bin", "xyz", "tum", "kitti_poses", "euroc_csv", "transform",
                                   "yaml", "calibration", "ros1_bag", "ros1_bag_poses",
-                                  "ros1_bag_bz2", "ros1_bag_lz4"])
+                                  "ros1_bag_bz2", "ros1_bag_lz4", "ros2_mcap", "ros2_sqlite3"])
 def test_reader_survives_mutations(seeds, tmp_path, name):
     reader, seed, header_len, text_header = seeds[name]
     assert reader(seed) is not None  # the unmutated file reads
