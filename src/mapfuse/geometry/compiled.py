@@ -6,6 +6,39 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, nogil=True, inline="always")
+def neighbour_covariance_into(points, x0, x1, x2, nb, cnt, k, out, i):
+    """out[i] = 3x3 covariance of ``points[nb[:cnt]]`` about their mean, computed relative to (x0, x1, x2)
+    (precise for large offsets) and divided by k. The one accumulation behind every k-NN covariance."""
+    m0 = m1 = m2 = 0.0
+    for a in range(cnt):
+        j = nb[a]
+        m0 += points[j, 0] - x0
+        m1 += points[j, 1] - x1
+        m2 += points[j, 2] - x2
+    m0 /= k
+    m1 /= k
+    m2 /= k
+    s00 = s01 = s02 = s11 = s12 = s22 = 0.0
+    for a in range(cnt):
+        j = nb[a]
+        d0 = points[j, 0] - x0 - m0
+        d1 = points[j, 1] - x1 - m1
+        d2 = points[j, 2] - x2 - m2
+        s00 += d0 * d0
+        s01 += d0 * d1
+        s02 += d0 * d2
+        s11 += d1 * d1
+        s12 += d1 * d2
+        s22 += d2 * d2
+    out[i, 0, 0] = s00 / k
+    out[i, 0, 1] = out[i, 1, 0] = s01 / k
+    out[i, 0, 2] = out[i, 2, 0] = s02 / k
+    out[i, 1, 1] = s11 / k
+    out[i, 1, 2] = out[i, 2, 1] = s12 / k
+    out[i, 2, 2] = s22 / k
+
+
 @njit(cache=True, nogil=True)
 def covariance_kernel(points, nbrs):
     """Per-point 3x3 covariance of its neighbours (n, k) indices, about their own mean, relative to the
@@ -13,31 +46,5 @@ def covariance_kernel(points, nbrs):
     n, k = nbrs.shape
     out = np.empty((n, 3, 3))
     for i in range(n):
-        m0 = m1 = m2 = 0.0
-        for a in range(k):
-            j = nbrs[i, a]
-            m0 += points[j, 0] - points[i, 0]
-            m1 += points[j, 1] - points[i, 1]
-            m2 += points[j, 2] - points[i, 2]
-        m0 /= k
-        m1 /= k
-        m2 /= k
-        s00 = s01 = s02 = s11 = s12 = s22 = 0.0
-        for a in range(k):
-            j = nbrs[i, a]
-            d0 = points[j, 0] - points[i, 0] - m0
-            d1 = points[j, 1] - points[i, 1] - m1
-            d2 = points[j, 2] - points[i, 2] - m2
-            s00 += d0 * d0
-            s01 += d0 * d1
-            s02 += d0 * d2
-            s11 += d1 * d1
-            s12 += d1 * d2
-            s22 += d2 * d2
-        out[i, 0, 0] = s00 / k
-        out[i, 0, 1] = out[i, 1, 0] = s01 / k
-        out[i, 0, 2] = out[i, 2, 0] = s02 / k
-        out[i, 1, 1] = s11 / k
-        out[i, 1, 2] = out[i, 2, 1] = s12 / k
-        out[i, 2, 2] = s22 / k
+        neighbour_covariance_into(points, points[i, 0], points[i, 1], points[i, 2], nbrs[i], k, k, out, i)
     return out

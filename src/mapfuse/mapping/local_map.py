@@ -10,6 +10,8 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
+from mapfuse.geometry.compiled import neighbour_covariance_into
+
 _OFFSET = np.int64(1 << 20)  # voxel indices within +-1e6 voxels fit 21 bits per axis
 
 
@@ -99,25 +101,8 @@ def _neighbour_covariances(points, query, idx):
     m, k = idx.shape
     out = np.empty((m, 3, 3))
     for a in range(m):
-        x = points[query[a]]
-        mean = np.zeros(3)
-        for b in range(k):
-            for d in range(3):
-                mean[d] += points[idx[a, b], d] - x[d]
-        mean /= k
-        c = np.zeros((3, 3))
-        for b in range(k):
-            r0 = points[idx[a, b], 0] - x[0] - mean[0]
-            r1 = points[idx[a, b], 1] - x[1] - mean[1]
-            r2 = points[idx[a, b], 2] - x[2] - mean[2]
-            c[0, 0] += r0 * r0
-            c[0, 1] += r0 * r1
-            c[0, 2] += r0 * r2
-            c[1, 1] += r1 * r1
-            c[1, 2] += r1 * r2
-            c[2, 2] += r2 * r2
-        c[1, 0], c[2, 0], c[2, 1] = c[0, 1], c[0, 2], c[1, 2]
-        out[a] = c / k
+        q = query[a]
+        neighbour_covariance_into(points, points[q, 0], points[q, 1], points[q, 2], idx[a], k, k, out, a)
     return out
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from mapfuse.geometry.compiled import neighbour_covariance_into
 from mapfuse.registration.kdtree import _STACK, knn_one, nearest_one
 from mapfuse.registration.pool import MIN_POINTS_PER_THREAD, resolve_threads, run_ranges  # noqa: F401
 
@@ -349,33 +350,7 @@ def covariance_range(lo, hi, points, k, tree_pts, perm, start, end, tdim, split,
         x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
         cnt = knn_one(x0, x1, x2, k, tree_pts, perm, start, end, tdim, split, left, right, stack_node, stack_bound,
                       nb, nd)
-        m0 = m1 = m2 = 0.0
-        for a in range(cnt):
-            j = nb[a]
-            m0 += points[j, 0] - x0
-            m1 += points[j, 1] - x1
-            m2 += points[j, 2] - x2
-        m0 /= k
-        m1 /= k
-        m2 /= k
-        s00 = s01 = s02 = s11 = s12 = s22 = 0.0
-        for a in range(cnt):
-            j = nb[a]
-            d0 = points[j, 0] - x0 - m0
-            d1 = points[j, 1] - x1 - m1
-            d2 = points[j, 2] - x2 - m2
-            s00 += d0 * d0
-            s01 += d0 * d1
-            s02 += d0 * d2
-            s11 += d1 * d1
-            s12 += d1 * d2
-            s22 += d2 * d2
-        out[i, 0, 0] = s00 / k
-        out[i, 0, 1] = out[i, 1, 0] = s01 / k
-        out[i, 0, 2] = out[i, 2, 0] = s02 / k
-        out[i, 1, 1] = s11 / k
-        out[i, 1, 2] = out[i, 2, 1] = s12 / k
-        out[i, 2, 2] = s22 / k
+        neighbour_covariance_into(points, x0, x1, x2, nb, cnt, k, out, i)
 
 
 def _reduce(parts):
