@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import field
 from typing import Literal, Optional
 
 from pydantic import Field
@@ -99,11 +98,3 @@ class RGBDConfig:
 class PoseGraph3DConfig:
     odometry_sigma_floor_m: NonNeg = 0.002
     odometry_sigma_floor_deg: NonNeg = 0.05
-
-
-@typed_config
-class Map3DConfig:
-    odometry3d: Odometry3DConfig = field(default_factory=Odometry3DConfig)
-    loops3d: Loop3DConfig = field(default_factory=Loop3DConfig)
-    rgbd: RGBDConfig = field(default_factory=RGBDConfig)
-    posegraph3d: PoseGraph3DConfig = field(default_factory=PoseGraph3DConfig)
