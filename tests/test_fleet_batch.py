@@ -44,9 +44,12 @@ def client():
 
 
 @pytest.fixture(scope="module")
-def one_by_one(fleet):
+def one_by_one(fleet, client):
+    from mapfuse.distributed.cluster import task_threads
+
     root, _, jobs = fleet
-    return run_local(jobs, root / "index.json", root / "out_local", GEOREF)
+    # the batch's own thread count per task, so both sum in the same order
+    return run_local(jobs, root / "index.json", root / "out_local", GEOREF, threads=task_threads(client))
 
 
 def test_index_bounds_counts_and_box_reads(fleet, data_dir, tmp_path):

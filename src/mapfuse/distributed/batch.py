@@ -279,8 +279,12 @@ def with_threads(georef_config: dict | None, threads: int) -> dict:
 
 
 def run_local(jobs: list[GeorefJob], index_path: str | Path, outdir: str | Path, georef_config: dict | None = None,
-              window_config: dict | None = None) -> BatchResult:
-    """The same jobs one by one in this process, without Dask (the reference a batch must equal)."""
+              window_config: dict | None = None, threads: int | None = None) -> BatchResult:
+    """The same jobs one by one in this process, without Dask (the reference a batch must equal); ``threads``
+    the native threads per registration, as a batch's ``task_threads`` gives its tasks (the sums then run in
+    the same order)."""
+    if threads is not None:
+        georef_config = with_threads(georef_config, threads)
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     _clear_attempts(out, jobs)

@@ -25,7 +25,6 @@ must be visible to every worker (a shared file system on a remote cluster); see 
 
 from __future__ import annotations
 
-import pickle
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -167,8 +166,25 @@ def _load(held) -> PointCloud:
         return held
     if held.path is None:
         return _empty()
-    with open(held.path, "rb") as fh:
-        return pickle.load(fh)
+    return _read_tile_file(held.path)
+
+
+# The attributes a tile file may hold; read back without pickle, so a work folder on a shared file system
+# cannot make a worker run code.
+_TILE_FIELDS = ("points", "colors", "normals", "covariances", "intensity", "labels", "timestamps")
+
+
+def _read_tile_file(path: str) -> PointCloud:
+    with np.load(path, allow_pickle=False) as z:
+        kwargs = {k: z[k] for k in _TILE_FIELDS if k in z.files}
+        extra = {k[len("extra."):]: z[k] for k in z.files if k.startswith("extra.")}
+    return PointCloud(extra=extra, **kwargs)
+
+
+def _write_tile_file(fh, cloud: PointCloud) -> None:
+    arrays = {k: getattr(cloud, k) for k in _TILE_FIELDS if getattr(cloud, k) is not None}
+    arrays.update({f"extra.{k}": v for k, v in cloud.extra.items()})
+    np.savez(fh, **arrays)
 
 
 def _spill(cloud: PointCloud, path: str | None):
@@ -181,7 +197,7 @@ def _spill(cloud: PointCloud, path: str | None):
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:  # a retried task rewrites it whole
-        pickle.dump(cloud, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        _write_tile_file(fh, cloud)
     return SpilledTile(str(path), len(cloud), tuple(float(v) for v in cloud.points.min(axis=0)))
 
 
@@ -384,7 +400,7 @@ def _run_chain(cloud, pipeline: FilterPipeline, cfg: TiledConfig, client, work: 
     from mapfuse.distributed.tiles import TileIndex
 
     def spot(step: int, t, kind: str = "tile") -> str | None:
-        return None if work is None else str(work / f"step_{step:02d}" / f"{kind}_{t[0]}_{t[1]}.pkl")
+        return None if work is None else str(work / f"step_{step:02d}" / f"{kind}_{t[0]}_{t[1]}.npz")
 
     if isinstance(cloud, TileIndex):
         grid = TileGrid.covering(cloud.mins, cloud.maxs, cfg.tile_size)
