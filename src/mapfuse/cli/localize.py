@@ -1,10 +1,18 @@
-"""`mapfuse localize --map prior.ply LOG -o OUT`: track a 2D laser log in a prior map.
+"""`mapfuse localize --map prior.ply SCANS -o OUT`: track a 2D laser log or a 3D scan sequence in a prior map.
+
+SCANS is a CARMEN log (2D) or what `mapfuse map` reads in 3D: a folder or glob of clouds (KITTI .bin, PCD,
+PLY, LAS/LAZ, NPY) or an RGB-D folder (with --intrinsics and --depth-scale). In 3D the first pose comes
+from global registration against the whole map (refused when not trusted); --initial X Y Z QX QY QZ QW
+(the sensor's pose in the map, as a TUM line) is one more start. Then each scan is tracked against the
+fixed map; a failed registration is bridged by the constant-velocity prediction and counted.
 
 Examples:
   mapfuse map aces.clf.bz2 -o out/aces --max-scans 1500
   mapfuse localize --map out/aces/map.ply aces.clf.bz2 --max-scans 1500 --initial 0 0 -1.5708 -o out/loc
   mapfuse localize --map out/aces/map.ply aces.clf.bz2 --initial 0.5 0.3 -1.4 --search-radius 1.5 -o out/loc
   mapfuse localize --map out/aces/map.ply aces.clf.bz2 -o out/loc   (first pose searched over the whole map)
+  mapfuse map 'scans/*.pcd' -o out/lidar && mapfuse localize --map out/lidar/map.ply 'later/*.pcd' -o out/loc3d
+  mapfuse localize --map out/lidar/map.ply later/ --initial 1.0 0.5 0 0 0 0.7071 0.7071 -o out/loc3d
 """
 
 from __future__ import annotations
@@ -15,19 +23,30 @@ from pathlib import Path
 from mapfuse.cli.common import load_yaml, status, write_json
 from mapfuse.errors import InputError
 
+LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d")
+
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("localize", help="track a 2D laser log in a prior map (the thesis's localisation mode)",
-                       description=__doc__)
-    p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2)")
-    p.add_argument("--map", required=True, help="prior map cloud (its x, y are used), e.g. map.ply of `mapfuse map`")
-    p.add_argument("--initial", nargs=3, type=float, metavar=("X", "Y", "YAW"),
-                   help="pose of the first scan in the map (yaw in rad); without it the first pose is searched "
-                   "over the whole map (an error when the map does not say it unambiguously)")
+    p = sub.add_parser("localize", help="track a 2D laser log or 3D scans in a prior map (the thesis's localisation "
+                       "mode)", description=__doc__)
+    p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D clouds, "
+                   "or an RGB-D folder")
+    p.add_argument("--map", required=True, help="prior map cloud, e.g. map.ply of `mapfuse map` (2D: its x, y)")
+    p.add_argument("--initial", nargs="+", type=float, metavar="V",
+                   help="pose of the first scan in the map: X Y YAW (2D, yaw in rad) or X Y Z QX QY QZ QW (3D); "
+                   "without it the first pose is searched over the whole map (an error when the map does not "
+                   "say it unambiguously)")
     p.add_argument("--search-radius", type=float, default=0.0,
                    help="search the first pose this far around --initial (m) before tracking")
     p.add_argument("--max-scans", type=int, help="localise only the first N scans (default: all)")
-    p.add_argument("--config", help="YAML with Odometry2DConfig keys")
+    p.add_argument("--config", help="YAML: 2D, Odometry2DConfig keys; 3D, sections " + ", ".join(LOCALIZE_3D_SECTIONS))
+    g = p.add_argument_group("3D scans and RGB-D frames")
+    g.add_argument("--times", help="one stamp per scan (default as `mapfuse map`: times.txt, numeric names, index)")
+    g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
+    g.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
+    g.add_argument("--ground-truth", help="reference trajectory in the map frame (TUM/KITTI/EuRoC): report ATE "
+                   "without alignment, the localisation's own error")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-o", "--output", required=True, help="results folder")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
     p.set_defaults(func=run)
@@ -42,8 +61,17 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.mapping.localize2d import localize_log
     from mapfuse.mapping.sequences import read_carmen
 
-    inputs = [args.scans, args.map, args.config]
+    from mapfuse.cli.map_ import _is_log
+
+    inputs = [args.scans, args.map, args.config, args.times, args.ground_truth]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
+    if not _is_log(Path(args.scans)):
+        return run_3d(args, inputs)
+    for flag in ("times", "intrinsics", "depth_scale", "ground_truth"):
+        if getattr(args, flag) is not None:
+            raise InputError(f"--{flag.replace('_', '-')} is for 3D scan sequences; {args.scans} is a 2D laser log")
+    if args.initial is not None and len(args.initial) != 3:
+        raise InputError(f"--initial for a 2D log is X Y YAW, got {len(args.initial)} values")
     cfg = from_dict(Odometry2DConfig, load_yaml(args.config))
     log_ = read_carmen(args.scans)
     if args.max_scans:
@@ -80,3 +108,70 @@ def _write(out: Path, args, log_, res, cfg) -> None:
     write_json(out / "metrics.json", metrics)
     write_json(out / "config.json", {"input": args.scans, "map": args.map, "initial": args.initial,
                                      "search_radius": args.search_radius, **to_dict(cfg)})
+
+
+def _initial_3d(values: list[float] | None):
+    import numpy as np
+
+    from mapfuse import transforms as tf
+
+    if values is None:
+        return None
+    if len(values) != 7:
+        raise InputError(f"--initial for 3D scans is X Y Z QX QY QZ QW (a TUM line), got {len(values)} values")
+    q = np.array(values[3:])
+    if not 0.5 < np.linalg.norm(q) < 2.0:
+        raise InputError(f"--initial: the quaternion {q.tolist()} is not near unit length")
+    return tf.make_transform(tf.quat_to_matrix(q / np.linalg.norm(q), "xyzw"), values[:3])
+
+
+def run_3d(args: argparse.Namespace, inputs: list) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from mapfuse.cli.map3d import _sequence
+    from mapfuse.io import read_cloud
+    from mapfuse.io.outputs import OutputSet
+    from mapfuse.mapping.config import MapConfig, from_dict, to_dict
+    from mapfuse.mapping.config3d import Localize3DConfig
+    from mapfuse.mapping.localize3d import localize_scans
+    from mapfuse.mapping.outputs3d import write_localization_3d
+
+    if args.search_radius:
+        raise InputError("--search-radius is for 2D logs; in 3D the first pose is searched over the whole map")
+    raw = load_yaml(args.config)
+    unknown = sorted(set(raw) - set(LOCALIZE_3D_SECTIONS))
+    if unknown:
+        raise InputError(f"{args.config}: unknown section(s) {', '.join(unknown)} for 3D localisation; "
+                         f"known: {', '.join(LOCALIZE_3D_SECTIONS)}")
+    loc_cfg = from_dict(Localize3DConfig, raw.pop("localize3d", None))
+    cfg = from_dict(MapConfig, raw)
+    initial = _initial_3d(args.initial)
+    seq, kind = _sequence(args, cfg)
+    if args.max_scans:
+        if args.max_scans < 1:
+            raise InputError("--max-scans must be positive")
+        seq = seq.subset(args.max_scans)
+    prior = read_cloud(args.map)
+    status(f"{args.scans}: {len(seq)} {kind}; prior map {args.map}: {len(prior)} points")
+    with tqdm(total=len(seq), desc="localize", unit="scan", disable=args.no_progress or None) as bar:
+        res = localize_scans(seq.clouds(), prior.points, cfg.odometry3d, loc_cfg, initial, bar.update)
+    extra = {}
+    if args.ground_truth:
+        from mapfuse.eval import ate
+        from mapfuse.io import read_trajectory
+        from mapfuse.trajectory import Trajectory
+
+        # the map frame is the reference's: no alignment, the error is the localisation's own
+        extra["ate"] = ate(read_trajectory(args.ground_truth), Trajectory(seq.stamps, res.poses), align="none").to_dict()
+    config = {"input": str(args.scans), "map": args.map, "kind": kind, "stamps": seq.stamp_source,
+              "initial": args.initial, "max_scans": args.max_scans, "odometry3d": to_dict(cfg)["odometry3d"],
+              "localize3d": to_dict(loc_cfg)}
+    with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
+        metrics = write_localization_3d(tmp, res, seq.stamps, prior.points, config, extra)
+    status(f"{metrics['scans']} scans, {metrics['localised']} localised, {res.events['relocalisations']} "
+           f"relocalisations; median fitness {metrics['fitness']['median']:.2f}, "
+           f"{metrics['time_per_scan']['median_ms']:.1f} ms per scan (median); wrote {args.output}")
+    if "ate" in extra:
+        status(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (no alignment)")
+    return 0

@@ -23,10 +23,10 @@ def _sequence(args, cfg):
             cfg.rgbd.depth_scale = args.depth_scale
         if args.times:
             raise InputError("--times is for cloud sequences; RGB-D stamps come from associations.txt or the names")
-        return rgbd_sequence(src, cfg.rgbd), "RGB-D frames"
+        return rgbd_sequence(src, cfg.rgbd, cfg.scans3d.max_stamp_gap_factor), "RGB-D frames"
     if args.intrinsics or args.depth_scale is not None:
         raise InputError(f"{src}: --intrinsics / --depth-scale need an RGB-D folder (depth/ with images)")
-    return scan_sequence(args.scans, args.times), "clouds"
+    return scan_sequence(args.scans, args.times, cfg.scans3d), "clouds"
 
 
 def _prior(path: str, stamps: np.ndarray) -> np.ndarray:

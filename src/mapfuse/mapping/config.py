@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 
 from mapfuse.errors import InputError
-from mapfuse.mapping.config3d import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig
+from mapfuse.mapping.config3d import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig, Scans3DConfig
 from mapfuse.mapping.planar_icp import PlanarICPConfig
 
 
@@ -118,6 +118,7 @@ class MapConfig:
     rgbd: RGBDConfig = field(default_factory=RGBDConfig)
     posegraph3d: PoseGraph3DConfig = field(default_factory=PoseGraph3DConfig)
     map_voxel3d: float | None = None
+    scans3d: Scans3DConfig = field(default_factory=Scans3DConfig)
 
 
 def to_dict(cfg) -> dict:

@@ -98,3 +98,20 @@ class RGBDConfig:
 class PoseGraph3DConfig:
     odometry_sigma_floor_m: NonNeg = 0.002
     odometry_sigma_floor_deg: NonNeg = 0.05
+
+
+@typed_config
+class Scans3DConfig:
+    # a step between two stamps longer than this x the median step: scans are missing, the sequence is refused
+    max_stamp_gap_factor: Pos = 20.0
+
+
+@typed_config
+class Localize3DConfig:
+    """Tracking in a fixed prior map (`mapfuse localize`); the registration settings are Odometry3DConfig's."""
+
+    # consecutive failed registrations after which the pose is searched again over the whole map (global
+    # registration with its trust checks): the constant-velocity bridge drifts and a lost tracker never recovers
+    relocalize_after: Int = Field(3, ge=1)
+    # the first pose: the coarse-to-fine pipeline's fine fitness below this is no localisation
+    min_initial_fitness: Fraction = 0.3

@@ -92,3 +92,65 @@ def report_3d(outdir: Path, result: Mapping3DResult, map_points: np.ndarray, met
         if metrics.get(key):
             tables[key] = {k: v for k, v in metrics[key].items() if not isinstance(v, (dict, list))}
     html_page(outdir / "report.html", "mapfuse map report (3D)", tables, ["trajectory.png", "map_top_view.png"])
+
+
+def localization_metrics_3d(res) -> dict:
+    """metrics.json of `mapfuse localize` on 3D scans (a Localization3DResult)."""
+    fit = res.fitness[res.localised] if res.localised.any() else np.zeros(1)
+    return {
+        "scans": len(res.poses),
+        "localised": int(res.localised.sum()),
+        "time_per_scan": time_stats(res.times_s),
+        "events": res.events,
+        "fitness": {"median": float(np.median(fit)), "min": float(fit.min())},
+        "initial_search": res.initial,
+        "relocalisations": res.relocalisations,
+        "skipped_scans": res.skipped,
+        "voxel_size": res.voxel_size,
+        "max_range": res.max_range,
+        "map_points_prepared": res.map_points,
+    }
+
+
+def write_localization_3d(outdir: Path, res, stamps: np.ndarray, map_points: np.ndarray, config: dict,
+                          extra_metrics: dict | None = None) -> dict:
+    outdir.mkdir(parents=True, exist_ok=True)
+    traj = Trajectory(np.asarray(stamps, float), res.poses)
+    write_trajectory(outdir / "trajectory.tum", traj, "tum")
+    write_trajectory(outdir / "trajectory.kitti", traj, "kitti")
+    metrics = localization_metrics_3d(res)
+    if extra_metrics:
+        metrics.update(extra_metrics)
+    _json(outdir / "metrics.json", metrics)
+    _json(outdir / "config.json", config)
+    _localization_report(outdir, res, map_points, metrics)
+    return metrics
+
+
+def _localization_report(outdir: Path, res, map_points: np.ndarray, metrics: dict) -> None:
+    from mapfuse.report import _thin, html_page, plt
+
+    pos = res.poses[:, :3, 3]
+    p = _thin(map_points, 200000)
+    a, b = np.sort(np.argsort(np.ptp(p, axis=0))[-2:])  # the map's two widest axes: a top view for a ground map
+    fig, ax = plt.subplots(figsize=(8, 7))
+    ax.scatter(p[:, a], p[:, b], s=0.05, c=p[:, 3 - a - b], cmap="viridis")
+    ax.plot(pos[:, a], pos[:, b], "r-", lw=1, label="localised trajectory")
+    bridged = ~res.localised
+    if bridged.any():
+        ax.plot(pos[bridged, a], pos[bridged, b], "kx", ms=6, label="bridged by the prediction")
+    ax.set_aspect("equal")
+    ax.set_xlabel("xyz"[a])
+    ax.set_ylabel("xyz"[b])
+    ax.legend()
+    ax.set_title("trajectory in the prior map (view along " + "xyz"[3 - a - b] + ")")
+    fig.tight_layout()
+    fig.savefig(outdir / "localization.png", dpi=130)
+    plt.close(fig)
+    tables = {"summary": {k: v for k, v in metrics.items() if not isinstance(v, (dict, list))},
+              "time per scan [ms]": metrics["time_per_scan"], "events": metrics["events"],
+              "first pose": {k: v for k, v in (metrics["initial_search"] or {}).items()
+                             if not isinstance(v, (dict, list))}}
+    if metrics.get("ate"):
+        tables["ate"] = {k: v for k, v in metrics["ate"].items() if not isinstance(v, (dict, list))}
+    html_page(outdir / "report.html", "mapfuse localize report (3D)", tables, ["localization.png"])

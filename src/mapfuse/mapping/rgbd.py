@@ -87,7 +87,7 @@ def _associations(folder: Path) -> tuple[list[Path], np.ndarray] | None:
     return None
 
 
-def rgbd_sequence(folder: str | Path, cfg: RGBDConfig) -> RGBDSequence:
+def rgbd_sequence(folder: str | Path, cfg: RGBDConfig, max_gap_factor: float | None = None) -> RGBDSequence:
     folder = Path(folder)
     if not is_rgbd_folder(folder):
         raise InputError(f"{folder}: not an RGB-D folder (needs depth/ with images)")
@@ -113,5 +113,5 @@ def rgbd_sequence(folder: str | Path, cfg: RGBDConfig) -> RGBDSequence:
         source = "names" if numeric else "index"
     if len(paths) < 2:
         raise InputError(f"{folder}: a sequence needs at least 2 depth frames, found {len(paths)}")
-    check_stamps(stamps, str(folder))
+    check_stamps(stamps, str(folder), max_gap_factor)
     return RGBDSequence(paths, stamps, source, cfg)

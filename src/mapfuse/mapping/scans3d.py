@@ -18,6 +18,7 @@ import numpy as np
 
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import FileFormatError, InputError
+from mapfuse.mapping.config3d import Scans3DConfig
 
 CLOUD_SUFFIXES = (".bin", ".pcd", ".ply", ".las", ".laz", ".npy")
 TIMES_FILES = ("times.txt", "timestamps.txt")
@@ -50,8 +51,10 @@ def _numeric_key(p: Path):
     return (0, float(p.stem), p.name) if _NUMBER.match(p.stem) else (1, 0.0, p.name)
 
 
-def check_stamps(stamps: np.ndarray, where: str, max_gap_factor: float = 20.0) -> None:
-    """Strictly increasing, and no gap longer than ``max_gap_factor`` x the median step."""
+def check_stamps(stamps: np.ndarray, where: str, max_gap_factor: float | None = None) -> None:
+    """Strictly increasing, and no gap longer than ``max_gap_factor`` x the median step (None: Scans3DConfig's)."""
+    if max_gap_factor is None:
+        max_gap_factor = Scans3DConfig().max_stamp_gap_factor
     if len(stamps) < 2:
         return
     dt = np.diff(stamps)
@@ -65,7 +68,7 @@ def check_stamps(stamps: np.ndarray, where: str, max_gap_factor: float = 20.0) -
                          f"{med:.3g} s; limit {max_gap_factor:g}x): the sequence is missing scans")
 
 
-def scan_sequence(spec: str, times: str | None = None) -> ScanSequence:
+def scan_sequence(spec: str, times: str | None = None, cfg: Scans3DConfig | None = None) -> ScanSequence:
     """A folder or glob of cloud files, in name order (numerically when every name is a number)."""
     p = Path(spec)
     if p.is_dir():
@@ -96,7 +99,7 @@ def scan_sequence(spec: str, times: str | None = None) -> ScanSequence:
             raise InputError(f"{where}: two scans have the same number as name")
     else:
         stamps, source = np.arange(len(paths), dtype=float), "index"
-    check_stamps(stamps, str(times_path or where))
+    check_stamps(stamps, str(times_path or where), (cfg or Scans3DConfig()).max_stamp_gap_factor)
     return ScanSequence(paths, stamps, source)
 
 
