@@ -48,8 +48,6 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
 
     if args.relations:
         raise InputError("--relations is the Freiburg metric of 2D laser logs; use --ground-truth for 3D sequences")
-    if args.lod:
-        raise InputError("--lod is available for 2D laser logs only in this version")
     if args.no_loops:
         cfg.loops3d.enabled = False
     if args.method:
@@ -71,6 +69,8 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
               "odometry_prior": args.odometry_prior, **to_dict(cfg)}
     with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
         metrics = write_results_3d(tmp, result, config, voxel, args.map_format, extra)
+        if args.lod:
+            write_map_viewer_3d(tmp / "viewer", result, voxel)
     t = metrics["time_per_scan"]
     status(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
            f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.1f} ms per scan (median)")
@@ -79,6 +79,15 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
                f"{extra['ate_odometry']['ate']['rmse_m']:.4f} m)")
     status(f"wrote results to {args.output}")
     return 0
+
+
+def write_map_viewer_3d(folder: Path, result, voxel: float) -> None:
+    """The voxelised map (with its colours) as a level-of-detail octree and web page, with the trajectories."""
+    from mapfuse.mapping.mapper3d import map_cloud_3d
+    from mapfuse.viewer import export_map_viewer
+
+    tracks = {"mapfuse (optimised)": result.poses[:, :3, 3], "odometry": result.odometry_poses[:, :3, 3]}
+    export_map_viewer(folder, map_cloud_3d(result, voxel), tracks, "mapfuse map", overwrite=True)
 
 
 def errors_against(result, path: str) -> dict:

@@ -40,6 +40,34 @@ class Mapping3DResult:
     optimization: OptimizationResult | None
     timings_s: dict = field(default_factory=dict)
     skipped: list[dict] = field(default_factory=list)  # scans that could not be used: index and why
+    keyframe_colors: dict[int, PointCloud] = field(default_factory=dict)  # keyframe -> its coloured scan (sensor frame)
+
+
+class KeyframeColors:
+    """The colours of the keyframe scans, kept beside the odometry (whose map holds geometry only): each
+    keyframe's scan, cropped to the odometry's range and voxelised at its map voxel with the mean colour."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.voxel: float | None = None
+        self.max_range = 0.0
+        self.clouds: dict[int, PointCloud] = {}
+        self.uncoloured = 0
+
+    def observe(self, cloud: PointCloud, keyframes: list, count_before: int) -> None:
+        if len(keyframes) == count_before:  # not a keyframe
+            return
+        if cloud.colors is None:
+            self.uncoloured += 1
+            return
+        pts = cloud.points
+        r = np.linalg.norm(pts, axis=1)
+        if self.voxel is None:  # the odometry's rule on the first scan (always a keyframe)
+            self.max_range = float(self.cfg.max_range or np.percentile(r, 99))
+            self.voxel = float(self.cfg.voxel_size or self.max_range / 100.0)
+        keep = (r >= self.cfg.min_range) & (r <= self.max_range)
+        self.clouds[int(keyframes[-1])] = voxel_grid(PointCloud(pts[keep], colors=cloud.colors[keep]),
+                                                     self.cfg.map_voxel_factor * self.voxel)
 
 
 def _information(cov_rt: np.ndarray, floor_m: float, floor_rad: float) -> np.ndarray:
@@ -60,12 +88,15 @@ def run_odometry(scans: Iterable[tuple[PointCloud | None, str | None]], cfg: Map
                  prior: np.ndarray | None = None, progress: Callable[[int], None] | None = None):
     """Feed the scans one by one; a scan given as (None, why) or refused is skipped and stands at the prediction."""
     odo = Odometry3D(cfg.odometry3d)
+    colors = KeyframeColors(cfg.odometry3d)
     skipped = []
     for i, (cloud, why) in enumerate(scans):
         inc = None if prior is None or i == 0 else tf.invert(prior[i - 1]) @ prior[i]
         if cloud is not None:
             try:
+                before = len(odo.keyframes)
                 odo.add(cloud, inc)
+                colors.observe(cloud, odo.keyframes, before)
                 why = None
             except InputError as exc:
                 if i == 0:
@@ -77,7 +108,10 @@ def run_odometry(scans: Iterable[tuple[PointCloud | None, str | None]], cfg: Map
             odo.skip(inc)
         if progress:
             progress(1)
-    return odo.result(), skipped
+    if colors.clouds and colors.uncoloured:
+        log.warning("%d keyframe scan(s) without colour: the map is written without colours", colors.uncoloured)
+        colors.clouds = {}
+    return odo.result(), skipped, colors.clouds
 
 
 class _OnlineGraph:
@@ -162,7 +196,7 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
 def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.ndarray, cfg: MapConfig,
               prior: np.ndarray | None = None, progress=None) -> Mapping3DResult:
     t0 = time.perf_counter()
-    odo, skipped = run_odometry(scans, cfg, prior, progress)
+    odo, skipped, keyframe_colors = run_odometry(scans, cfg, prior, progress)
     if len(odo.poses) != len(stamps):
         raise InputError(f"{len(odo.poses)} scans but {len(stamps)} stamps")
     t1 = time.perf_counter()
@@ -177,11 +211,17 @@ def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.
     t3 = time.perf_counter()
     return Mapping3DResult(np.asarray(stamps, float), odo.poses, poses, odo, loops,
                            opt.graph if opt is not None else graph, opt,
-                           {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2}, skipped)
+                           {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2}, skipped,
+                           keyframe_colors)
 
 
 def map_cloud_3d(result: Mapping3DResult, voxel: float) -> PointCloud:
-    """The keyframe scans placed by the final poses, voxelised."""
+    """The keyframe scans placed by the final poses, voxelised (mean colour per voxel when the scans have colour)."""
+    kfs = [int(k) for k in result.odometry.keyframes]
+    cols = result.keyframe_colors
+    if cols and all(k in cols for k in kfs):
+        pts = np.vstack([tf.apply(result.poses[k], cols[k].points) for k in kfs])
+        return voxel_grid(PointCloud(pts, colors=np.vstack([cols[k].colors for k in kfs])), voxel)
     kp = result.odometry.keyframe_points
-    pts = np.vstack([tf.apply(result.poses[k], kp[int(k)]) for k in result.odometry.keyframes])
+    pts = np.vstack([tf.apply(result.poses[k], kp[k]) for k in kfs])
     return voxel_grid(PointCloud(pts), voxel)
