@@ -65,3 +65,113 @@ def test_lod_writes_the_octree_of_the_3d_map(rgbd_map):
     assert (lod / "octree.bin").stat().st_size > 0 and (rgbd_map / "viewer" / "index.html").is_file()
     cfg = json.loads((rgbd_map / "viewer" / "config.json").read_text())
     assert len(cfg["trajectories"][0]["positions"]) == 5
+
+
+EUROC = "euroc_V1_01_micro"
+
+
+def _euroc_cam0_truth(data_dir):
+    """The reference (V101_gt_evo.txt: body in the Vicon frame) as cam0 poses: T_W_B @ T_B_cam0."""
+    from mapfuse.io import read_trajectory
+    from mapfuse.sensors.calibration import read_euroc_camera
+    from mapfuse.trajectory import Trajectory
+
+    gt = read_trajectory(data_dir / EUROC / "V101_gt_evo.txt")
+    _, T_BS = read_euroc_camera(data_dir / EUROC / "mav0/cam0/sensor.yaml")
+    return Trajectory(gt.timestamps, gt.poses @ T_BS)
+
+
+def _errors_to_truth(traj, truth):
+    """Each pose relative to the first against the reference's (nearest stamp): metres, degrees."""
+    j = np.array([int(np.argmin(np.abs(truth.timestamps - t))) for t in traj.timestamps])
+    ref = truth.poses[j]
+    out = []
+    for T_est, T_ref in zip(traj.poses, ref):
+        E = tf.invert(tf.invert(ref[0]) @ T_ref) @ (tf.invert(traj.poses[0]) @ T_est)
+        out.append((np.linalg.norm(E[:3, 3]), np.degrees(np.linalg.norm(tf.so3_log(E[:3, :3])))))
+    return np.array(out)
+
+
+def test_euroc_folder_stereo_pairs_map_without_drift(data_dir, tmp_path):
+    """The stationary MAV (the reference moves <= 2 mm / 0.18 deg over these frames): the stereo odometry
+    stays with it, and the map is coloured by the (grey) left images."""
+    from mapfuse.io import read_cloud, read_trajectory
+
+    out = tmp_path / "out"
+    assert _run(["map", str(data_dir / EUROC / "mav0"), "-o", str(out), "--max-scans", "12", "--no-loops",
+                 "--no-progress"]) == 0
+    traj = read_trajectory(out / "trajectory.tum")
+    assert len(traj) == 12 and abs(traj.timestamps[0] - 1403715273.2621431) < 1e-6  # data.csv stamps, in s
+    err = _errors_to_truth(traj, _euroc_cam0_truth(data_dir))
+    assert err[:, 0].max() < 0.01 and err[:, 1].max() < 0.3  # measured: 5.5 mm, 0.14 deg (30 pairs)
+    m = read_cloud(out / "map.ply")
+    assert m.colors is not None and np.allclose(m.colors[:, 0], m.colors[:, 2], atol=1e-6)  # grey stays grey
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["kind"] == "stereo pairs" and cfg["stereo3d"]["max_depth_baselines"] == 40.0
+
+
+def test_posed_stereo_globs_use_the_poses_as_odometry_prior(data_dir, tmp_path):
+    """--left / --right globs with a TUM file of cam0 poses at the reference's 200 Hz (paired by time)."""
+    from mapfuse.io import read_trajectory
+    from mapfuse.io.trajectories import write_trajectory
+
+    poses = tmp_path / "cam0.tum"
+    write_trajectory(poses, _euroc_cam0_truth(data_dir), "tum")
+    d = data_dir / EUROC / "mav0"
+    out = tmp_path / "out"
+    assert _run(["map", "--left", str(d / "cam0/data/*.png"), "--right", str(d / "cam1/data/*.png"), "--calib",
+                 str(d / "cam0/sensor.yaml"), "--odometry-prior", str(poses), "--max-scans", "6", "--no-loops",
+                 "-o", str(out), "--no-progress"]) == 0
+    traj = read_trajectory(out / "trajectory.tum")
+    assert abs(traj.timestamps[1] - 1403715273.3121431) < 1e-6  # nanosecond names, as seconds
+    err = _errors_to_truth(traj, _euroc_cam0_truth(data_dir))
+    assert err[:, 0].max() < 0.01 and err[:, 1].max() < 0.3
+    assert json.loads((out / "config.json").read_text())["odometry_prior"] == str(poses)
+
+
+def test_kitti_stereo_frame_is_the_front_ends_cloud(data_dir, tmp_path):
+    """The KITTI 06 stereo frame (rectified, KITTI04-12.yaml) given twice: the map is the `mapfuse stereo`
+    cloud of the pair in the left camera frame, and the second pose is the first."""
+    import cv2
+    from scipy.spatial import cKDTree
+
+    from mapfuse.io import read_cloud, read_trajectory
+    from mapfuse.sensors import read_calibration, stereo_to_cloud
+    from mapfuse.mapping.config3d import Stereo3DConfig
+
+    d = data_dir / "kitti_odometry_06_frames_pyslam"
+    for side, name in (("left", "kitti06-12.png"), ("right", "kitti06-12-R.png")):
+        (tmp_path / side).mkdir()
+        for i in range(2):
+            (tmp_path / side / f"{i:06d}.png").symlink_to(d / name)
+    out = tmp_path / "out"
+    assert _run(["map", "--left", str(tmp_path / "left"), "--right", str(tmp_path / "right"), "--calib",
+                 str(d / "KITTI04-12.yaml"), "--no-loops", "-o", str(out), "--no-progress"]) == 0
+    traj = read_trajectory(out / "trajectory.tum")
+    voxel = json.loads((out / "metrics.json").read_text())["voxel_size"]
+    # the scan (source voxel) against its own map (half that voxel): measured 2.4 mm, 0.006 deg at voxel 0.24 m
+    assert np.linalg.norm(traj.poses[1][:3, 3]) < 0.02 * voxel
+    assert np.degrees(np.linalg.norm(tf.so3_log(traj.poses[1][:3, :3]))) < 0.05
+    calib = read_calibration(d / "KITTI04-12.yaml")
+    cloud, _ = stereo_to_cloud(cv2.imread(str(d / "kitti06-12.png"), cv2.IMREAD_UNCHANGED),
+                               cv2.imread(str(d / "kitti06-12-R.png"), cv2.IMREAD_UNCHANGED), calib,
+                               max_depth=Stereo3DConfig().max_depth_baselines * calib.baseline)
+    m = read_cloud(out / "map.ply")
+    dist, _ = cKDTree(cloud.points).query(m.points)
+    assert len(m) > 1000 and np.percentile(dist, 99) < voxel  # every voxel mean lies on the front end's points
+    assert m.points[:, 2].min() > 0  # in front of the left camera (z forward)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--left", "L", "--right", "R", "SCANS"], "not both"),
+    (["--left", "{kitti}/kitti06-12.png", "--right", "{kitti}/kitti06-1*.png", "--calib", "{kitti}/KITTI04-12.yaml"],
+     "the same count"),
+    (["--left", "{kitti}/kitti06-12.png", "--right", "{kitti}/kitti06-12-R.png"], "--calib"),
+    (["{euroc}", "--intrinsics", "1", "1", "1", "1"], "--intrinsics"),
+])
+def test_bad_stereo_input_is_one_line(argv, message, data_dir, tmp_path, capsys):
+    kitti, euroc = data_dir / "kitti_odometry_06_frames_pyslam", data_dir / EUROC / "mav0"
+    argv = [a.format(kitti=kitti, euroc=euroc) for a in argv]
+    rc = _run(["map", *argv, "-o", str(tmp_path / "o"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and message in err[-1] and not (tmp_path / "o").exists()

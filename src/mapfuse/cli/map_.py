@@ -1,8 +1,10 @@
 """`mapfuse map SCANS -o OUT`: build a trajectory and a map from a sequence of scans.
 
 SCANS is a CARMEN 2D laser log, a folder or glob of 3D clouds (KITTI .bin, PCD, PLY, LAS/LAZ, NPY; name
-order; stamps from times.txt / --times or numeric names), or an RGB-D folder (depth/ + rgb/ or color/,
-TUM associations.txt optional; needs --intrinsics and --depth-scale).
+order; stamps from times.txt / --times or numeric names), an RGB-D folder (depth/ + rgb/ or color/,
+TUM associations.txt optional; needs --intrinsics and --depth-scale), or a EuRoC mav0 folder (cam0/ +
+cam1/ stereo pairs with data.csv and sensor.yaml). Stereo pairs also come as --left GLOB --right GLOB
+--calib FILE without SCANS. Clouds with colour (RGB-D, stereo, coloured PLY / LAS) give a coloured map.
 
 Examples:
   mapfuse map ../shared/data/laser2d_radish_freiburg_slam_eval/aces.clf.bz2 -o out/aces \\
@@ -11,6 +13,8 @@ Examples:
   mapfuse map 'kitti/00/velodyne/*.bin' -o out/kitti00 --times kitti/00/times.txt
   mapfuse map ../shared/data/rgbd_5frames_slambook2 -o out/rgbd --intrinsics 518 519 325.5 253.5 \\
       --depth-scale 1000
+  mapfuse map ../shared/data/euroc_V1_01_micro/mav0 -o out/euroc --no-loops
+  mapfuse map --left 'cam0/*.png' --right 'cam1/*.png' --calib KITTI04-12.yaml -o out/stereo --odometry-prior cam0.tum
 """
 
 from __future__ import annotations
@@ -27,8 +31,8 @@ LOG_SUFFIXES = (".clf", ".log", ".carmen")
 def add_parser(sub) -> None:
     p = sub.add_parser("map", help="odometry, loop closure and pose-graph optimisation over a scan sequence",
                        description=__doc__)
-    p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D clouds, "
-                   "or an RGB-D folder")
+    p.add_argument("scans", nargs="?", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D "
+                   "clouds, an RGB-D folder or a EuRoC mav0 folder (not given with --left / --right)")
     p.add_argument("-o", "--output", required=True, help="results folder")
     p.add_argument("--config", help="YAML with MapConfig keys (odometry2d, loops2d, posegraph, map_voxel)")
     p.add_argument("--no-loops", action="store_true", help="odometry only")
@@ -45,6 +49,12 @@ def add_parser(sub) -> None:
                    "replace the constant-velocity prediction")
     g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
     g.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
+    s = p.add_argument_group("stereo pairs (each through the `mapfuse stereo` front end; config section stereo3d)")
+    s.add_argument("--left", help="glob or folder of left images (name order)")
+    s.add_argument("--right", help="glob or folder of right images (the same count)")
+    s.add_argument("--calib", help="EuRoC cam0 sensor.yaml, KITTI/ORB-SLAM yaml or mapfuse calibration "
+                   "(a EuRoC folder: its cam0/sensor.yaml)")
+    s.add_argument("--calib-right", help="right camera sensor.yaml (EuRoC) when not beside the left one")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
     p.add_argument("--lod", action="store_true", help="also write OUTPUT/viewer: the map's octree and web page with "
                    "the optimised and odometry trajectories (`mapfuse view OUTPUT/viewer/lod`)")
@@ -64,11 +74,19 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.mapping.config import MapConfig, from_dict, to_dict
 
     inputs = [args.scans, args.config, args.relations, args.ground_truth, getattr(args, "times", None),
-              getattr(args, "odometry_prior", None)]
+              getattr(args, "odometry_prior", None), getattr(args, "calib", None), getattr(args, "calib_right", None)]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     cfg = from_dict(MapConfig, load_yaml(args.config))
     if args.no_loops:
         cfg.loops2d.enabled = False
+    if getattr(args, "left", None) or getattr(args, "right", None):
+        if args.scans:
+            raise InputError(f"give SCANS ({args.scans}) or --left / --right stereo pairs, not both")
+        from mapfuse.cli.map3d import run_3d
+
+        return run_3d(args, cfg, inputs)
+    if not args.scans:
+        raise InputError("nothing to map: give SCANS or --left / --right stereo pairs")
     src = Path(args.scans)
     if not _is_log(src):
         if not src.exists() and not any(ch in args.scans for ch in "*?["):
@@ -83,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.mapping.outputs import write_results_2d
     from mapfuse.mapping.sequences import read_carmen
 
+    if getattr(args, "calib", None) or getattr(args, "calib_right", None):
+        raise InputError("--calib is for stereo pairs; a 2D laser log needs none")
     log_ = read_carmen(src)
     if args.max_scans:
         if args.max_scans < 2:

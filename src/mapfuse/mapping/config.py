@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 
 from mapfuse.errors import InputError
-from mapfuse.mapping.config3d import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig, Scans3DConfig
+from mapfuse.mapping.config3d import (Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig, Scans3DConfig,
+                                       Stereo3DConfig)
 from mapfuse.mapping.planar_icp import PlanarICPConfig
 
 
@@ -119,6 +120,7 @@ class MapConfig:
     posegraph3d: PoseGraph3DConfig = field(default_factory=PoseGraph3DConfig)
     map_voxel3d: float | None = None
     scans3d: Scans3DConfig = field(default_factory=Scans3DConfig)
+    stereo3d: Stereo3DConfig = field(default_factory=Stereo3DConfig)
 
 
 def to_dict(cfg) -> dict:

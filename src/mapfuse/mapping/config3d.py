@@ -115,3 +115,18 @@ class Localize3DConfig:
     relocalize_after: Int = Field(3, ge=1)
     # the first pose: the coarse-to-fine pipeline's fine fitness below this is no localisation
     min_initial_fitness: Fraction = 0.3
+
+
+@typed_config
+class Stereo3DConfig:
+    """Stereo pairs as mapping input: the front end's settings (sensors.stereo.SGBMConfig) per pair."""
+
+    min_depth: Optional[Pos] = None  # m; None: what the disparity range allows
+    max_depth: Optional[Pos] = None  # m; None: max_depth_baselines x the baseline
+    # depth error grows with depth^2 / baseline: beyond ~40 baselines (EuRoC 4.4 m, KITTI 21 m) a pixel of
+    # disparity is more than ~5 % of the depth, too coarse for the odometry's voxels
+    max_depth_baselines: Pos = 40.0
+    scale: Pos = 1.0  # image scale before matching
+    block_size: Int = Field(5, ge=1, le=51)
+    uniqueness_ratio: Int = Field(10, ge=0, le=100)
+    num_disparities: Int = Field(128, ge=16)
