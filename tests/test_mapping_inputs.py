@@ -175,3 +175,35 @@ def test_bad_stereo_input_is_one_line(argv, message, data_dir, tmp_path, capsys)
     rc = _run(["map", *argv, "-o", str(tmp_path / "o"), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and message in err[-1] and not (tmp_path / "o").exists()
+
+
+def test_coloured_ply_scans_keep_their_colours(data_dir, tmp_path):
+    """Scans cut from the real coloured airborne LAS tile (sample_c.las: one building, RGB), written as
+    coloured PLY in their sensor frames: map.ply carries the tile's colours where its points are."""
+    from scipy.spatial import cKDTree
+
+    from mapfuse.cloud import PointCloud
+    from mapfuse.io import read_cloud, read_trajectory, write_cloud
+
+    tile = read_cloud(data_dir / "lidar_urban_las_pdal/sample_c.las")
+    centre = tile.points.mean(axis=0) + [0.0, 0.0, 10.0]
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    offsets = np.array([[0.0, 0, 0], [1.0, 0.5, 0], [2.0, 1.0, 0]])  # steps the local registration pulls in
+    for i, off in enumerate(offsets):
+        local = tile.points - (centre + off)  # the sensor frame: axes as the tile's, origin moved
+        keep = np.linalg.norm(local, axis=1) < 45.0
+        write_cloud(folder / f"{i}.ply", PointCloud(local[keep], colors=tile.colors[keep]))
+    out = tmp_path / "out"
+    assert _run(["map", str(folder), "-o", str(out), "--no-loops", "--no-progress"]) == 0
+    traj = read_trajectory(out / "trajectory.tum")
+    assert np.abs(traj.poses[:, :3, 3] - (offsets - offsets[0])).max() < 0.05
+    m = read_cloud(out / "map.ply")
+    assert m.colors is not None and m.colors.std(axis=0).min() > 0.01
+    world = m.points + centre + offsets[0]  # the map frame is the first scan's
+    dist, idx = cKDTree(tile.points).query(world)
+    assert np.median(dist) < 0.5
+    diff = np.median(np.abs(m.colors - tile.colors[idx]))
+    # the tile's colours vary little (std 0.03-0.04): the colour of another point of it is a real contrast
+    shuffled = np.median(np.abs(m.colors - tile.colors[np.random.default_rng(0).permutation(idx)]))
+    assert diff < 0.01 and diff < 0.3 * shuffled  # measured 0.0012 against 0.022
