@@ -76,7 +76,7 @@ def test_scans_localised_in_a_map_built_by_mapfuse_map(tracked):
         assert t < 0.03 and r < 0.2
     m = json.loads((out / "metrics.json").read_text())
     assert m["localised"] == len(truth) and m["initial_search"]["trusted"]
-    assert m["events"]["registration_failed"] == 0 and m["events"]["low_fitness"] == 0
+    assert m["events"]["registration_failed"] == m["events"]["low_fitness"] == m["events"]["off_map"] == 0
     assert (out / "trajectory.kitti").is_file() and (out / "report.html").is_file()
 
 
@@ -107,7 +107,7 @@ def test_a_failed_registration_is_bridged_by_the_prediction(environment, prior_m
     res = localize_scans(((s, None) for s in scans), read_cloud(prior_map[0]).points)
     truth = np.array([prior_map[1] @ T for T in path])
     assert res.localised.tolist() == [True, True, False, True, True]
-    assert res.events["low_fitness"] + res.events["registration_failed"] + res.events["degenerate"] == 1
+    assert sum(res.events[k] for k in ("low_fitness", "registration_failed", "degenerate", "off_map")) == 1
     assert np.allclose(res.covariances[2], np.diag([np.deg2rad(5.0) ** 2] * 3 + [0.25] * 3))
     # the bridge is constant velocity: scan 2 stands where scans 0, 1 predict it
     pred = res.poses[1] @ tf.invert(res.poses[0]) @ res.poses[1]
@@ -123,10 +123,32 @@ def test_initial_pose_of_a_wrong_length_is_refused(prior_map, tmp_path, capsys):
     assert rc == 2 and "X Y Z QX QY QZ QW" in capsys.readouterr().err
 
 
-def test_first_scan_not_trusted_raises_in_the_library(prior_map, data_dir):
+def test_a_foreign_first_scan_at_an_initial_pose_is_refused(prior_map, data_dir):
     from mapfuse.io import read_cloud
     from mapfuse.mapping.localize3d import localize_scans
 
     bunny = read_cloud(data_dir / "stanford_bunny_scans/data/bun000.ply")
-    with pytest.raises(RegistrationError, match="not localised anywhere"):
-        localize_scans([(bunny, None), (bunny, None)], read_cloud(prior_map[0]).points)
+    with pytest.raises(RegistrationError, match="not localised at the initial pose"):
+        localize_scans([(bunny, None), (bunny, None)], read_cloud(prior_map[0]).points, initial_pose=np.eye(4))
+
+
+def test_a_kidnapped_sensor_is_not_tracked_wrongly_and_relocalised(environment, prior_map):
+    """After two scans the sensor jumps 8 steps (~10 m) along its circle: the registrations from the
+    constant-velocity prediction slide into wrong basins that their wide threshold still accepts (fitness
+    ~0.9), the map-fitness check refuses them (bridged, counted), and after relocalize_after (3) failures
+    the global search finds the sensor again; tracking goes on from there."""
+    from mapfuse.io import read_cloud
+    from mapfuse.mapping.localize3d import localize_scans
+
+    circle = loop_path(40, 8.3)
+    path = np.concatenate([circle[0:2], circle[10:14]])
+    scans = [PointCloud(s) for s in cut_scans(environment, path, 30.0, 10000, seed=4)]
+    res = localize_scans(((s, None) for s in scans), read_cloud(prior_map[0]).points)
+    truth = np.array([prior_map[1] @ T for T in path])
+    assert res.localised.tolist() == [True, True, False, False, True, True]
+    assert res.events["off_map"] == 3 and res.events["relocalisations"] == 1
+    assert [r["scan"] for r in res.relocalisations] == [4] and res.relocalisations[0]["trusted"]
+    for i in (0, 1, 4, 5):  # measured: <= 3 mm after the relocalisation
+        t, r = _err(res.poses[i], truth[i])
+        assert t < 0.03 and r < 0.2
+    assert _err(res.poses[2], truth[2])[0] > 5.0  # the bridged poses are the prediction, flagged, not a fix

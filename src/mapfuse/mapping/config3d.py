@@ -115,6 +115,12 @@ class Localize3DConfig:
     relocalize_after: Int = Field(3, ge=1)
     # the first pose: the coarse-to-fine pipeline's fine fitness below this is no localisation
     min_initial_fitness: Fraction = 0.3
+    # every accepted pose: this fraction of the scan (at the registration voxel) within map_fitness_voxels x
+    # voxel of the map. The registration's own fitness counts inside its adaptive threshold (up to 10 voxels),
+    # where a scan slid metres along the ground still "fits" 0.9; within one voxel true poses fit 0.97-0.99
+    # and such slides 0.04-0.35 (bench/localize3d.py's scans, kidnapped by 3-12 steps along the circle)
+    min_map_fitness: Fraction = 0.5
+    map_fitness_voxels: Pos = 1.0
 
 
 @typed_config

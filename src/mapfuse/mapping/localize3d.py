@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 class Localization3DResult:
     poses: np.ndarray  # (N, 4, 4) T_map_sensor, one per input scan
     covariances: np.ndarray  # (N, 6, 6) right perturbation (body frame), rx ry rz tx ty tz
-    fitness: np.ndarray  # (N,) the registration's inlier fraction; 0 where the prediction stood in
+    fitness: np.ndarray  # (N,) fraction of the scan within map_fitness_voxels of the map; 0 where bridged
     localised: np.ndarray  # (N,) bool: the scan's own registration was accepted
     times_s: np.ndarray
     events: dict = field(default_factory=dict)
@@ -76,7 +76,7 @@ class Localizer3D:
         self.failed_run = 0
         self.initial: dict | None = None
         self.relocalisations: list[dict] = []
-        self.events = {"registration_failed": 0, "degenerate": 0, "low_fitness": 0, "not_converged": 0,
+        self.events = {"registration_failed": 0, "degenerate": 0, "low_fitness": 0, "off_map": 0, "not_converged": 0,
                        "skipped_scans": 0, "relocalisations": 0, "relocalisations_untrusted": 0}
 
     # ------------------------------------------------------------ set-up from the first scan
@@ -96,6 +96,11 @@ class Localizer3D:
         if len(self.target) < cfg.k_neighbors:
             raise InputError(f"the prior map has {len(self.target)} points at voxel {self.voxel:.3g} m; too few")
         self.map_global = voxel_downsample(self.map_raw, self.voxel)  # the global search's (features are coarse)
+
+    def map_fitness(self, pts: np.ndarray, pose: np.ndarray) -> float:
+        """Fraction of ``pts`` (sensor frame) that lands within map_fitness_voxels x voxel of the map at ``pose``."""
+        _, d2 = self.target.tree.nearest(tf.apply(pose, pts) - self.target.offset)
+        return float(np.mean(d2 <= (self.loc.map_fitness_voxels * self.voxel) ** 2))
 
     def _crop(self, pts: np.ndarray) -> np.ndarray:
         r2 = np.einsum("ij,ij->i", pts, pts)
@@ -123,6 +128,12 @@ class Localizer3D:
                                                                           "ambiguity", "reason")}
         if not r.trustworthy:
             return None, None, verdict
+        fit = self.map_fitness(voxel_downsample(pts, self.cfg.source_voxel_factor * self.voxel), r.T_target_source)
+        verdict["map_fitness"] = fit
+        if fit < self.loc.min_map_fitness:
+            verdict.update(trusted=False, reason=f"{fit:.2f} of the scan within {self.loc.map_fitness_voxels:g} voxel "
+                           f"of the map (need {self.loc.min_map_fitness:g})")
+            return None, None, verdict
         return r.T_target_source, body_covariance(r.fine_result, r.T_target_source), verdict
 
     # ------------------------------------------------------------ one scan
@@ -148,7 +159,7 @@ class Localizer3D:
             if pose is None:
                 where = "at the initial pose" if self.initial_pose is not None else "anywhere in the map"
                 raise RegistrationError(f"the first scan was not localised {where}: {verdict['reason']}")
-            self._append(pose, cov, float(verdict["fitness"]), True, t0)
+            self._append(pose, cov, float(verdict["map_fitness"]), True, t0)
             return pose
         pred = self.poses[-1] @ self.delta
         pose, cov, fit, ok = self._track(pts, pred)
@@ -163,7 +174,9 @@ class Localizer3D:
         return pose
 
     def _append(self, pose, cov, fit, ok, t0) -> None:
-        if self.poses:
+        # the velocity is learnt from two localised scans in a row only: the step from a bridged pose to a
+        # recovered one is the bridge's error, not the motion (the body-frame step before the gap still is)
+        if self.poses and ok and self.ok[-1]:
             self.delta = tf.invert(self.poses[-1]) @ pose
         self.poses.append(pose)
         self.covs.append(cov)
@@ -179,8 +192,7 @@ class Localizer3D:
             self.events["relocalisations_untrusted"] += 1
             return pose, cov, 0.0, False
         self.failed_run = 0
-        self.delta = np.eye(4)  # the bridged motion is what failed: restart the constant-velocity model
-        return found, fcov, float(verdict["fitness"]), True
+        return found, fcov, float(verdict["map_fitness"]), True
 
     def _track(self, pts: np.ndarray, pred: np.ndarray):
         cfg = self.cfg
@@ -206,9 +218,13 @@ class Localizer3D:
         if r.fitness < cfg.min_fitness:
             self.events["low_fitness"] += 1
             return failed
+        fit = self.map_fitness(src.points + src.offset, r.T_target_source)
+        if fit < self.loc.min_map_fitness:  # slid into a wrong basin that only the wide threshold accepts
+            self.events["off_map"] += 1
+            return failed
         if not r.converged:
             self.events["not_converged"] += 1
-        return r.T_target_source, body_covariance(r, r.T_target_source), float(r.fitness), True
+        return r.T_target_source, body_covariance(r, r.T_target_source), fit, True
 
     def result(self) -> Localization3DResult:
         return Localization3DResult(np.array(self.poses), np.array(self.covs), np.array(self.fitness),
