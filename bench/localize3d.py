@@ -71,6 +71,7 @@ def main() -> None:
         "localised": int(res.localised.sum()), "events": res.events,
         "error_m": {"rmse": float(np.sqrt(np.mean(np.square(err_t)))), "max": max(err_t)},
         "error_deg": {"rmse": float(np.sqrt(np.mean(np.square(err_r)))), "max": max(err_r)},
+        "first_pose_error": {"m": err_t[0], "deg": err_r[0]}, "worst_scan": int(np.argmax(err_t)),
         "threads": args.threads, "load_average_before": load, "load_average_after": os.getloadavg(),
     }
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

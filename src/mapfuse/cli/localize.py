@@ -1,7 +1,8 @@
 """`mapfuse localize --map prior.ply SCANS -o OUT`: track a 2D laser log or a 3D scan sequence in a prior map.
 
 SCANS is a CARMEN log (2D) or what `mapfuse map` reads in 3D: a folder or glob of clouds (KITTI .bin, PCD,
-PLY, LAS/LAZ, NPY) or an RGB-D folder (with --intrinsics and --depth-scale). In 3D the first pose comes
+PLY, LAS/LAZ, NPY), an RGB-D folder (with --intrinsics and --depth-scale), a EuRoC mav0 folder, or stereo
+pairs as --left GLOB --right GLOB --calib FILE. In 3D the first pose comes
 from global registration against the whole map (refused when not trusted); --initial X Y Z QX QY QZ QW
 (the sensor's pose in the map, as a TUM line) is one more start. Then each scan is tracked against the
 fixed map; a failed registration is bridged by the constant-velocity prediction and counted.
@@ -29,8 +30,8 @@ LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d")
 def add_parser(sub) -> None:
     p = sub.add_parser("localize", help="track a 2D laser log or 3D scans in a prior map (the thesis's localisation "
                        "mode)", description=__doc__)
-    p.add_argument("scans", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D clouds, "
-                   "or an RGB-D folder")
+    p.add_argument("scans", nargs="?", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D "
+                   "clouds, an RGB-D folder or a EuRoC mav0 folder (not given with --left / --right)")
     p.add_argument("--map", required=True, help="prior map cloud, e.g. map.ply of `mapfuse map` (2D: its x, y)")
     p.add_argument("--initial", nargs="+", type=float, metavar="V",
                    help="pose of the first scan in the map: X Y YAW (2D, yaw in rad) or X Y Z QX QY QZ QW (3D); "
@@ -44,6 +45,10 @@ def add_parser(sub) -> None:
     g.add_argument("--times", help="one stamp per scan (default as `mapfuse map`: times.txt, numeric names, index)")
     g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
     g.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
+    g.add_argument("--left", help="stereo pairs: glob or folder of left images (then SCANS is not given)")
+    g.add_argument("--right", help="stereo pairs: glob or folder of right images")
+    g.add_argument("--calib", help="stereo calibration (EuRoC cam0 sensor.yaml, KITTI/ORB-SLAM yaml, mapfuse's)")
+    g.add_argument("--calib-right", help="right camera sensor.yaml (EuRoC) when not beside the left one")
     g.add_argument("--ground-truth", help="reference trajectory in the map frame (TUM/KITTI/EuRoC): report ATE "
                    "without alignment, the localisation's own error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -63,11 +68,17 @@ def run(args: argparse.Namespace) -> int:
 
     from mapfuse.cli.map_ import _is_log
 
-    inputs = [args.scans, args.map, args.config, args.times, args.ground_truth]
+    inputs = [args.scans, args.map, args.config, args.times, args.ground_truth, args.calib, args.calib_right]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
+    if args.left or args.right:
+        if args.scans:
+            raise InputError(f"give SCANS ({args.scans}) or --left / --right stereo pairs, not both")
+        return run_3d(args, inputs)
+    if not args.scans:
+        raise InputError("nothing to localise: give SCANS or --left / --right stereo pairs")
     if not _is_log(Path(args.scans)):
         return run_3d(args, inputs)
-    for flag in ("times", "intrinsics", "depth_scale", "ground_truth"):
+    for flag in ("times", "intrinsics", "depth_scale", "ground_truth", "calib", "calib_right"):
         if getattr(args, flag) is not None:
             raise InputError(f"--{flag.replace('_', '-')} is for 3D scan sequences; {args.scans} is a 2D laser log")
     if args.initial is not None and len(args.initial) != 3:
@@ -153,7 +164,7 @@ def run_3d(args: argparse.Namespace, inputs: list) -> int:
             raise InputError("--max-scans must be positive")
         seq = seq.subset(args.max_scans)
     prior = read_cloud(args.map)
-    status(f"{args.scans}: {len(seq)} {kind}; prior map {args.map}: {len(prior)} points")
+    status(f"{args.scans or args.left}: {len(seq)} {kind}; prior map {args.map}: {len(prior)} points")
     with tqdm(total=len(seq), desc="localize", unit="scan", disable=args.no_progress or None) as bar:
         res = localize_scans(seq.clouds(), prior.points, cfg.odometry3d, loc_cfg, initial, bar.update)
     extra = {}
@@ -164,7 +175,8 @@ def run_3d(args: argparse.Namespace, inputs: list) -> int:
 
         # the map frame is the reference's: no alignment, the error is the localisation's own
         extra["ate"] = ate(read_trajectory(args.ground_truth), Trajectory(seq.stamps, res.poses), align="none").to_dict()
-    config = {"input": str(args.scans), "map": args.map, "kind": kind, "stamps": seq.stamp_source,
+    config = {"input": str(args.scans) if args.scans else {"left": args.left, "right": args.right, "calib": args.calib},
+              "map": args.map, "kind": kind, "stamps": seq.stamp_source,
               "initial": args.initial, "max_scans": args.max_scans, "odometry3d": to_dict(cfg)["odometry3d"],
               "localize3d": to_dict(loc_cfg)}
     with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
