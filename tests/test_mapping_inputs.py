@@ -50,7 +50,8 @@ def test_rgbd_map_keeps_the_frames_colours(rgbd_map, data_dir):
     near = dist < 0.5 * voxel
     assert near.mean() > 0.5
     diff = np.abs(m.colors[idx[near]] - frame.colors[near])
-    assert np.median(diff) < 0.05  # measured 0.016 (84 % of the points near): a voxel mixes neighbouring pixels of 5 frames
+    # measured 0.016 (84 % of the points near): a voxel mixes neighbouring pixels of 5 frames
+    assert np.median(diff) < 0.05
     swapped = np.abs(m.colors[idx[near]][:, ::-1] - frame.colors[near])
     assert np.median(swapped) > np.median(diff)
 

@@ -137,7 +137,6 @@ def _initial_3d(values: list[float] | None):
 
 
 def run_3d(args: argparse.Namespace, inputs: list) -> int:
-    import numpy as np
     from tqdm import tqdm
 
     from mapfuse.cli.map3d import _sequence
@@ -174,15 +173,15 @@ def run_3d(args: argparse.Namespace, inputs: list) -> int:
         from mapfuse.trajectory import Trajectory
 
         # the map frame is the reference's: no alignment, the error is the localisation's own
-        extra["ate"] = ate(read_trajectory(args.ground_truth), Trajectory(seq.stamps, res.poses), align="none").to_dict()
-    config = {"input": str(args.scans) if args.scans else {"left": args.left, "right": args.right, "calib": args.calib},
-              "map": args.map, "kind": kind, "stamps": seq.stamp_source,
-              "initial": args.initial, "max_scans": args.max_scans, "odometry3d": to_dict(cfg)["odometry3d"],
-              "localize3d": to_dict(loc_cfg)}
+        est = Trajectory(seq.stamps, res.poses)
+        extra["ate"] = ate(read_trajectory(args.ground_truth), est, align="none").to_dict()
+    source = str(args.scans) if args.scans else {"left": args.left, "right": args.right, "calib": args.calib}
+    config = {"input": source, "map": args.map, "kind": kind, "stamps": seq.stamp_source, "initial": args.initial,
+              "max_scans": args.max_scans, "odometry3d": to_dict(cfg)["odometry3d"], "localize3d": to_dict(loc_cfg)}
     with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
         metrics = write_localization_3d(tmp, res, seq.stamps, prior.points, config, extra)
     status(f"{metrics['scans']} scans, {metrics['localised']} localised, {res.events['relocalisations']} "
-           f"relocalisations; median fitness {metrics['fitness']['median']:.2f}, "
+           f"relocalisations; median map fitness {metrics['fitness']['median']:.2f}, "
            f"{metrics['time_per_scan']['median_ms']:.1f} ms per scan (median); wrote {args.output}")
     if "ate" in extra:
         status(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (no alignment)")

@@ -18,17 +18,19 @@ def _sequence(args, cfg):
     from mapfuse.mapping.stereo_pairs import is_euroc_folder, stereo_sequence
 
     gap = cfg.scans3d.max_stamp_gap_factor
-    stereo_flags = [f for f in ("calib", "calib_right") if getattr(args, f, None)]
-    if getattr(args, "left", None) or getattr(args, "right", None) or (args.scans and is_euroc_folder(Path(args.scans))):
+    left, right = getattr(args, "left", None), getattr(args, "right", None)
+    calib, calib_right = getattr(args, "calib", None), getattr(args, "calib_right", None)
+    if left or right or (args.scans and is_euroc_folder(Path(args.scans))):
         if args.intrinsics or args.depth_scale is not None:
             raise InputError("--intrinsics / --depth-scale are for RGB-D folders; stereo pairs take --calib")
-        folder = None if getattr(args, "left", None) or getattr(args, "right", None) else args.scans
+        folder = None if left or right else args.scans
         if folder and args.times:
             raise InputError("--times is for image globs; a EuRoC folder's stamps come from cam0/data.csv")
-        return stereo_sequence(getattr(args, "left", None), getattr(args, "right", None), getattr(args, "calib", None),
-                               cfg.stereo3d, args.times, folder, getattr(args, "calib_right", None), gap), "stereo pairs"
-    if stereo_flags:
-        raise InputError(f"--{stereo_flags[0].replace('_', '-')} is for stereo pairs (--left / --right or a EuRoC folder)")
+        seq = stereo_sequence(left, right, calib, cfg.stereo3d, args.times, folder, calib_right, gap)
+        return seq, "stereo pairs"
+    if calib or calib_right:
+        flag = "--calib" if calib else "--calib-right"
+        raise InputError(f"{flag} is for stereo pairs (--left / --right or a EuRoC folder)")
     src = Path(args.scans)
     if is_rgbd_folder(src):
         if args.intrinsics:
@@ -43,10 +45,7 @@ def _sequence(args, cfg):
     return scan_sequence(args.scans, args.times, cfg.scans3d), "clouds"
 
 
-PRIOR_MAX_DT = 0.02  # s: a prior pose farther in time from its scan than this does not describe it
-
-
-def _prior(path: str, stamps: np.ndarray, stamp_source: str) -> np.ndarray:
+def _prior(path: str, stamps: np.ndarray, stamp_source: str, max_dt: float) -> np.ndarray:
     """One pose per scan: by index when the counts agree, else the prior's pose nearest each scan's stamp."""
     from mapfuse.io import read_trajectory
 
@@ -60,9 +59,9 @@ def _prior(path: str, stamps: np.ndarray, stamp_source: str) -> np.ndarray:
     j = np.clip(np.searchsorted(ts, stamps), 1, len(ts) - 1)
     j = np.where(np.abs(ts[j - 1] - stamps) <= np.abs(ts[j] - stamps), j - 1, j)
     dt = np.abs(ts[j] - stamps)
-    if np.any(dt > PRIOR_MAX_DT):
+    if np.any(dt > max_dt):
         i = int(np.argmax(dt))
-        raise InputError(f"{path}: no prior pose within {PRIOR_MAX_DT} s of scan {i} (stamp {stamps[i]:.6f}; "
+        raise InputError(f"{path}: no prior pose within {max_dt:g} s of scan {i} (stamp {stamps[i]:.6f}; "
                          f"nearest {dt[i]:.3g} s away)")
     return traj.poses[j]
 
@@ -86,7 +85,9 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
         if args.max_scans < 2:
             raise InputError("--max-scans must be at least 2")
         seq = seq.subset(args.max_scans)
-    prior = _prior(args.odometry_prior, seq.stamps, seq.stamp_source) if args.odometry_prior else None
+    prior = None
+    if args.odometry_prior:
+        prior = _prior(args.odometry_prior, seq.stamps, seq.stamp_source, cfg.scans3d.prior_max_dt)
     status(f"{args.scans or args.left}: {len(seq)} {kind}, stamps from {seq.stamp_source}")
     with tqdm(total=len(seq), desc="odometry", unit="scan", disable=args.no_progress or None) as bar:
         result = map_scans(seq.clouds(), seq.stamps, cfg, prior, bar.update)
@@ -94,8 +95,8 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
     if args.ground_truth:
         extra.update(errors_against(result, args.ground_truth))
     voxel = float(cfg.map_voxel3d or result.odometry.voxel_size)
-    config = {"input": str(args.scans) if args.scans else {"left": args.left, "right": args.right,
-                                                            "calib": args.calib}, "kind": kind, "stamps": seq.stamp_source, "max_scans": args.max_scans,
+    source = str(args.scans) if args.scans else {"left": args.left, "right": args.right, "calib": args.calib}
+    config = {"input": source, "kind": kind, "stamps": seq.stamp_source, "max_scans": args.max_scans,
               "odometry_prior": args.odometry_prior, **to_dict(cfg)}
     with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
         metrics = write_results_3d(tmp, result, config, voxel, args.map_format, extra)

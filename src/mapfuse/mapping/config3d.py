@@ -104,6 +104,9 @@ class PoseGraph3DConfig:
 class Scans3DConfig:
     # a step between two stamps longer than this x the median step: scans are missing, the sequence is refused
     max_stamp_gap_factor: Pos = 20.0
+    # s: an odometry prior at another rate pairs each scan with its nearest pose; one farther away than this
+    # does not describe the scan (a 10 Hz prior is within 0.05 s, a 200 Hz reference within 0.0025 s)
+    prior_max_dt: Pos = 0.02
 
 
 @typed_config
