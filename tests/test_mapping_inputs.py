@@ -208,3 +208,33 @@ def test_coloured_ply_scans_keep_their_colours(data_dir, tmp_path):
     # the tile's colours vary little (std 0.03-0.04): the colour of another point of it is a real contrast
     shuffled = np.median(np.abs(m.colors - tile.colors[np.random.default_rng(0).permutation(idx)]))
     assert diff < 0.01 and diff < 0.3 * shuffled  # measured 0.0012 against 0.022
+
+
+def test_prior_at_other_stamps_is_refused_with_one_line(data_dir, tmp_path, capsys):
+    """A pose file whose stamps lie nowhere near the images' (here 0..10 s against EuRoC's 1.4e9 s)."""
+    from mapfuse.io.trajectories import write_trajectory
+    from mapfuse.trajectory import Trajectory
+
+    poses = tmp_path / "prior.tum"
+    write_trajectory(poses, Trajectory(np.arange(11.0), np.repeat(np.eye(4)[None], 11, axis=0)), "tum")
+    rc = _run(["map", str(data_dir / EUROC / "mav0"), "--odometry-prior", str(poses), "-o", str(tmp_path / "o"),
+               "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc == 2 and "no prior pose within 0.02 s of scan 0" in err
+
+
+def test_stamp_gap_limit_is_a_config_key(lidar_pair, tmp_path):
+    """The real scan twice with a 30x gap in times.txt: refused by default (20x), accepted at 50x."""
+    from mapfuse.cloud import PointCloud
+    from mapfuse.errors import InputError
+    from mapfuse.io import write_cloud
+    from mapfuse.mapping.config3d import Scans3DConfig
+    from mapfuse.mapping.scans3d import scan_sequence
+
+    pts = lidar_pair[0].points[::50]
+    for i in range(5):
+        write_cloud(tmp_path / f"{i}.npy", PointCloud(pts))
+    (tmp_path / "times.txt").write_text("0.0\n0.1\n0.2\n3.2\n3.3\n")
+    with pytest.raises(InputError, match="limit 20x"):
+        scan_sequence(str(tmp_path))
+    assert len(scan_sequence(str(tmp_path), cfg=Scans3DConfig(max_stamp_gap_factor=50.0))) == 5

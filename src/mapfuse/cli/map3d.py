@@ -60,7 +60,7 @@ def _prior(path: str, stamps: np.ndarray, stamp_source: str, max_dt: float) -> n
     j = np.where(np.abs(ts[j - 1] - stamps) <= np.abs(ts[j] - stamps), j - 1, j)
     dt = np.abs(ts[j] - stamps)
     if np.any(dt > max_dt):
-        i = int(np.argmax(dt))
+        i = int(np.flatnonzero(dt > max_dt)[0])
         raise InputError(f"{path}: no prior pose within {max_dt:g} s of scan {i} (stamp {stamps[i]:.6f}; "
                          f"nearest {dt[i]:.3g} s away)")
     return traj.poses[j]
