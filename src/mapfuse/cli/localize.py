@@ -24,7 +24,7 @@ from pathlib import Path
 from mapfuse.cli.common import load_yaml, status, write_json
 from mapfuse.errors import InputError
 
-LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d")
+LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
 
 
 def add_parser(sub) -> None:
