@@ -152,3 +152,41 @@ def test_a_kidnapped_sensor_is_not_tracked_wrongly_and_relocalised(environment, 
         t, r = _err(res.poses[i], truth[i])
         assert t < 0.03 and r < 0.2
     assert _err(res.poses[2], truth[2])[0] > 5.0  # the bridged poses are the prediction, flagged, not a fix
+
+
+def test_per_point_stamps_are_deskewed_with_the_tracked_velocity(environment, prior_map):
+    """Scans of a sensor moving 1.3 m and 9 deg per sweep along its circle: each real point is seen from
+    where the sensor was at its own stamp (the point's sweep fraction, by azimuth; the skew is simulated,
+    no real stamped sweep with ground truth ships with the data). Deskewed with the
+    velocity of the localised scans the poses stay at the sweep's middle; taken as instantaneous they do not."""
+    from mapfuse.mapping.config3d import Odometry3DConfig
+    from mapfuse.mapping.localize3d import localize_scans
+
+    n, radius = 40, 8.3
+    steps = np.arange(6)
+    da = 2 * np.pi / n
+    path = loop_path(n, radius)[steps]
+    scans = []
+    for k, local in zip(steps, cut_scans(environment, path, 30.0, 10000, seed=8)):
+        world = tf.apply(path[k - steps[0]], local)
+        s = 0.5 * (-np.arctan2(local[:, 1], local[:, 0]) / np.pi + 1.0)  # a clockwise sweep from behind
+        a = k * da + (s - 0.5) * da  # the sensor's angle on the circle when it saw each point
+        pos = np.column_stack([radius * np.cos(a), radius * np.sin(a), np.zeros(len(a))])
+        yaw = a + np.pi / 2
+        c, sn = np.cos(yaw), np.sin(yaw)
+        d = world - pos  # into the sensor frame of that moment: R(yaw)^T (world - pos)
+        seen = np.column_stack([c * d[:, 0] + sn * d[:, 1], -sn * d[:, 0] + c * d[:, 1], d[:, 2]])
+        scans.append(PointCloud(seen, timestamps=0.1 * s))
+    from mapfuse.io import read_cloud
+
+    prior = read_cloud(prior_map[0]).points
+    truth = np.array([prior_map[1] @ T for T in path])
+    errs = {}
+    for mode in ("auto", "none"):
+        res = localize_scans(((c, None) for c in scans), prior, Odometry3DConfig(deskew=mode))
+        errs[mode] = max(_err(res.poses[i], truth[i])[0] for i in range(2, len(path)))
+        if mode == "auto":
+            assert res.events["deskewed_scans"] == len(path) - 2
+    # measured 6.5 cm against 40 cm: what is left is deskew.py's first-order screw on 9 deg per sweep and the
+    # velocity of the first two scans (they have none to be deskewed with and sit 0.36 m off)
+    assert errs["auto"] < 0.1 and errs["auto"] < 0.25 * errs["none"]

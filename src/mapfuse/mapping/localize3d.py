@@ -23,6 +23,7 @@ from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import InputError, MapfuseError, RegistrationError
 from mapfuse.geometry.voxel import voxel_downsample
+from mapfuse.mapping.deskew import deskew, normalized_stamps
 from mapfuse.mapping.config3d import Localize3DConfig, Odometry3DConfig
 from mapfuse.mapping.odometry3d import MIN_SCAN_POINTS, AdaptiveThreshold, body_covariance, check_config
 from mapfuse.registration import FineConfig, GlobalConfig, PreparedCloud, register, register_coarse_to_fine
@@ -77,7 +78,7 @@ class Localizer3D:
         self.initial: dict | None = None
         self.relocalisations: list[dict] = []
         self.events = {"registration_failed": 0, "degenerate": 0, "low_fitness": 0, "off_map": 0, "not_converged": 0,
-                       "skipped_scans": 0, "relocalisations": 0, "relocalisations_untrusted": 0}
+                       "skipped_scans": 0, "relocalisations": 0, "relocalisations_untrusted": 0, "deskewed_scans": 0}
 
     # ------------------------------------------------------------ set-up from the first scan
     def _init(self, scan: np.ndarray) -> None:
@@ -149,6 +150,11 @@ class Localizer3D:
         raw = np.asarray(as_points(cloud), float)
         if self.target is None:
             self._init(raw)
+        # per-point stamps: the sweep moved to its middle with the velocity of the last two localised scans
+        s = normalized_stamps(raw, cloud.timestamps if isinstance(cloud, PointCloud) else None, self.cfg.deskew)
+        if s is not None and len(self.ok) >= 2 and self.ok[-1] and self.ok[-2]:
+            raw = deskew(raw, s, self.delta)
+            self.events["deskewed_scans"] += 1
         pts = self._crop(raw)
         if len(pts) < MIN_SCAN_POINTS:
             raise InputError(f"scan has {len(pts)} points within range {self.cfg.min_range}..{self.max_range:.3g} m "
