@@ -98,3 +98,44 @@ class RGBDConfig:
 class PoseGraph3DConfig:
     odometry_sigma_floor_m: NonNeg = 0.002
     odometry_sigma_floor_deg: NonNeg = 0.05
+
+
+@typed_config
+class Scans3DConfig:
+    # a step between two stamps longer than this x the median step: scans are missing, the sequence is refused
+    max_stamp_gap_factor: Pos = 20.0
+    # s: an odometry prior at another rate pairs each scan with its nearest pose; one farther away than this
+    # does not describe the scan (a 10 Hz prior is within 0.05 s, a 200 Hz reference within 0.0025 s)
+    prior_max_dt: Pos = 0.02
+
+
+@typed_config
+class Localize3DConfig:
+    """Tracking in a fixed prior map (`mapfuse localize`); the registration settings are Odometry3DConfig's."""
+
+    # consecutive failed registrations after which the pose is searched again over the whole map (global
+    # registration with its trust checks): the constant-velocity bridge drifts and a lost tracker never recovers
+    relocalize_after: Int = Field(3, ge=1)
+    # the first pose: the coarse-to-fine pipeline's fine fitness below this is no localisation
+    min_initial_fitness: Fraction = 0.3
+    # every accepted pose: this fraction of the scan (at the registration voxel) within map_fitness_voxels x
+    # voxel of the map. The registration's own fitness counts inside its adaptive threshold (up to 10 voxels),
+    # where a scan slid metres along the ground still "fits" 0.9; within one voxel true poses fit 0.97-0.99
+    # and such slides 0.04-0.35 (bench/localize3d.py's scans, kidnapped by 3-12 steps along the circle)
+    min_map_fitness: Fraction = 0.5
+    map_fitness_voxels: Pos = 1.0
+
+
+@typed_config
+class Stereo3DConfig:
+    """Stereo pairs as mapping input: the front end's settings (sensors.stereo.SGBMConfig) per pair."""
+
+    min_depth: Optional[Pos] = None  # m; None: what the disparity range allows
+    max_depth: Optional[Pos] = None  # m; None: max_depth_baselines x the baseline
+    # depth error grows with depth^2 / baseline: beyond ~40 baselines (EuRoC 4.4 m, KITTI 21 m) a pixel of
+    # disparity is more than ~5 % of the depth, too coarse for the odometry's voxels
+    max_depth_baselines: Pos = 40.0
+    scale: Pos = 1.0  # image scale before matching
+    block_size: Int = Field(5, ge=1, le=51)
+    uniqueness_ratio: Int = Field(10, ge=0, le=100)
+    num_disparities: Int = Field(128, ge=16)
