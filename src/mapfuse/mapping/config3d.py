@@ -21,6 +21,13 @@ class Odometry3DConfig:
     window_keyframes: Int = Field(0, ge=0)  # > 0: the local map holds only the last N keyframes (a sliding window)
     map_radius_factor: Pos = 1.0  # voxels farther than factor x max_range from the sensor are forgotten
     k_neighbors: Int = Field(10, ge=3)  # normals of scan and map (FGICP plane covariances; 6: see BENCHMARKS.md)
+    # FGICP searches the scan's normals in a voxel hash of cells this factor x the scan's voxel: the k
+    # nearest of a voxel-spaced surface lie within ~1.8 voxels for k = 10, and the 27 cells hold every
+    # point within one cell; the map's cells are its voxel (its points are >= 4x denser)
+    normal_cell_factor: Pos = 2.0
+    fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness (FineConfig's FGICP default)
+    degeneracy_ratio: Pos = Field(1e-4, lt=1)  # constraint eigenvalue ratio below which a direction is free (FineConfig's)
+    min_correspondences: Int = Field(10, ge=6)  # fewer matches than this: the registration failed (FineConfig's)
     keyframe_distance: Optional[Pos] = None  # m since the last keyframe; None: 3 voxels
     keyframe_angle_deg: Pos = 10.0  # a new map costs its normals: every few scans, not every scan
     # adaptive correspondence threshold (KISS-ICP): 3 sigma of the constant-velocity model's error
@@ -72,6 +79,10 @@ class Loop3DConfig:
     coarse_factor: Pos = 6.0  # a first pass at factor x voxel pulls the estimate in
     free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
     max_free_space_violation: Fraction = 0.08
+    # the verification's own registration (scan to scan at the odometry voxel)
+    verify_k_neighbors: Int = Field(10, ge=3)  # the odometry's k: both clouds are at its voxel
+    verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
+    free_space_tolerance_factor: Pos = 1.5  # x voxel: a point this close to a surface seen is not in free space
     robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
     # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;

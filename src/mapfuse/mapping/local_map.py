@@ -155,3 +155,47 @@ class MapCovariances:
             covs[q], kth[q] = knn_covariances(points, tree, q, self.k)
         self.covs, self.kth_d2, self.recomputed = covs, kth, len(q)
         return covs
+
+
+def _neighbour_keys(keys: np.ndarray) -> np.ndarray:
+    """The packed keys of the 27 cells around each of ``keys`` (voxel_keys' 21-bit fields), unique."""
+    steps = np.array([(dx << 42) + (dy << 21) + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)],
+                     np.int64)
+    return np.unique((np.unique(keys)[:, None] + steps[None, :]).ravel())
+
+
+class MapNormals:
+    """k-NN normals of a 3D local map kept across insertions, searched in a voxel hash of the map's own
+    cells (point_hash.PointHash, cell = the map voxel): a point's k nearest come from its 27 cells, so
+    only points within one cell of a cell that gained or lost points can change; the rest keep theirs,
+    the same normals as a full estimate."""
+
+    def __init__(self, k: int):
+        self.k = int(k)
+        self.normals = np.empty((0, 3))
+        self.recomputed = 0  # points recomputed at the last update (the rest reused)
+
+    def reset(self) -> None:
+        self.normals = np.empty((0, 3))
+
+    def update(self, hashed, keys: np.ndarray, n_old: int, kept: np.ndarray | None,
+               removed_keys: np.ndarray) -> np.ndarray:
+        """``hashed``: PointHash of the map after insertion and forgetting, ``keys`` its points' cell keys;
+        its first points are the last update's survivors in order, then the new ones; ``kept`` the
+        forgetting mask over old + new (None: none went), ``removed_keys`` the forgotten points' cells."""
+        n_total = len(keys) if kept is None else len(kept)
+        normals = np.concatenate([self.normals[:n_old], np.zeros((n_total - n_old, 3))])
+        is_new = np.arange(n_total) >= n_old
+        if kept is not None:
+            normals, is_new = normals[kept], is_new[kept]
+        touched = np.concatenate([keys[is_new], removed_keys])
+        dirty = is_new.copy()
+        if len(touched) and (~is_new).any():
+            near = _neighbour_keys(touched)
+            old = np.flatnonzero(~is_new)
+            dirty[old[np.isin(keys[old], near, assume_unique=False)]] = True
+        q = np.flatnonzero(dirty)
+        if len(q):
+            normals[q] = hashed.normals(q, self.k)
+        self.normals, self.recomputed = normals, len(q)
+        return normals

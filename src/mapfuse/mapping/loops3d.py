@@ -83,7 +83,8 @@ class LoopDetector3D:
     def _cloud(self, k: int, points: np.ndarray) -> PreparedCloud:
         if k not in self._prepared:
             # at the odometry's voxel: the loop's accuracy needs no more, the verification's time does
-            self._prepared[k] = PreparedCloud.prepare(points, self.voxel, k_neighbors=10, num_threads=self.num_threads)
+            self._prepared[k] = PreparedCloud.prepare(points, self.voxel, k_neighbors=self.cfg.verify_k_neighbors,
+                                                    num_threads=self.num_threads)
         return self._prepared[k]
 
     def candidates(self, k: int, old: np.ndarray, est: np.ndarray,
@@ -128,8 +129,8 @@ class LoopDetector3D:
         chk = LoopCheck3D(int(k), int(j), source, sc_distance)
         src, tgt = self._cloud(k, pts_k), self._cloud(j, pts_j)
         pts_k, pts_j = src.original_points, tgt.original_points
-        fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=10, num_threads=self.num_threads,
-                          translation_tolerance=1e-3 * self.voxel, max_iterations=50)
+        fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=cfg.verify_k_neighbors, num_threads=self.num_threads,
+                          translation_tolerance=1e-3 * self.voxel, max_iterations=cfg.verify_max_iterations)
         try:
             r = register(src, tgt, init=T0, config=fine, max_correspondence_distance=cfg.coarse_factor * self.voxel)
             r = register(src, tgt, init=r.T_target_source, config=fine,
@@ -149,7 +150,7 @@ class LoopDetector3D:
         if r.degenerate:
             problems.append(f"geometry leaves {len(r.degenerate_directions)} direction(s) unconstrained")
         if cfg.free_space and not problems:
-            v = alignment_violation(T, pts_k, pts_j, np.zeros(3), np.zeros(3), tolerance=1.5 * self.voxel)
+            v = alignment_violation(T, pts_k, pts_j, np.zeros(3), np.zeros(3), tolerance=cfg.free_space_tolerance_factor * self.voxel)
             chk.free_space_violation = float(v)
             if v > cfg.max_free_space_violation:
                 problems.append(f"{v:.0%} of the aligned points lie where a sensor saw empty space")

@@ -24,7 +24,9 @@ from mapfuse.registration.downsample import voxel_downsample as compiled_voxel_d
 from mapfuse.registration.kdtree import KdTree
 from mapfuse.mapping.config3d import Odometry3DConfig
 from mapfuse.mapping.deskew import deskew, normalized_stamps
-from mapfuse.mapping.local_map import MapCovariances, VoxelHashMap
+from mapfuse.mapping.hashed_fgicp import HashedTarget, register_hashed_fgicp
+from mapfuse.mapping.local_map import MapCovariances, MapNormals, VoxelHashMap
+from mapfuse.mapping.point_hash import PointHash
 from mapfuse.registration import FineConfig, GlobalConfig, PreparedCloud, register, register_coarse_to_fine
 
 log = logging.getLogger(__name__)
@@ -126,6 +128,11 @@ class Odometry3D:
         self.delta = np.eye(4)
         self.threshold: AdaptiveThreshold | None = None
         self._map_covs = MapCovariances(self.cfg.k_neighbors)
+        # FGICP reads the map from a voxel hash (no tree, normals kept across keyframes); the other
+        # methods from a PreparedCloud for mapfuse's register
+        self.hashed = self.cfg.method == "fgicp"
+        self._map_normals = MapNormals(self.cfg.k_neighbors)
+        self._htarget: HashedTarget | None = None
         self.stage_s = dict.fromkeys(("deskew_crop", "downsample", "source_prep", "registration", "map_insert",
                                       "map_prep"), 0.0)
 
@@ -253,6 +260,8 @@ class Odometry3D:
         return r.T_target_source, body_covariance(r.fine_result, r.T_target_source)
 
     def _register_local(self, pts: np.ndarray, pred: np.ndarray, thr: float):
+        if self.hashed:
+            return self._register_hashed(pts, pred, thr)
         cfg = self.cfg
         t0 = time.perf_counter()
         src = PreparedCloud.prepare(pts, cfg.source_voxel_factor * self.voxel, k_neighbors=cfg.k_neighbors,
@@ -270,6 +279,37 @@ class Odometry3D:
             log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
             self.events["registration_failed"] += 1
             return pred, _failed_covariance(cfg), False
+        return self._judge(r, pred)
+
+    def _register_hashed(self, pts: np.ndarray, pred: np.ndarray, thr: float):
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        v = cfg.source_voxel_factor * self.voxel
+        src = compiled_voxel_downsample(pts, v)
+        try:
+            if len(src) < max(cfg.k_neighbors, MIN_SCAN_POINTS // 5):
+                raise InputError(f"{len(src)} points after downsampling")
+            if self._htarget is None or len(self._htarget) < cfg.k_neighbors:
+                raise InputError(f"the local map has {0 if self._htarget is None else len(self._htarget)} points")
+            normals = PointHash(src, cfg.normal_cell_factor * v).normals(np.arange(len(src)), cfg.k_neighbors)
+            t1 = time.perf_counter()
+            self.stage_s["source_prep"] += t1 - t0
+            r = register_hashed_fgicp(
+                src, normals, self._htarget, pred, max_distance=thr, epsilon=cfg.fgicp_epsilon,
+                max_iterations=cfg.max_iterations,
+                translation_tolerance=cfg.convergence_translation_factor * self.voxel,
+                rotation_tolerance_rad=float(np.deg2rad(cfg.convergence_rotation_deg)),
+                degeneracy_ratio=cfg.degeneracy_ratio, min_correspondences=cfg.min_correspondences,
+                num_threads=cfg.num_threads)
+            self.stage_s["registration"] += time.perf_counter() - t1
+        except MapfuseError as exc:
+            log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
+            self.events["registration_failed"] += 1
+            return pred, _failed_covariance(cfg), False
+        return self._judge(r, pred)
+
+    def _judge(self, r, pred: np.ndarray):
+        cfg = self.cfg
         if r.degenerate:
             self.events["degenerate"] += 1
             return pred, _failed_covariance(cfg), False
@@ -294,17 +334,34 @@ class Odometry3D:
             self._map_covs.reset()
         else:
             world = tf.apply(pose, map_pts)
-            if self._target is not None and len(self.map):
-                # KISS-ICP's map resolution: a point nearer than the insertion voxel to one already in the
-                # map adds nothing but work (the map stays ~4x smaller than with duplicates up to the cap)
+            # KISS-ICP's map resolution: a point nearer than the insertion voxel to one already in the
+            # map adds nothing but work (the map stays ~4x smaller than with duplicates up to the cap)
+            min_d2 = self.voxel ** 2 / cfg.max_points_per_voxel
+            if self.hashed and self._htarget is not None and len(self.map):
+                _, d2 = self._htarget.hash.nearest(world, np.sqrt(min_d2))
+                world = world[d2 >= min_d2]
+            elif self._target is not None and len(self.map):
                 _, d2 = self._target.tree.nearest(world - self._target.offset)
-                world = world[d2 >= self.voxel ** 2 / cfg.max_points_per_voxel]
+                world = world[d2 >= min_d2]
+            n_old = len(self.map)
             self.map.add(world)
+        keys_before = self.map.keys
         self.map.forget_far(pose[:3, 3])
         kept = None if w > 0 else self.map.last_kept
         self.max_map_points = max(self.max_map_points, len(self.map))
         t1 = time.perf_counter()
         self.stage_s["map_insert"] += t1 - t0
+        if self.hashed:
+            if w > 0:
+                n_old, removed = 0, np.empty(0, np.int64)
+                self._map_normals.reset()
+            else:
+                removed = keys_before[~kept] if kept is not None else np.empty(0, np.int64)
+            hashed = PointHash(self.map.points, self.voxel)
+            normals = self._map_normals.update(hashed, self.map.keys, n_old, kept, removed)
+            self._htarget = HashedTarget(hashed, normals)
+            self.stage_s["map_prep"] += time.perf_counter() - t1
+            return
         self._target = PreparedCloud(self.map.points, k_neighbors=cfg.k_neighbors, num_threads=cfg.num_threads,
                                      voxel_size=cfg.source_voxel_factor * self.voxel)
         if len(self.map) >= cfg.k_neighbors:

@@ -1,0 +1,231 @@
+"""FGICP of a scan against a voxel-hashed local map: the correspondence search (the nearest map point
+among the 27 cells around the moved source point) and the FGICP accumulation in one compiled pass.
+
+The cost and its solver are mapfuse's FGICP (registration/factors.py, the digital-twin paper's Eq. 6-8):
+sum r^T (C_t + R C_s R^T)^-1 r with r = y - (R p + t) and plane covariances C = I - (1 - e) n n^T from
+k-NN normals, each step the minimum of the cost's quadratic model in x = [t, Euler zyx]; the covariance
+of the result is the inverse GICP information of a left perturbation about the source centroid, times
+the residual variance, as ``register`` reports it. What differs from ``register(method="fgicp")``: the
+nearest neighbour and the normals' k nearest are searched within the 27 cells of a voxel hash (exact
+within one cell, which is the map voxel) instead of a k-d tree.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from mapfuse import transforms as tf
+from mapfuse.errors import RegistrationError
+from mapfuse.mapping.point_hash import PointHash, nearest_one
+from mapfuse.registration.result import RegistrationResult
+
+LINEARIZE, INFORMATION = 0, 1
+
+
+@njit(cache=True, inline="always")
+def _inv3(C, M):
+    a, b, c, d, e, f = C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2]
+    A, B, Cc = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * Cc
+    inv = 1.0 / det
+    M[0, 0], M[0, 1], M[0, 2] = A * inv, B * inv, Cc * inv
+    M[1, 1], M[1, 2] = (a * f - c * c) * inv, (b * c - a * e) * inv
+    M[2, 2] = (a * d - b * b) * inv
+    M[1, 0], M[2, 0], M[2, 1] = M[0, 1], M[0, 2], M[1, 2]
+
+
+@njit(cache=True, parallel=True)
+def _search_accumulate(mode, T, src, src_n, max_d2, eps, dR, pts, tn, tkeys, tstart, tcount, mask, cell, chunks,
+                       center, length, idx, d2out):
+    """Per chunk of source points: H (6x6), b, cost, matches; LINEARIZE: FGICP's J = [-I | -(dR_k p)];
+    INFORMATION: GICP's left J = [-[q - c]x | I] about c = T's translation (the centroid of the centred
+    source), and the point-to-plane constraint matrix [(q - center) x n_t / length, n_t] (``Hd``)."""
+    n = src.shape[0]
+    Hs = np.zeros((chunks, 6, 6))
+    Hd = np.zeros((chunks, 6, 6))
+    bs = np.zeros((chunks, 6))
+    es = np.zeros(chunks)
+    ms = np.zeros(chunks, np.int64)
+    R = T[:3, :3]
+    t = T[:3, 3]
+    w = 1.0 - eps
+    for c in prange(chunks):
+        C = np.empty((3, 3))
+        M = np.empty((3, 3))
+        J = np.empty((3, 6))
+        MJ = np.empty((3, 6))
+        r = np.empty(3)
+        q = np.empty(3)
+        m = np.empty(3)
+        jd = np.empty(6)
+        H = Hs[c]
+        b = bs[c]
+        for i in range(c * n // chunks, (c + 1) * n // chunks):
+            p0, p1, p2 = src[i, 0], src[i, 1], src[i, 2]
+            for a in range(3):
+                q[a] = R[a, 0] * p0 + R[a, 1] * p1 + R[a, 2] * p2 + t[a]
+            j, d2 = nearest_one(q[0], q[1], q[2], max_d2, pts, tkeys, tstart, tcount, mask, cell)
+            idx[i] = j
+            if j < 0:
+                d2out[i] = np.inf
+                continue
+            d2out[i] = d2
+            for a in range(3):
+                m[a] = R[a, 0] * src_n[i, 0] + R[a, 1] * src_n[i, 1] + R[a, 2] * src_n[i, 2]
+            for a in range(3):
+                for k in range(a, 3):
+                    C[a, k] = (2.0 if a == k else 0.0) - w * (tn[j, a] * tn[j, k] + m[a] * m[k])
+                    C[k, a] = C[a, k]
+            _inv3(C, M)
+            for a in range(3):
+                r[a] = pts[j, a] - q[a]
+            if mode == LINEARIZE:
+                for a in range(3):
+                    for k in range(3):
+                        J[a, k] = -1.0 if a == k else 0.0
+                        J[a, 3 + k] = -(dR[k, a, 0] * p0 + dR[k, a, 1] * p1 + dR[k, a, 2] * p2)
+            else:
+                u0, u1, u2 = q[0] - t[0], q[1] - t[1], q[2] - t[2]
+                # d(Exp(w) q)/dw = -[q]x, rows of -[u]x
+                J[0, 0], J[0, 1], J[0, 2] = 0.0, u2, -u1
+                J[1, 0], J[1, 1], J[1, 2] = -u2, 0.0, u0
+                J[2, 0], J[2, 1], J[2, 2] = u1, -u0, 0.0
+                for a in range(3):
+                    for k in range(3):
+                        J[a, 3 + k] = 1.0 if a == k else 0.0
+                v0, v1, v2 = q[0] - center[0], q[1] - center[1], q[2] - center[2]
+                n0, n1, n2 = tn[j, 0], tn[j, 1], tn[j, 2]
+                jd[0], jd[1], jd[2] = (v1 * n2 - v2 * n1) / length, (v2 * n0 - v0 * n2) / length, \
+                    (v0 * n1 - v1 * n0) / length
+                jd[3], jd[4], jd[5] = n0, n1, n2
+                for k in range(6):
+                    for l in range(k, 6):
+                        Hd[c, k, l] += jd[k] * jd[l]
+            e = 0.0
+            for a in range(3):
+                e += r[a] * (M[a, 0] * r[0] + M[a, 1] * r[1] + M[a, 2] * r[2])
+                for k in range(6):
+                    MJ[a, k] = M[a, 0] * J[0, k] + M[a, 1] * J[1, k] + M[a, 2] * J[2, k]
+            es[c] += e
+            ms[c] += 1
+            for k in range(6):
+                b[k] += J[0, k] * (M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]) \
+                    + J[1, k] * (M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]) \
+                    + J[2, k] * (M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2])
+                for l in range(k, 6):
+                    H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
+    Ht = np.zeros((6, 6))
+    Dt = np.zeros((6, 6))
+    bt = np.zeros(6)
+    for c in range(chunks):
+        Ht += Hs[c]
+        Dt += Hd[c]
+        bt += bs[c]
+    for k in range(6):
+        for l in range(k):
+            Ht[k, l] = Ht[l, k]
+            Dt[k, l] = Dt[l, k]
+    return Ht, bt, es.sum(), ms.sum(), Dt
+
+
+class HashedTarget:
+    """The local map as FGICP reads it: a point hash, the unit normal of each sorted point, and the
+    centre / half extent the constraint analysis measures rotation with."""
+
+    def __init__(self, hashed: PointHash, normals: np.ndarray):
+        self.hash = hashed
+        self.normals_sorted = np.ascontiguousarray(normals[hashed.order])
+        pts = hashed.sorted_points
+        self.center = pts.mean(axis=0) if len(pts) else np.zeros(3)
+        self.length = max(float(np.linalg.norm(pts.max(0) - pts.min(0))) / 2.0, 1e-12) if len(pts) else 1.0
+
+    def __len__(self) -> int:
+        return len(self.hash)
+
+
+def _euler_jacobians(R: np.ndarray) -> np.ndarray:
+    Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*tf.matrix_to_euler_zyx(R))
+    return np.ascontiguousarray(np.stack([Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx]))
+
+
+def _retract(T: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    x = np.concatenate([T[:3, 3], tf.matrix_to_euler_zyx(T[:3, :3])]) + dx
+    return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
+
+
+def _delta(T_new: np.ndarray, T_old: np.ndarray) -> tuple[float, float]:
+    D = T_new @ tf.invert(T_old)
+    R = D[:3, :3]
+    sin2 = np.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
+    return float(np.arctan2(0.5 * sin2, 0.5 * (np.trace(R) - 1.0))), float(np.linalg.norm(D[:3, 3]))
+
+
+def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: HashedTarget, init: np.ndarray, *,
+                          max_distance: float, epsilon: float, max_iterations: int, translation_tolerance: float,
+                          rotation_tolerance_rad: float, degeneracy_ratio: float, min_correspondences: int,
+                          num_threads: int) -> RegistrationResult:
+    """T_map_scan from ``init``; raises RegistrationError when fewer than ``min_correspondences`` match."""
+    import time
+
+    t0 = time.perf_counter()
+    threads = max(1, min(num_threads or numba.config.NUMBA_NUM_THREADS, numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(threads)
+    chunks = 4 * threads  # a few chunks per thread: the scan's far side matches fewer points
+    offset = src.mean(axis=0)
+    P = np.ascontiguousarray(src - offset)  # centred: rotation steps do not swing a lever arm to the origin
+    N = np.ascontiguousarray(src_normals, dtype=np.float64)
+    arrays = target.hash.arrays
+    n = len(P)
+    idx, d2 = np.empty(n, np.int64), np.empty(n)
+    max_d2 = float(max_distance) ** 2
+    need = max(min_correspondences, 6)
+
+    def run(mode, T):
+        return _search_accumulate(mode, np.ascontiguousarray(T), P, N, max_d2, float(epsilon),
+                                  _euler_jacobians(T[:3, :3]) if mode == LINEARIZE else np.zeros((3, 3, 3)),
+                                  arrays[0], target.normals_sorted, *arrays[1:], chunks, target.center,
+                                  target.length, idx, d2)
+
+    T = init @ tf.translation_matrix(offset)
+    converged, it = False, 0
+    for it in range(1, max_iterations + 1):
+        H, b, _, m, _ = run(LINEARIZE, T)
+        if m < need:
+            raise RegistrationError(f"only {m} correspondences within {max_distance:.4g} (need {need}); "
+                                    "the initial guess is too far off or the clouds do not overlap")
+        try:
+            dx = -np.linalg.solve(H, b)
+        except np.linalg.LinAlgError:
+            dx = -np.linalg.lstsq(H, b, rcond=None)[0]
+        T_new = _retract(T, dx)
+        if not np.all(np.isfinite(T_new)):
+            raise RegistrationError("the solve produced a non-finite transform")
+        drot, dtrans = _delta(T_new, T)
+        T = T_new
+        if drot < rotation_tolerance_rad and dtrans < translation_tolerance:
+            converged = True
+            break
+    H, _, chi2, m, D = run(INFORMATION, T)  # correspondences searched at the final pose
+    if m < need:
+        raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")
+    sigma2 = chi2 / max(3 * m - 6, 1)
+    try:
+        cov = np.linalg.inv(H) * sigma2
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(H) * sigma2
+    eig, vec = np.linalg.eigh(D)
+    free = eig < degeneracy_ratio * max(eig[-1], 1e-300)
+    ok = idx >= 0
+    reason = "increment below tolerance" if converged else "max iterations reached"
+    if free.any():
+        reason = f"{reason}; geometry leaves {int(free.sum())} direction(s) unconstrained"
+    T_w = T @ tf.translation_matrix(-offset)
+    return RegistrationResult(
+        T_target_source=T_w, method="fgicp", scale=1.0, fitness=m / n, inlier_rmse=float(np.sqrt(d2[ok].mean())),
+        num_correspondences=int(m), iterations=it, converged=converged, reason=reason,
+        time_s=time.perf_counter() - t0, covariance=cov, covariance_order=["rx", "ry", "rz", "tx", "ty", "tz"],
+        degenerate_directions=[vec[:, i].tolist() for i in np.flatnonzero(free)],
+        constraint_eigenvalues=eig.tolist(), voxel_size=float(target.hash.cell),
+        max_correspondence_distance=float(max_distance), covariance_point=T[:3, 3].copy())

@@ -1,0 +1,261 @@
+"""A compiled voxel hash over a 3D point set: points sorted by cell, an open-addressing table from a cell
+to its run of points, and the two searches odometry needs from it (KISS-ICP's idea): the nearest point
+and the k nearest points among the 27 cells around a query, no tree to build.
+
+Both searches are exact for neighbours within one cell size of the query (the 27 cells hold every point
+that close); beyond it they return the nearest among the 27 cells. Cells whose box lies farther than
+the best candidate so far are skipped, the query's own cell first, so a query on a surface reads a few
+cells only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from mapfuse.geometry.compiled import neighbour_covariance_into
+
+_OFF = 1 << 20  # cell indices within +-1e6 cells fit 21 bits per axis
+_EMPTY = -1
+
+
+@njit(cache=True, inline="always")
+def _pack(ix, iy, iz):
+    return ((ix + _OFF) << 42) | ((iy + _OFF) << 21) | (iz + _OFF)
+
+
+@njit(cache=True, inline="always")
+def _slot(ix, iy, iz, mask):
+    # Teschner et al.'s spatial hash (KISS-ICP's too); int64 products wrap, the mask keeps it in range
+    return ((ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791)) & mask
+
+
+@njit(cache=True, inline="always")
+def lookup(tkeys, mask, ix, iy, iz):
+    """Table slot of cell (ix, iy, iz), -1 when the cell holds no point."""
+    key = _pack(ix, iy, iz)
+    s = _slot(ix, iy, iz, mask)
+    while True:
+        k = tkeys[s]
+        if k == key:
+            return s
+        if k == _EMPTY:
+            return -1
+        s = (s + 1) & mask
+
+
+@njit(cache=True)
+def _build(points, cell):
+    n = points.shape[0]
+    cells = np.empty((n, 3), np.int64)
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        for a in range(3):
+            cells[i, a] = np.int64(np.floor(points[i, a] / cell))
+        keys[i] = _pack(cells[i, 0], cells[i, 1], cells[i, 2])
+    order = np.argsort(keys, kind="mergesort")  # stable: points keep their order inside a cell
+    nu = 0
+    for r in range(n):
+        if r == 0 or keys[order[r]] != keys[order[r - 1]]:
+            nu += 1
+    size = 16
+    while size < 2 * nu:
+        size *= 2
+    mask = size - 1
+    tkeys = np.full(size, _EMPTY, np.int64)
+    tstart = np.zeros(size, np.int64)
+    tcount = np.zeros(size, np.int64)
+    for r in range(n):
+        i = order[r]
+        if r > 0 and keys[i] == keys[order[r - 1]]:
+            continue
+        s = _slot(cells[i, 0], cells[i, 1], cells[i, 2], mask)
+        while tkeys[s] != _EMPTY:
+            s = (s + 1) & mask
+        tkeys[s] = keys[i]
+        tstart[s] = r
+        e = r + 1
+        while e < n and keys[order[e]] == keys[i]:
+            e += 1
+        tcount[s] = e - r
+    sorted_pts = np.empty((n, 3))
+    for r in range(n):
+        sorted_pts[r] = points[order[r]]
+    return sorted_pts, order, tkeys, tstart, tcount, mask
+
+
+class PointHash:
+    """``points`` (n, 3) hashed into cubic cells of ``cell``; ``sorted_points[r]`` is ``points[order[r]]``."""
+
+    def __init__(self, points: np.ndarray, cell: float):
+        self.cell = float(cell)
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        self.sorted_points, self.order, self.tkeys, self.tstart, self.tcount, self.mask = _build(pts, self.cell)
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    @property
+    def arrays(self):
+        """What the compiled searches take: (sorted points, table keys, starts, counts, mask, cell)."""
+        return self.sorted_points, self.tkeys, self.tstart, self.tcount, self.mask, self.cell
+
+    def nearest(self, query: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(index into ``points``, squared distance) of each query's nearest point; -1 / inf beyond reach."""
+        q = np.ascontiguousarray(query, dtype=np.float64)
+        idx, d2 = _nearest_all(q, float(max_distance) ** 2, *self.arrays)
+        return np.where(idx >= 0, self.order[np.maximum(idx, 0)], -1), d2
+
+    def normals(self, which: np.ndarray, k: int) -> np.ndarray:
+        """Unit normals (smallest-eigenvalue axis of the k-NN covariance, the point itself included) of
+        ``points[which]``, from their k nearest points of this set."""
+        rank = np.empty(len(self.order), np.int64)
+        rank[self.order] = np.arange(len(self.order))
+        return _normals_of(rank[np.asarray(which, np.int64)], int(k), *self.arrays)
+
+
+@njit(cache=True, inline="always")
+def nearest_one(q0, q1, q2, best_d2, pts, tkeys, tstart, tcount, mask, cell):
+    """(sorted index, squared distance) of the nearest point to q among the 27 cells, if nearer than
+    ``best_d2`` (else -1, best_d2)."""
+    ix, iy, iz = np.int64(np.floor(q0 / cell)), np.int64(np.floor(q1 / cell)), np.int64(np.floor(q2 / cell))
+    lo0, lo1, lo2 = q0 - ix * cell, q1 - iy * cell, q2 - iz * cell  # distances to the cell's lower faces
+    hi0, hi1, hi2 = cell - lo0, cell - lo1, cell - lo2
+    best = -1
+    for n in range(27):
+        # n = 0 is the own cell (0, 0, 0); then the other 26 in a fixed order
+        dx, dy, dz = (n % 3 + 1) % 3 - 1, ((n // 3) % 3 + 1) % 3 - 1, ((n // 9) + 1) % 3 - 1
+        box = 0.0
+        if dx < 0:
+            box += lo0 * lo0
+        elif dx > 0:
+            box += hi0 * hi0
+        if dy < 0:
+            box += lo1 * lo1
+        elif dy > 0:
+            box += hi1 * hi1
+        if dz < 0:
+            box += lo2 * lo2
+        elif dz > 0:
+            box += hi2 * hi2
+        if box >= best_d2:
+            continue
+        s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
+        if s < 0:
+            continue
+        for r in range(tstart[s], tstart[s] + tcount[s]):
+            e0, e1, e2 = pts[r, 0] - q0, pts[r, 1] - q1, pts[r, 2] - q2
+            d2 = e0 * e0 + e1 * e1 + e2 * e2
+            if d2 < best_d2:
+                best_d2, best = d2, r
+    return best, best_d2
+
+
+@njit(cache=True, parallel=True)
+def _nearest_all(q, max_d2, pts, tkeys, tstart, tcount, mask, cell):
+    n = q.shape[0]
+    idx = np.empty(n, np.int64)
+    d2 = np.empty(n)
+    for i in prange(n):
+        j, d = nearest_one(q[i, 0], q[i, 1], q[i, 2], max_d2, pts, tkeys, tstart, tcount, mask, cell)
+        idx[i] = j
+        d2[i] = d if j >= 0 else np.inf
+    return idx, d2
+
+
+@njit(cache=True, inline="always")
+def _knn_one(r0, k, nb, nd, pts, tkeys, tstart, tcount, mask, cell):
+    """The k nearest points (sorted indices into ``nb``, squared distances into ``nd``, ascending) of
+    sorted point r0 among its 27 cells; returns how many were found (< k in a sparse spot)."""
+    q0, q1, q2 = pts[r0, 0], pts[r0, 1], pts[r0, 2]
+    ix, iy, iz = np.int64(np.floor(q0 / cell)), np.int64(np.floor(q1 / cell)), np.int64(np.floor(q2 / cell))
+    lo0, lo1, lo2 = q0 - ix * cell, q1 - iy * cell, q2 - iz * cell
+    hi0, hi1, hi2 = cell - lo0, cell - lo1, cell - lo2
+    cnt = 0
+    for n in range(27):
+        dx, dy, dz = (n % 3 + 1) % 3 - 1, ((n // 3) % 3 + 1) % 3 - 1, ((n // 9) + 1) % 3 - 1
+        box = 0.0
+        if dx < 0:
+            box += lo0 * lo0
+        elif dx > 0:
+            box += hi0 * hi0
+        if dy < 0:
+            box += lo1 * lo1
+        elif dy > 0:
+            box += hi1 * hi1
+        if dz < 0:
+            box += lo2 * lo2
+        elif dz > 0:
+            box += hi2 * hi2
+        if cnt == k and box >= nd[k - 1]:
+            continue
+        s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
+        if s < 0:
+            continue
+        for r in range(tstart[s], tstart[s] + tcount[s]):
+            e0, e1, e2 = pts[r, 0] - q0, pts[r, 1] - q1, pts[r, 2] - q2
+            d2 = e0 * e0 + e1 * e1 + e2 * e2
+            if cnt == k and d2 >= nd[k - 1]:
+                continue
+            # insertion into the ascending list; ties keep the earlier point (the result is order-free)
+            a = cnt if cnt < k else k - 1
+            while a > 0 and nd[a - 1] > d2:
+                if a < k:
+                    nd[a], nb[a] = nd[a - 1], nb[a - 1]
+                a -= 1
+            nd[a], nb[a] = d2, r
+            if cnt < k:
+                cnt += 1
+    return cnt
+
+
+@njit(cache=True, inline="always")
+def smallest_axis(C, out, i):
+    """out[i] = unit eigenvector of the smallest eigenvalue of symmetric 3x3 C (closed-form eigenvalue,
+    then the largest cross product of two rows of C - l0 I); a repeated smallest eigenvalue (a line or an
+    isotropic blob: no unique normal) falls back to LAPACK's choice."""
+    a00, a11, a22, a01, a02, a12 = C[0, 0], C[1, 1], C[2, 2], C[0, 1], C[0, 2], C[1, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2.0 * p1
+    p = np.sqrt(max(p2 / 6.0, 0.0))
+    if p > 1e-300:
+        b00, b11, b22, b01, b02, b12 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p, a01 / p, a02 / p, a12 / p
+        det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+        phi = np.arccos(min(max(0.5 * det, -1.0), 1.0)) / 3.0
+        l0 = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+        m00, m11, m22 = a00 - l0, a11 - l0, a22 - l0
+        c = np.empty((3, 3))
+        c[0, 0], c[0, 1], c[0, 2] = a01 * a12 - a02 * m11, a02 * a01 - m00 * a12, m00 * m11 - a01 * a01
+        c[1, 0], c[1, 1], c[1, 2] = a01 * m22 - a02 * a12, a02 * a02 - m00 * m22, m00 * a12 - a01 * a02
+        c[2, 0], c[2, 1], c[2, 2] = m11 * m22 - a12 * a12, a12 * a02 - a01 * m22, a01 * a12 - m11 * a02
+        best, nb = 0, -1.0
+        for r in range(3):
+            v = c[r, 0] ** 2 + c[r, 1] ** 2 + c[r, 2] ** 2
+            if v > nb:
+                best, nb = r, v
+        if nb > 1e-12 * p2 * p2:
+            s = 1.0 / np.sqrt(nb)
+            out[i, 0], out[i, 1], out[i, 2] = c[best, 0] * s, c[best, 1] * s, c[best, 2] * s
+            return
+    w, v = np.linalg.eigh(np.ascontiguousarray(C))
+    out[i, 0], out[i, 1], out[i, 2] = v[0, 0], v[1, 0], v[2, 0]
+
+
+@njit(cache=True, parallel=True)
+def _normals_of(ranks, k, pts, tkeys, tstart, tcount, mask, cell):
+    m = ranks.shape[0]
+    out = np.zeros((m, 3))
+    chunks = min(m, 64)
+    for c in prange(chunks):
+        nb = np.empty(k, np.int64)
+        nd = np.empty(k)
+        cov = np.empty((1, 3, 3))
+        for a in range(c * m // chunks, (c + 1) * m // chunks):
+            r0 = ranks[a]
+            cnt = _knn_one(r0, k, nb, nd, pts, tkeys, tstart, tcount, mask, cell)
+            if cnt < 3:  # no surface to speak of: an isotropic point (its FGICP covariance stays the identity)
+                continue
+            neighbour_covariance_into(pts, pts[r0, 0], pts[r0, 1], pts[r0, 2], nb, cnt, cnt, cov, 0)
+            smallest_axis(cov[0], out, a)
+    return out
