@@ -12,12 +12,12 @@ within one cell, which is the map voxel) instead of a k-d tree.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from mapfuse import transforms as tf
 from mapfuse.errors import RegistrationError
+from mapfuse.mapping.chunk_pool import chunk_count, run_chunks
 from mapfuse.mapping.point_hash import PointHash, nearest_one
 from mapfuse.registration.result import RegistrationResult
 
@@ -36,98 +36,80 @@ def _inv3(C, M):
     M[1, 0], M[2, 0], M[2, 1] = M[0, 1], M[0, 2], M[1, 2]
 
 
-@njit(cache=True, parallel=True)
-def _search_accumulate(mode, T, src, src_n, max_d2, eps, dR, pts, tn, tkeys, tstart, tcount, mask, cell, chunks,
-                       center, length, idx, d2out):
+@njit(cache=True, nogil=True)
+def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn, tkeys, tstart, tcount, mask, cell,
+                       center, length, idx, d2out, Hs, Hd, bs, es, ms):
     """Per chunk of source points: H (6x6), b, cost, matches; LINEARIZE: FGICP's J = [-I | -(dR_k p)];
     INFORMATION: GICP's left J = [-[q - c]x | I] about c = T's translation (the centroid of the centred
     source), and the point-to-plane constraint matrix [(q - center) x n_t / length, n_t] (``Hd``)."""
     n = src.shape[0]
-    Hs = np.zeros((chunks, 6, 6))
-    Hd = np.zeros((chunks, 6, 6))
-    bs = np.zeros((chunks, 6))
-    es = np.zeros(chunks)
-    ms = np.zeros(chunks, np.int64)
     R = T[:3, :3]
     t = T[:3, 3]
     w = 1.0 - eps
-    for c in prange(chunks):
-        C = np.empty((3, 3))
-        M = np.empty((3, 3))
-        J = np.empty((3, 6))
-        MJ = np.empty((3, 6))
-        r = np.empty(3)
-        q = np.empty(3)
-        m = np.empty(3)
-        jd = np.empty(6)
-        H = Hs[c]
-        b = bs[c]
-        for i in range(c * n // chunks, (c + 1) * n // chunks):
-            p0, p1, p2 = src[i, 0], src[i, 1], src[i, 2]
+    C = np.empty((3, 3))
+    M = np.empty((3, 3))
+    J = np.empty((3, 6))
+    MJ = np.empty((3, 6))
+    r = np.empty(3)
+    q = np.empty(3)
+    m = np.empty(3)
+    jd = np.empty(6)
+    H = Hs[c]
+    b = bs[c]
+    for i in range(c * n // chunks, (c + 1) * n // chunks):
+        p0, p1, p2 = src[i, 0], src[i, 1], src[i, 2]
+        for a in range(3):
+            q[a] = R[a, 0] * p0 + R[a, 1] * p1 + R[a, 2] * p2 + t[a]
+        j, d2 = nearest_one(q[0], q[1], q[2], max_d2, pts, tkeys, tstart, tcount, mask, cell)
+        idx[i] = j
+        if j < 0:
+            d2out[i] = np.inf
+            continue
+        d2out[i] = d2
+        for a in range(3):
+            m[a] = R[a, 0] * src_n[i, 0] + R[a, 1] * src_n[i, 1] + R[a, 2] * src_n[i, 2]
+        for a in range(3):
+            for k in range(a, 3):
+                C[a, k] = (2.0 if a == k else 0.0) - w * (tn[j, a] * tn[j, k] + m[a] * m[k])
+                C[k, a] = C[a, k]
+        _inv3(C, M)
+        for a in range(3):
+            r[a] = pts[j, a] - q[a]
+        if mode == LINEARIZE:
             for a in range(3):
-                q[a] = R[a, 0] * p0 + R[a, 1] * p1 + R[a, 2] * p2 + t[a]
-            j, d2 = nearest_one(q[0], q[1], q[2], max_d2, pts, tkeys, tstart, tcount, mask, cell)
-            idx[i] = j
-            if j < 0:
-                d2out[i] = np.inf
-                continue
-            d2out[i] = d2
+                for k in range(3):
+                    J[a, k] = -1.0 if a == k else 0.0
+                    J[a, 3 + k] = -(dR[k, a, 0] * p0 + dR[k, a, 1] * p1 + dR[k, a, 2] * p2)
+        else:
+            u0, u1, u2 = q[0] - t[0], q[1] - t[1], q[2] - t[2]
+            # d(Exp(w) q)/dw = -[q]x, rows of -[u]x
+            J[0, 0], J[0, 1], J[0, 2] = 0.0, u2, -u1
+            J[1, 0], J[1, 1], J[1, 2] = -u2, 0.0, u0
+            J[2, 0], J[2, 1], J[2, 2] = u1, -u0, 0.0
             for a in range(3):
-                m[a] = R[a, 0] * src_n[i, 0] + R[a, 1] * src_n[i, 1] + R[a, 2] * src_n[i, 2]
-            for a in range(3):
-                for k in range(a, 3):
-                    C[a, k] = (2.0 if a == k else 0.0) - w * (tn[j, a] * tn[j, k] + m[a] * m[k])
-                    C[k, a] = C[a, k]
-            _inv3(C, M)
-            for a in range(3):
-                r[a] = pts[j, a] - q[a]
-            if mode == LINEARIZE:
-                for a in range(3):
-                    for k in range(3):
-                        J[a, k] = -1.0 if a == k else 0.0
-                        J[a, 3 + k] = -(dR[k, a, 0] * p0 + dR[k, a, 1] * p1 + dR[k, a, 2] * p2)
-            else:
-                u0, u1, u2 = q[0] - t[0], q[1] - t[1], q[2] - t[2]
-                # d(Exp(w) q)/dw = -[q]x, rows of -[u]x
-                J[0, 0], J[0, 1], J[0, 2] = 0.0, u2, -u1
-                J[1, 0], J[1, 1], J[1, 2] = -u2, 0.0, u0
-                J[2, 0], J[2, 1], J[2, 2] = u1, -u0, 0.0
-                for a in range(3):
-                    for k in range(3):
-                        J[a, 3 + k] = 1.0 if a == k else 0.0
-                v0, v1, v2 = q[0] - center[0], q[1] - center[1], q[2] - center[2]
-                n0, n1, n2 = tn[j, 0], tn[j, 1], tn[j, 2]
-                jd[0], jd[1], jd[2] = (v1 * n2 - v2 * n1) / length, (v2 * n0 - v0 * n2) / length, \
-                    (v0 * n1 - v1 * n0) / length
-                jd[3], jd[4], jd[5] = n0, n1, n2
-                for k in range(6):
-                    for l in range(k, 6):
-                        Hd[c, k, l] += jd[k] * jd[l]
-            e = 0.0
-            for a in range(3):
-                e += r[a] * (M[a, 0] * r[0] + M[a, 1] * r[1] + M[a, 2] * r[2])
-                for k in range(6):
-                    MJ[a, k] = M[a, 0] * J[0, k] + M[a, 1] * J[1, k] + M[a, 2] * J[2, k]
-            es[c] += e
-            ms[c] += 1
+                for k in range(3):
+                    J[a, 3 + k] = 1.0 if a == k else 0.0
+            v0, v1, v2 = q[0] - center[0], q[1] - center[1], q[2] - center[2]
+            n0, n1, n2 = tn[j, 0], tn[j, 1], tn[j, 2]
+            jd[0], jd[1], jd[2] = (v1 * n2 - v2 * n1) / length, (v2 * n0 - v0 * n2) / length, \
+                (v0 * n1 - v1 * n0) / length
+            jd[3], jd[4], jd[5] = n0, n1, n2
             for k in range(6):
-                b[k] += J[0, k] * (M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]) \
-                    + J[1, k] * (M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]) \
-                    + J[2, k] * (M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2])
                 for l in range(k, 6):
-                    H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
-    Ht = np.zeros((6, 6))
-    Dt = np.zeros((6, 6))
-    bt = np.zeros(6)
-    for c in range(chunks):
-        Ht += Hs[c]
-        Dt += Hd[c]
-        bt += bs[c]
-    for k in range(6):
-        for l in range(k):
-            Ht[k, l] = Ht[l, k]
-            Dt[k, l] = Dt[l, k]
-    return Ht, bt, es.sum(), ms.sum(), Dt
+                    Hd[c, k, l] += jd[k] * jd[l]
+        e = 0.0
+        for a in range(3):
+            e += r[a] * (M[a, 0] * r[0] + M[a, 1] * r[1] + M[a, 2] * r[2])
+            for k in range(6):
+                MJ[a, k] = M[a, 0] * J[0, k] + M[a, 1] * J[1, k] + M[a, 2] * J[2, k]
+        es[c] += e
+        ms[c] += 1
+        for k in range(6):
+            b[k] += J[0, k] * (M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]) \
+                + J[1, k] * (M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]) \
+                + J[2, k] * (M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2])
+            for l in range(k, 6):
+                H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
 
 
 class HashedTarget:
@@ -170,23 +152,25 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
     import time
 
     t0 = time.perf_counter()
-    threads = max(1, min(num_threads or numba.config.NUMBA_NUM_THREADS, numba.config.NUMBA_NUM_THREADS))
-    numba.set_num_threads(threads)
-    chunks = 4 * threads  # a few chunks per thread: the scan's far side matches fewer points
     offset = src.mean(axis=0)
     P = np.ascontiguousarray(src - offset)  # centred: rotation steps do not swing a lever arm to the origin
     N = np.ascontiguousarray(src_normals, dtype=np.float64)
     arrays = target.hash.arrays
     n = len(P)
+    chunks = chunk_count(num_threads, n)
     idx, d2 = np.empty(n, np.int64), np.empty(n)
     max_d2 = float(max_distance) ** 2
     need = max(min_correspondences, 6)
 
     def run(mode, T):
-        return _search_accumulate(mode, np.ascontiguousarray(T), P, N, max_d2, float(epsilon),
-                                  _euler_jacobians(T[:3, :3]) if mode == LINEARIZE else np.zeros((3, 3, 3)),
-                                  arrays[0], target.normals_sorted, *arrays[1:], chunks, target.center,
-                                  target.length, idx, d2)
+        Hs, Hd, bs = np.zeros((chunks, 6, 6)), np.zeros((chunks, 6, 6)), np.zeros((chunks, 6))
+        es, ms = np.zeros(chunks), np.zeros(chunks, np.int64)
+        run_chunks(chunks, _search_accumulate, mode, np.ascontiguousarray(T), P, N, max_d2, float(epsilon),
+                   _euler_jacobians(T[:3, :3]) if mode == LINEARIZE else np.zeros((3, 3, 3)), arrays[0],
+                   target.normals_sorted, *arrays[1:], target.center, target.length, idx, d2, Hs, Hd, bs, es, ms)
+        H, D = Hs.sum(axis=0), Hd.sum(axis=0)  # upper triangles
+        H, D = np.triu(H) + np.triu(H, 1).T, np.triu(D) + np.triu(D, 1).T
+        return H, bs.sum(axis=0), float(es.sum()), int(ms.sum()), D
 
     T = init @ tf.translation_matrix(offset)
     converged, it = False, 0

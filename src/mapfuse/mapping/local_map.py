@@ -166,36 +166,45 @@ def _neighbour_keys(keys: np.ndarray) -> np.ndarray:
 
 class MapNormals:
     """k-NN normals of a 3D local map kept across insertions, searched in a voxel hash of the map's own
-    cells (point_hash.PointHash, cell = the map voxel): a point's k nearest come from its 27 cells, so
-    only points within one cell of a cell that gained or lost points can change; the rest keep theirs,
-    the same normals as a full estimate."""
+    cells (point_hash.PointHash, cell = the map voxel): a point's k nearest come from its 27 cells, and
+    they change only when a new point lands nearer than its k-th neighbour or a forgotten point was one of
+    them; only those points are recomputed, the same normals as a full estimate."""
 
     def __init__(self, k: int):
         self.k = int(k)
         self.normals = np.empty((0, 3))
+        self.kth_d2 = np.empty(0)
         self.recomputed = 0  # points recomputed at the last update (the rest reused)
 
     def reset(self) -> None:
-        self.normals = np.empty((0, 3))
+        self.normals, self.kth_d2 = np.empty((0, 3)), np.empty(0)
 
-    def update(self, hashed, keys: np.ndarray, n_old: int, kept: np.ndarray | None,
-               removed_keys: np.ndarray) -> np.ndarray:
-        """``hashed``: PointHash of the map after insertion and forgetting, ``keys`` its points' cell keys;
-        its first points are the last update's survivors in order, then the new ones; ``kept`` the
-        forgetting mask over old + new (None: none went), ``removed_keys`` the forgotten points' cells."""
+    def update(self, hashed, points: np.ndarray, keys: np.ndarray, n_old: int, kept: np.ndarray | None,
+               removed: np.ndarray) -> np.ndarray:
+        """``hashed``: PointHash of the map's ``points`` after insertion and forgetting (cell = the keys'
+        voxel), ``keys`` their cell keys; its first points are the last update's, in order, then the new ones;
+        ``kept`` the forgetting mask over old + new (None: none went), ``removed`` the forgotten points."""
+        from mapfuse.mapping.point_hash import PointHash
+
+        n_old = min(n_old, len(self.normals))
         n_total = len(keys) if kept is None else len(kept)
         normals = np.concatenate([self.normals[:n_old], np.zeros((n_total - n_old, 3))])
+        kth = np.concatenate([self.kth_d2[:n_old], np.full(n_total - n_old, np.inf)])
         is_new = np.arange(n_total) >= n_old
         if kept is not None:
-            normals, is_new = normals[kept], is_new[kept]
-        touched = np.concatenate([keys[is_new], removed_keys])
+            normals, kth, is_new = normals[kept], kth[kept], is_new[kept]
         dirty = is_new.copy()
-        if len(touched) and (~is_new).any():
-            near = _neighbour_keys(touched)
-            old = np.flatnonzero(~is_new)
-            dirty[old[np.isin(keys[old], near, assume_unique=False)]] = True
+        for changed in (points[is_new], removed):
+            if not len(changed) or is_new.all():
+                continue
+            # candidates: old points within one cell of a changed point's cell (their 27 cells hold it) ...
+            old = np.flatnonzero(~dirty)
+            near = np.isin(keys[old], _neighbour_keys(voxel_keys(changed, hashed.cell)))
+            old = old[near]
+            # ... whose k-th neighbour is farther than the nearest changed point
+            dirty[old[PointHash(changed, hashed.cell, hashed.num_threads).any_within(points[old], kth[old])]] = True
         q = np.flatnonzero(dirty)
         if len(q):
-            normals[q] = hashed.normals(q, self.k)
-        self.normals, self.recomputed = normals, len(q)
+            normals[q], kth[q] = hashed.normals(q, self.k)
+        self.normals, self.kth_d2, self.recomputed = normals, kth, len(q)
         return normals

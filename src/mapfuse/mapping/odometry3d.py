@@ -291,7 +291,7 @@ class Odometry3D:
                 raise InputError(f"{len(src)} points after downsampling")
             if self._htarget is None or len(self._htarget) < cfg.k_neighbors:
                 raise InputError(f"the local map has {0 if self._htarget is None else len(self._htarget)} points")
-            normals = PointHash(src, cfg.normal_cell_factor * v).normals(np.arange(len(src)), cfg.k_neighbors)
+            normals = PointHash(src, cfg.normal_cell_factor * v, cfg.num_threads).normals(np.arange(len(src)), cfg.k_neighbors)[0]
             t1 = time.perf_counter()
             self.stage_s["source_prep"] += t1 - t0
             r = register_hashed_fgicp(
@@ -345,7 +345,7 @@ class Odometry3D:
                 world = world[d2 >= min_d2]
             n_old = len(self.map)
             self.map.add(world)
-        keys_before = self.map.keys
+        points_before = self.map.points
         self.map.forget_far(pose[:3, 3])
         kept = None if w > 0 else self.map.last_kept
         self.max_map_points = max(self.max_map_points, len(self.map))
@@ -353,12 +353,12 @@ class Odometry3D:
         self.stage_s["map_insert"] += t1 - t0
         if self.hashed:
             if w > 0:
-                n_old, removed = 0, np.empty(0, np.int64)
+                n_old, removed = 0, np.empty((0, 3))
                 self._map_normals.reset()
             else:
-                removed = keys_before[~kept] if kept is not None else np.empty(0, np.int64)
-            hashed = PointHash(self.map.points, self.voxel)
-            normals = self._map_normals.update(hashed, self.map.keys, n_old, kept, removed)
+                removed = points_before[~kept] if kept is not None else np.empty((0, 3))
+            hashed = PointHash(self.map.points, self.voxel, cfg.num_threads)
+            normals = self._map_normals.update(hashed, self.map.points, self.map.keys, n_old, kept, removed)
             self._htarget = HashedTarget(hashed, normals)
             self.stage_s["map_prep"] += time.perf_counter() - t1
             return

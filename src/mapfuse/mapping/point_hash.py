@@ -11,9 +11,10 @@ cells only.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from mapfuse.geometry.compiled import neighbour_covariance_into
+from mapfuse.mapping.chunk_pool import chunk_count, run_chunks
 
 _OFF = 1 << 20  # cell indices within +-1e6 cells fit 21 bits per axis
 _EMPTY = -1
@@ -87,7 +88,8 @@ def _build(points, cell):
 class PointHash:
     """``points`` (n, 3) hashed into cubic cells of ``cell``; ``sorted_points[r]`` is ``points[order[r]]``."""
 
-    def __init__(self, points: np.ndarray, cell: float):
+    def __init__(self, points: np.ndarray, cell: float, num_threads: int = 1):
+        self.num_threads = int(num_threads)
         self.cell = float(cell)
         pts = np.ascontiguousarray(points, dtype=np.float64)
         self.sorted_points, self.order, self.tkeys, self.tstart, self.tcount, self.mask = _build(pts, self.cell)
@@ -103,15 +105,30 @@ class PointHash:
     def nearest(self, query: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
         """(index into ``points``, squared distance) of each query's nearest point; -1 / inf beyond reach."""
         q = np.ascontiguousarray(query, dtype=np.float64)
-        idx, d2 = _nearest_all(q, float(max_distance) ** 2, *self.arrays)
+        idx, d2 = np.empty(len(q), np.int64), np.empty(len(q))
+        run_chunks(chunk_count(self.num_threads, len(q)), _nearest_chunk, q, float(max_distance) ** 2, *self.arrays,
+                   idx, d2)
         return np.where(idx >= 0, self.order[np.maximum(idx, 0)], -1), d2
 
-    def normals(self, which: np.ndarray, k: int) -> np.ndarray:
+    def normals(self, which: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Unit normals (smallest-eigenvalue axis of the k-NN covariance, the point itself included) of
-        ``points[which]``, from their k nearest points of this set."""
+        ``points[which]``, from their k nearest points of this set, and the squared distance of each one's
+        k-th neighbour (inf when its 27 cells hold fewer than k points)."""
         rank = np.empty(len(self.order), np.int64)
         rank[self.order] = np.arange(len(self.order))
-        return _normals_of(rank[np.asarray(which, np.int64)], int(k), *self.arrays)
+        ranks = rank[np.asarray(which, np.int64)]
+        out, kth = np.zeros((len(ranks), 3)), np.full(len(ranks), np.inf)
+        run_chunks(chunk_count(self.num_threads, len(ranks)), _normals_chunk, ranks, int(k), *self.arrays, out, kth)
+        return out, kth
+
+    def any_within(self, query: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        """Whether a point of this set lies within squared distance ``d2[i]`` (inclusive) of query i, among
+        its 27 cells."""
+        q = np.ascontiguousarray(query, dtype=np.float64)
+        out = np.zeros(len(q), np.bool_)
+        run_chunks(chunk_count(self.num_threads, len(q)), _any_within_chunk, q, np.asarray(d2, np.float64),
+                   *self.arrays, out)
+        return out
 
 
 @njit(cache=True, inline="always")
@@ -151,16 +168,13 @@ def nearest_one(q0, q1, q2, best_d2, pts, tkeys, tstart, tcount, mask, cell):
     return best, best_d2
 
 
-@njit(cache=True, parallel=True)
-def _nearest_all(q, max_d2, pts, tkeys, tstart, tcount, mask, cell):
+@njit(cache=True, nogil=True)
+def _nearest_chunk(c, chunks, q, max_d2, pts, tkeys, tstart, tcount, mask, cell, idx, d2):
     n = q.shape[0]
-    idx = np.empty(n, np.int64)
-    d2 = np.empty(n)
-    for i in prange(n):
+    for i in range(c * n // chunks, (c + 1) * n // chunks):
         j, d = nearest_one(q[i, 0], q[i, 1], q[i, 2], max_d2, pts, tkeys, tstart, tcount, mask, cell)
         idx[i] = j
         d2[i] = d if j >= 0 else np.inf
-    return idx, d2
 
 
 @njit(cache=True, inline="always")
@@ -242,20 +256,28 @@ def smallest_axis(C, out, i):
     out[i, 0], out[i, 1], out[i, 2] = v[0, 0], v[1, 0], v[2, 0]
 
 
-@njit(cache=True, parallel=True)
-def _normals_of(ranks, k, pts, tkeys, tstart, tcount, mask, cell):
+@njit(cache=True, nogil=True)
+def _normals_chunk(c, chunks, ranks, k, pts, tkeys, tstart, tcount, mask, cell, out, kth):
     m = ranks.shape[0]
-    out = np.zeros((m, 3))
-    chunks = min(m, 64)
-    for c in prange(chunks):
-        nb = np.empty(k, np.int64)
-        nd = np.empty(k)
-        cov = np.empty((1, 3, 3))
-        for a in range(c * m // chunks, (c + 1) * m // chunks):
-            r0 = ranks[a]
-            cnt = _knn_one(r0, k, nb, nd, pts, tkeys, tstart, tcount, mask, cell)
-            if cnt < 3:  # no surface to speak of: an isotropic point (its FGICP covariance stays the identity)
-                continue
-            neighbour_covariance_into(pts, pts[r0, 0], pts[r0, 1], pts[r0, 2], nb, cnt, cnt, cov, 0)
-            smallest_axis(cov[0], out, a)
-    return out
+    nb = np.empty(k, np.int64)
+    nd = np.empty(k)
+    cov = np.empty((1, 3, 3))
+    for a in range(c * m // chunks, (c + 1) * m // chunks):
+        r0 = ranks[a]
+        cnt = _knn_one(r0, k, nb, nd, pts, tkeys, tstart, tcount, mask, cell)
+        if cnt == k:
+            kth[a] = nd[k - 1]
+        if cnt < 3:  # no surface to speak of: an isotropic point (its FGICP covariance stays the identity)
+            continue
+        neighbour_covariance_into(pts, pts[r0, 0], pts[r0, 1], pts[r0, 2], nb, cnt, cnt, cov, 0)
+        smallest_axis(cov[0], out, a)
+
+
+@njit(cache=True, nogil=True)
+def _any_within_chunk(c, chunks, q, lim, pts, tkeys, tstart, tcount, mask, cell, out):
+    n = q.shape[0]
+    for i in range(c * n // chunks, (c + 1) * n // chunks):
+        # strictly nearer than lim + a hair: a point at exactly the k-th distance counts
+        j, _ = nearest_one(q[i, 0], q[i, 1], q[i, 2], lim[i] * (1.0 + 1e-12) + 1e-300, pts, tkeys, tstart,
+                           tcount, mask, cell)
+        out[i] = j >= 0
