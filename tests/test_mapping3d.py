@@ -309,10 +309,54 @@ def test_local_map_covariances_kept_across_keyframes_equal_a_full_estimate(envir
     from mapfuse.registration import compiled as ck
 
     scans = cut_scans(environment, loop_path(12, 8.0), 30.0, 8000, seed=2)
-    odo = Odometry3D(Odometry3DConfig(max_range=12.0))  # a short range: far voxels are forgotten each keyframe
+    # GICP: the methods other than FGICP register against a PreparedCloud of the map (FGICP: the test below)
+    odo = Odometry3D(Odometry3DConfig(max_range=12.0, method="gicp"))  # a short range: far voxels are forgotten each keyframe
     for s in scans:
         odo.add(s)
     target = odo._target
     assert len(odo.keyframes) >= 4 and odo._map_covs.recomputed < len(target)  # some were reused
     full = ck.covariances(2, target.points, odo.cfg.k_neighbors, target.tree)
     np.testing.assert_allclose(target.covariances, full, atol=1e-12)
+
+
+def test_hashed_map_normals_kept_across_keyframes_equal_a_full_estimate(environment):
+    """FGICP's voxel-hashed map recomputes only the normals a keyframe can change (a new point nearer
+    than the k-th neighbour, a forgotten one within it); after keyframes with forgetting they must equal
+    a full estimate over the final map."""
+    from mapfuse.mapping.point_hash import PointHash
+
+    scans = cut_scans(environment, loop_path(12, 8.0), 30.0, 8000, seed=2)
+    odo = Odometry3D(Odometry3DConfig(max_range=12.0))
+    for s in scans:
+        odo.add(s)
+    assert len(odo.keyframes) >= 4 and 0 < odo._map_normals.recomputed < len(odo.map)  # some were reused
+    full, _ = PointHash(odo.map.points, odo.voxel).normals(np.arange(len(odo.map)), odo.cfg.k_neighbors)
+    kept = odo._map_normals.normals
+    # a normal's sign is free (FGICP reads n n^T; an isolated point has none: zeros)
+    np.testing.assert_allclose(kept[:, :, None] * kept[:, None, :], full[:, :, None] * full[:, None, :], atol=1e-9)
+    assert (np.linalg.norm(full, axis=1) > 0.5).mean() > 0.9
+
+
+def test_point_hash_nearest_and_knn_match_a_kd_tree_within_one_cell(lidar_pair):
+    """The voxel hash's searches on a real scan: the nearest neighbour within one cell and the k nearest
+    (when the k-th lies within one cell) are exactly the k-d tree's."""
+    from scipy.spatial import cKDTree
+
+    from mapfuse.mapping.point_hash import PointHash
+
+    pts = lidar_pair[0].points[::4]
+    cell = 0.5
+    h = PointHash(pts, cell, num_threads=2)
+    tree = cKDTree(pts)
+    rng = np.random.default_rng(0)
+    q = pts[rng.choice(len(pts), 3000, replace=False)] + rng.normal(0, 0.2, (3000, 3))
+    idx, d2 = h.nearest(q, cell)
+    d, i = tree.query(q, distance_upper_bound=cell)
+    found = np.isfinite(d)
+    np.testing.assert_array_equal(idx >= 0, found)
+    np.testing.assert_allclose(d2[found], d[found] ** 2, rtol=1e-12)
+    _, kth = h.normals(np.arange(len(pts)), 10)
+    dk, _ = tree.query(pts, 10)
+    within = dk[:, -1] < cell
+    assert within.mean() > 0.5
+    np.testing.assert_allclose(kth[within], dk[within, -1] ** 2, rtol=1e-12)

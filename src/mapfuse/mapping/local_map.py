@@ -11,6 +11,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from mapfuse.geometry.compiled import neighbour_covariance_into
+from mapfuse.mapping.point_hash import PointHash
 
 _OFFSET = np.int64(1 << 20)  # voxel indices within +-1e6 voxels fit 21 bits per axis
 
@@ -157,13 +158,6 @@ class MapCovariances:
         return covs
 
 
-def _neighbour_keys(keys: np.ndarray) -> np.ndarray:
-    """The packed keys of the 27 cells around each of ``keys`` (voxel_keys' 21-bit fields), unique."""
-    steps = np.array([(dx << 42) + (dy << 21) + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)],
-                     np.int64)
-    return np.unique((np.unique(keys)[:, None] + steps[None, :]).ravel())
-
-
 class MapNormals:
     """k-NN normals of a 3D local map kept across insertions, searched in a voxel hash of the map's own
     cells (point_hash.PointHash, cell = the map voxel): a point's k nearest come from its 27 cells, and
@@ -179,15 +173,13 @@ class MapNormals:
     def reset(self) -> None:
         self.normals, self.kth_d2 = np.empty((0, 3)), np.empty(0)
 
-    def update(self, hashed, points: np.ndarray, keys: np.ndarray, n_old: int, kept: np.ndarray | None,
+    def update(self, hashed, points: np.ndarray, n_old: int, kept: np.ndarray | None,
                removed: np.ndarray) -> np.ndarray:
-        """``hashed``: PointHash of the map's ``points`` after insertion and forgetting (cell = the keys'
-        voxel), ``keys`` their cell keys; its first points are the last update's, in order, then the new ones;
+        """``hashed``: PointHash of the map's ``points`` after insertion and forgetting (cell = the map
+        voxel); its first points are the last update's, in order, then the new ones;
         ``kept`` the forgetting mask over old + new (None: none went), ``removed`` the forgotten points."""
-        from mapfuse.mapping.point_hash import PointHash
-
         n_old = min(n_old, len(self.normals))
-        n_total = len(keys) if kept is None else len(kept)
+        n_total = len(points) if kept is None else len(kept)
         normals = np.concatenate([self.normals[:n_old], np.zeros((n_total - n_old, 3))])
         kth = np.concatenate([self.kth_d2[:n_old], np.full(n_total - n_old, np.inf)])
         is_new = np.arange(n_total) >= n_old
@@ -197,12 +189,11 @@ class MapNormals:
         for changed in (points[is_new], removed):
             if not len(changed) or is_new.all():
                 continue
-            # candidates: old points within one cell of a changed point's cell (their 27 cells hold it) ...
-            old = np.flatnonzero(~dirty)
-            near = np.isin(keys[old], _neighbour_keys(voxel_keys(changed, hashed.cell)))
-            old = old[near]
+            # candidates: old points within one cell of a changed point (their 27 cells hold it) ...
+            cand = hashed.near_cells_of(changed)
+            cand = cand[~dirty[cand]]
             # ... whose k-th neighbour is farther than the nearest changed point
-            dirty[old[PointHash(changed, hashed.cell, hashed.num_threads).any_within(points[old], kth[old])]] = True
+            dirty[cand[PointHash(changed, hashed.cell, hashed.num_threads).any_within(points[cand], kth[cand])]] = True
         q = np.flatnonzero(dirty)
         if len(q):
             normals[q], kth[q] = hashed.normals(q, self.k)

@@ -358,7 +358,7 @@ class Odometry3D:
             else:
                 removed = points_before[~kept] if kept is not None else np.empty((0, 3))
             hashed = PointHash(self.map.points, self.voxel, cfg.num_threads)
-            normals = self._map_normals.update(hashed, self.map.points, self.map.keys, n_old, kept, removed)
+            normals = self._map_normals.update(hashed, self.map.points, n_old, kept, removed)
             self._htarget = HashedTarget(hashed, normals)
             self.stage_s["map_prep"] += time.perf_counter() - t1
             return

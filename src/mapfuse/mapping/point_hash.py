@@ -121,6 +121,11 @@ class PointHash:
         run_chunks(chunk_count(self.num_threads, len(ranks)), _normals_chunk, ranks, int(k), *self.arrays, out, kth)
         return out, kth
 
+    def near_cells_of(self, query: np.ndarray) -> np.ndarray:
+        """Indices into ``points`` of the points in the 27 cells around any query point (ascending)."""
+        q = np.ascontiguousarray(query, dtype=np.float64)
+        return np.sort(self.order[_ranks_near(q, *self.arrays)])
+
     def any_within(self, query: np.ndarray, d2: np.ndarray) -> np.ndarray:
         """Whether a point of this set lies within squared distance ``d2[i]`` (inclusive) of query i, among
         its 27 cells."""
@@ -281,3 +286,27 @@ def _any_within_chunk(c, chunks, q, lim, pts, tkeys, tstart, tcount, mask, cell,
         j, _ = nearest_one(q[i, 0], q[i, 1], q[i, 2], lim[i] * (1.0 + 1e-12) + 1e-300, pts, tkeys, tstart,
                            tcount, mask, cell)
         out[i] = j >= 0
+
+
+@njit(cache=True, nogil=True)
+def _ranks_near(q, pts, tkeys, tstart, tcount, mask, cell):
+    marked = np.zeros(tkeys.shape[0], np.bool_)
+    total = 0
+    for i in range(q.shape[0]):
+        ix, iy, iz = np.int64(np.floor(q[i, 0] / cell)), np.int64(np.floor(q[i, 1] / cell)), \
+            np.int64(np.floor(q[i, 2] / cell))
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
+                    if s >= 0 and not marked[s]:
+                        marked[s] = True
+                        total += tcount[s]
+    out = np.empty(total, np.int64)
+    a = 0
+    for s in range(tkeys.shape[0]):
+        if marked[s]:
+            for r in range(tstart[s], tstart[s] + tcount[s]):
+                out[a] = r
+                a += 1
+    return out
