@@ -117,9 +117,15 @@ class PointHash:
         rank = np.empty(len(self.order), np.int64)
         rank[self.order] = np.arange(len(self.order))
         ranks = rank[np.asarray(which, np.int64)]
-        out, kth = np.zeros((len(ranks), 3)), np.full(len(ranks), np.inf)
-        run_chunks(chunk_count(self.num_threads, len(ranks)), _normals_chunk, ranks, int(k), *self.arrays, out, kth)
-        return out, kth
+        n = len(self.order)
+        out_sorted, kth_sorted = np.zeros((n, 3)), np.full(n, np.inf)
+        wanted = np.zeros(n, np.bool_)
+        wanted[ranks] = True
+        # by cell: the 27 cells' points gathered once for all the wanted points of a cell
+        slots = np.flatnonzero(self.tcount > 0)
+        run_chunks(chunk_count(self.num_threads, len(ranks)), _normals_by_cell, slots, wanted, int(k), *self.arrays,
+                   out_sorted, kth_sorted)
+        return out_sorted[ranks], kth_sorted[ranks]
 
     def near_cells_of(self, query: np.ndarray) -> np.ndarray:
         """Indices into ``points`` of the points in the 27 cells around any query point (ascending)."""
@@ -183,52 +189,6 @@ def _nearest_chunk(c, chunks, q, max_d2, pts, tkeys, tstart, tcount, mask, cell,
 
 
 @njit(cache=True, inline="always")
-def _knn_one(r0, k, nb, nd, pts, tkeys, tstart, tcount, mask, cell):
-    """The k nearest points (sorted indices into ``nb``, squared distances into ``nd``, ascending) of
-    sorted point r0 among its 27 cells; returns how many were found (< k in a sparse spot)."""
-    q0, q1, q2 = pts[r0, 0], pts[r0, 1], pts[r0, 2]
-    ix, iy, iz = np.int64(np.floor(q0 / cell)), np.int64(np.floor(q1 / cell)), np.int64(np.floor(q2 / cell))
-    lo0, lo1, lo2 = q0 - ix * cell, q1 - iy * cell, q2 - iz * cell
-    hi0, hi1, hi2 = cell - lo0, cell - lo1, cell - lo2
-    cnt = 0
-    for n in range(27):
-        dx, dy, dz = (n % 3 + 1) % 3 - 1, ((n // 3) % 3 + 1) % 3 - 1, ((n // 9) + 1) % 3 - 1
-        box = 0.0
-        if dx < 0:
-            box += lo0 * lo0
-        elif dx > 0:
-            box += hi0 * hi0
-        if dy < 0:
-            box += lo1 * lo1
-        elif dy > 0:
-            box += hi1 * hi1
-        if dz < 0:
-            box += lo2 * lo2
-        elif dz > 0:
-            box += hi2 * hi2
-        if cnt == k and box >= nd[k - 1]:
-            continue
-        s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
-        if s < 0:
-            continue
-        for r in range(tstart[s], tstart[s] + tcount[s]):
-            e0, e1, e2 = pts[r, 0] - q0, pts[r, 1] - q1, pts[r, 2] - q2
-            d2 = e0 * e0 + e1 * e1 + e2 * e2
-            if cnt == k and d2 >= nd[k - 1]:
-                continue
-            # insertion into the ascending list; ties keep the earlier point (the result is order-free)
-            a = cnt if cnt < k else k - 1
-            while a > 0 and nd[a - 1] > d2:
-                if a < k:
-                    nd[a], nb[a] = nd[a - 1], nb[a - 1]
-                a -= 1
-            nd[a], nb[a] = d2, r
-            if cnt < k:
-                cnt += 1
-    return cnt
-
-
-@njit(cache=True, inline="always")
 def smallest_axis(C, out, i):
     """out[i] = unit eigenvector of the smallest eigenvalue of symmetric 3x3 C (closed-form eigenvalue,
     then the largest cross product of two rows of C - l0 I); a repeated smallest eigenvalue (a line or an
@@ -259,23 +219,6 @@ def smallest_axis(C, out, i):
             return
     w, v = np.linalg.eigh(np.ascontiguousarray(C))
     out[i, 0], out[i, 1], out[i, 2] = v[0, 0], v[1, 0], v[2, 0]
-
-
-@njit(cache=True, nogil=True)
-def _normals_chunk(c, chunks, ranks, k, pts, tkeys, tstart, tcount, mask, cell, out, kth):
-    m = ranks.shape[0]
-    nb = np.empty(k, np.int64)
-    nd = np.empty(k)
-    cov = np.empty((1, 3, 3))
-    for a in range(c * m // chunks, (c + 1) * m // chunks):
-        r0 = ranks[a]
-        cnt = _knn_one(r0, k, nb, nd, pts, tkeys, tstart, tcount, mask, cell)
-        if cnt == k:
-            kth[a] = nd[k - 1]
-        if cnt < 3:  # no surface to speak of: an isotropic point (its FGICP covariance stays the identity)
-            continue
-        neighbour_covariance_into(pts, pts[r0, 0], pts[r0, 1], pts[r0, 2], nb, cnt, cnt, cov, 0)
-        smallest_axis(cov[0], out, a)
 
 
 @njit(cache=True, nogil=True)
@@ -310,3 +253,71 @@ def _ranks_near(q, pts, tkeys, tstart, tcount, mask, cell):
                 out[a] = r
                 a += 1
     return out
+
+
+@njit(cache=True, nogil=True)
+def _normals_by_cell(c, chunks, slots, wanted, k, pts, tkeys, tstart, tcount, mask, cell, out, kth):
+    """Normal and k-th squared distance (into ``out`` / ``kth``, by sorted index) of the wanted points of
+    the cells ``slots[chunk]``, from their k nearest in the 27 cells around their cell (the point itself
+    included; ascending distance, ties to the earlier cell): each cell's 27 neighbours are read once into
+    a buffer that all its points search."""
+    m = slots.shape[0]
+    buf = np.empty((256, 3))
+    bidx = np.empty(256, np.int64)
+    nb = np.empty(k, np.int64)
+    nd = np.empty(k)
+    cov = np.empty((1, 3, 3))
+    for a in range(c * m // chunks, (c + 1) * m // chunks):
+        s0 = slots[a]
+        lo, hi = tstart[s0], tstart[s0] + tcount[s0]
+        need = False
+        for r in range(lo, hi):
+            if wanted[r]:
+                need = True
+                break
+        if not need:
+            continue
+        ix = np.int64(np.floor(pts[lo, 0] / cell))
+        iy = np.int64(np.floor(pts[lo, 1] / cell))
+        iz = np.int64(np.floor(pts[lo, 2] / cell))
+        nbuf = 0
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
+                    if s < 0:
+                        continue
+                    for r in range(tstart[s], tstart[s] + tcount[s]):
+                        if nbuf == buf.shape[0]:
+                            grown = np.empty((2 * nbuf, 3))
+                            grown[:nbuf] = buf
+                            gi = np.empty(2 * nbuf, np.int64)
+                            gi[:nbuf] = bidx
+                            buf, bidx = grown, gi
+                        buf[nbuf, 0], buf[nbuf, 1], buf[nbuf, 2] = pts[r, 0], pts[r, 1], pts[r, 2]
+                        bidx[nbuf] = r
+                        nbuf += 1
+        for r0 in range(lo, hi):
+            if not wanted[r0]:
+                continue
+            q0, q1, q2 = pts[r0, 0], pts[r0, 1], pts[r0, 2]
+            cnt = 0
+            for b in range(nbuf):
+                e0, e1, e2 = buf[b, 0] - q0, buf[b, 1] - q1, buf[b, 2] - q2
+                d2 = e0 * e0 + e1 * e1 + e2 * e2
+                if cnt == k and d2 >= nd[k - 1]:
+                    continue
+                u = cnt if cnt < k else k - 1
+                while u > 0 and nd[u - 1] > d2:
+                    if u < k:
+                        nd[u], nb[u] = nd[u - 1], nb[u - 1]
+                    u -= 1
+                nd[u], nb[u] = d2, bidx[b]
+                if cnt < k:
+                    cnt += 1
+            if cnt == k:
+                kth[r0] = nd[k - 1]
+            if cnt < 3:  # no surface to speak of: an isotropic point (its FGICP covariance stays the identity)
+                continue
+            neighbour_covariance_into(pts, q0, q1, q2, nb, cnt, cnt, cov, 0)
+            smallest_axis(cov[0], out, r0)
