@@ -5,7 +5,8 @@ closed circular path through real geometry: the outdoor LiDAR pair (lidar_pair_k
 sweeps fused in the target frame with the reference pose). Each scan holds up to --points real
 points within --range of the virtual sensor (its own random subset); the cut poses are the ground
 truth. Both odometries get the same scans (no deskewing: the cuts are instantaneous) and the same
-voxel (max range / 100, KISS-ICP's rule), at 2 threads.
+voxel (max range / 100, KISS-ICP's rule), at 2 threads. Wall time per scan (median, p95) and the
+process's CPU time per scan (median, all threads: less inflated by a busy machine than wall time).
 
     PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py            # 60 scans, 30k points
     PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py --scans 120 --method gicp
@@ -52,16 +53,18 @@ def errors(poses: np.ndarray, gt: np.ndarray) -> dict:
 
 def run_mapfuse(scans, max_range: float, method: str, threads: int, overrides: dict | None = None):
     odo = Odometry3D(Odometry3DConfig(method=method, max_range=max_range, num_threads=threads, **(overrides or {})))
-    times, first = [], {}
+    times, cpu, first = [], [], {}
     for s in scans:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         odo.add(s)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         first = first or dict(odo.stage_s)
     r = odo.result()
     # ms per scan as the median: without the first scan (it loads the compiled kernels and starts the map)
     stages = {k: round((v - first[k]) * 1e3 / (len(scans) - 1), 2) for k, v in r.stage_s.items()}
-    return r.poses, np.array(times), {"max_map_points": r.max_map_points, "events": r.events,
+    return r.poses, np.array(times), {"cpu_median_ms": float(np.median(cpu[1:]) * 1e3),
+                                      "max_map_points": r.max_map_points, "events": r.events,
                                       "keyframes": int(len(r.keyframes)), "stage_ms_per_scan": stages}
 
 
@@ -74,14 +77,15 @@ def run_kiss(scans, max_range: float, threads: int):
     cfg.mapping.voxel_size = max_range / 100.0
     cfg.registration.max_num_threads = threads
     kiss = KissICP(cfg)
-    poses, times, peak = [], [], 0
+    poses, times, cpu, peak = [], [], [], 0
     for s in scans:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         kiss.register_frame(s, np.zeros(len(s)))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         poses.append(kiss.last_pose.copy())
         peak = max(peak, len(kiss.local_map.point_cloud()))
-    return np.array(poses), np.array(times), {"max_map_points": peak}
+    return np.array(poses), np.array(times), {"cpu_median_ms": float(np.median(cpu[1:]) * 1e3), "max_map_points": peak}
 
 
 def main() -> None:
@@ -115,9 +119,11 @@ def main() -> None:
               "results": rows}
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(f"{args.scans} scans of ~{result['points_per_scan']} points, load {load[0]:.1f} -> {os.getloadavg()[0]:.1f}")
-    print(f"{'':10s} {'median ms':>10s} {'p95 ms':>8s} {'ATE m':>8s} {'RPE m':>8s} {'RPE deg':>8s} {'map pts':>8s}")
+    print(f"{'':10s} {'median ms':>10s} {'p95 ms':>8s} {'CPU ms':>8s} {'ATE m':>8s} {'RPE m':>8s} {'RPE deg':>8s} "
+          f"{'map pts':>8s}")
     for name, r in rows.items():
-        print(f"{name:10s} {r['median_ms']:10.1f} {r['p95_ms']:8.1f} {r['ate_rmse_m']:8.4f} {r['rpe_rmse_m']:8.4f} "
+        print(f"{name:10s} {r['median_ms']:10.1f} {r['p95_ms']:8.1f} {r['cpu_median_ms']:8.1f} {r['ate_rmse_m']:8.4f} "
+              f"{r['rpe_rmse_m']:8.4f} "
               f"{r['rpe_rmse_deg']:8.3f} {r['max_map_points']:8d}")
         if "stage_ms_per_scan" in r:
             print(f"{'':10s} ms per scan by stage: {r['stage_ms_per_scan']}; events {r['events']}")
