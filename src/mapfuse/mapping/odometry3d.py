@@ -6,6 +6,12 @@ the voxel-hashed local map with mapfuse's registration inside an adaptive corres
 (3 sigma of the prediction's past errors), and at keyframes add the scan to the map and forget the far
 voxels. A failed or degenerate registration is never accepted: the prediction stands in with a large
 covariance and the event is counted.
+
+FGICP (the default) runs on the voxel hash itself (hashed_fgicp, point_hash): the correspondence is the
+nearest map point in the 27 cells around the moved scan point, the scan's normals come from a hash k-NN
+each scan, and the map's normals are kept across keyframes, recomputed only where a keyframe changed a
+point's k nearest: no k-d tree is built, for the scan or the map. GICP and point-to-plane register
+through mapfuse's ``register`` against a PreparedCloud of the map (a k-d tree rebuilt at keyframes).
 """
 
 from __future__ import annotations
