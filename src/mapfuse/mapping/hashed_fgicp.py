@@ -7,7 +7,9 @@ k-NN normals, each step the minimum of the cost's quadratic model in x = [t, Eul
 of the result is the inverse GICP information of a left perturbation about the source centroid, times
 the residual variance, as ``register`` reports it. What differs from ``register(method="fgicp")``: the
 nearest neighbour and the normals' k nearest are searched within the 27 cells of a voxel hash (exact
-within one cell, which is the map voxel) instead of a k-d tree.
+within one cell, which is the map voxel) instead of a k-d tree, and the covariance, fitness and
+constraint analysis come from the last step's own search (at the pose before that step, which moved
+less than the tolerance) instead of one more search at the final pose.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from mapfuse.mapping.chunk_pool import chunk_count, run_chunks
 from mapfuse.mapping.point_hash import PointHash, nearest_one
 from mapfuse.registration.result import RegistrationResult
 
-LINEARIZE, INFORMATION = 0, 1
+LINEARIZE, INFORMATION, BOTH = 0, 1, 2
 
 
 @njit(cache=True, inline="always")
@@ -38,10 +40,11 @@ def _inv3(C, M):
 
 @njit(cache=True, nogil=True)
 def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn, tkeys, tstart, tcount, mask, cell,
-                       center, length, idx, d2out, Hs, Hd, bs, es, ms):
-    """Per chunk of source points: H (6x6), b, cost, matches; LINEARIZE: FGICP's J = [-I | -(dR_k p)];
-    INFORMATION: GICP's left J = [-[q - c]x | I] about c = T's translation (the centroid of the centred
-    source), and the point-to-plane constraint matrix [(q - center) x n_t / length, n_t] (``Hd``)."""
+                       center, length, idx, d2out, Hs, Hi, Hd, bs, es, ms):
+    """Per chunk of source points: cost and matches; LINEARIZE: H, b of FGICP's J = [-I | -(dR_k p)];
+    INFORMATION: ``Hi`` of GICP's left J = [-[q - c]x | I] about c = T's translation (the centroid of the
+    centred source), and the point-to-plane constraint matrix [(q - center) x n_t / length, n_t] (``Hd``);
+    BOTH: all of them from the same correspondences."""
     n = src.shape[0]
     R = T[:3, :3]
     t = T[:3, 3]
@@ -54,6 +57,7 @@ def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn,
     q = np.empty(3)
     m = np.empty(3)
     jd = np.empty(6)
+    bi = np.zeros(6)  # the information's gradient: unused
     H = Hs[c]
     b = bs[c]
     for i in range(c * n // chunks, (c + 1) * n // chunks):
@@ -75,12 +79,18 @@ def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn,
         _inv3(C, M)
         for a in range(3):
             r[a] = pts[j, a] - q[a]
-        if mode == LINEARIZE:
+        e = 0.0
+        for a in range(3):
+            e += r[a] * (M[a, 0] * r[0] + M[a, 1] * r[1] + M[a, 2] * r[2])
+        es[c] += e
+        ms[c] += 1
+        if mode != INFORMATION:
             for a in range(3):
                 for k in range(3):
                     J[a, k] = -1.0 if a == k else 0.0
                     J[a, 3 + k] = -(dR[k, a, 0] * p0 + dR[k, a, 1] * p1 + dR[k, a, 2] * p2)
-        else:
+            _accumulate(J, M, r, MJ, H, b)
+        if mode != LINEARIZE:
             u0, u1, u2 = q[0] - t[0], q[1] - t[1], q[2] - t[2]
             # d(Exp(w) q)/dw = -[q]x, rows of -[u]x
             J[0, 0], J[0, 1], J[0, 2] = 0.0, u2, -u1
@@ -89,6 +99,7 @@ def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn,
             for a in range(3):
                 for k in range(3):
                     J[a, 3 + k] = 1.0 if a == k else 0.0
+            _accumulate(J, M, r, MJ, Hi[c], bi)
             v0, v1, v2 = q[0] - center[0], q[1] - center[1], q[2] - center[2]
             n0, n1, n2 = tn[j, 0], tn[j, 1], tn[j, 2]
             jd[0], jd[1], jd[2] = (v1 * n2 - v2 * n1) / length, (v2 * n0 - v0 * n2) / length, \
@@ -97,20 +108,21 @@ def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn,
             for k in range(6):
                 for l in range(k, 6):
                     Hd[c, k, l] += jd[k] * jd[l]
-        e = 0.0
-        for a in range(3):
-            e += r[a] * (M[a, 0] * r[0] + M[a, 1] * r[1] + M[a, 2] * r[2])
-            for k in range(6):
-                MJ[a, k] = M[a, 0] * J[0, k] + M[a, 1] * J[1, k] + M[a, 2] * J[2, k]
-        es[c] += e
-        ms[c] += 1
-        for k in range(6):
-            b[k] += J[0, k] * (M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]) \
-                + J[1, k] * (M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]) \
-                + J[2, k] * (M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2])
-            for l in range(k, 6):
-                H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
 
+
+@njit(cache=True, inline="always")
+def _accumulate(J, M, r, MJ, H, b):
+    """J^T M J into H (upper triangle), J^T M r into b."""
+    Mr0 = M[0, 0] * r[0] + M[0, 1] * r[1] + M[0, 2] * r[2]
+    Mr1 = M[1, 0] * r[0] + M[1, 1] * r[1] + M[1, 2] * r[2]
+    Mr2 = M[2, 0] * r[0] + M[2, 1] * r[1] + M[2, 2] * r[2]
+    for a in range(3):
+        for k in range(6):
+            MJ[a, k] = M[a, 0] * J[0, k] + M[a, 1] * J[1, k] + M[a, 2] * J[2, k]
+    for k in range(6):
+        b[k] += J[0, k] * Mr0 + J[1, k] * Mr1 + J[2, k] * Mr2
+        for l in range(k, 6):
+            H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
 
 class HashedTarget:
     """The local map as FGICP reads it: a point hash, the unit normal of each sorted point, and the
@@ -162,20 +174,25 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
     max_d2 = float(max_distance) ** 2
     need = max(min_correspondences, 6)
 
+    def sym(U):  # the kernels fill upper triangles
+        return np.triu(U) + np.triu(U, 1).T
+
     def run(mode, T):
-        Hs, Hd, bs = np.zeros((chunks, 6, 6)), np.zeros((chunks, 6, 6)), np.zeros((chunks, 6))
-        es, ms = np.zeros(chunks), np.zeros(chunks, np.int64)
+        Hs, Hi, Hd = np.zeros((chunks, 6, 6)), np.zeros((chunks, 6, 6)), np.zeros((chunks, 6, 6))
+        bs, es, ms = np.zeros((chunks, 6)), np.zeros(chunks), np.zeros(chunks, np.int64)
         run_chunks(chunks, _search_accumulate, mode, np.ascontiguousarray(T), P, N, max_d2, float(epsilon),
-                   _euler_jacobians(T[:3, :3]) if mode == LINEARIZE else np.zeros((3, 3, 3)), arrays[0],
-                   target.normals_sorted, *arrays[1:], target.center, target.length, idx, d2, Hs, Hd, bs, es, ms)
-        H, D = Hs.sum(axis=0), Hd.sum(axis=0)  # upper triangles
-        H, D = np.triu(H) + np.triu(H, 1).T, np.triu(D) + np.triu(D, 1).T
-        return H, bs.sum(axis=0), float(es.sum()), int(ms.sum()), D
+                   _euler_jacobians(T[:3, :3]) if mode != INFORMATION else np.zeros((3, 3, 3)), arrays[0],
+                   target.normals_sorted, *arrays[1:], target.center, target.length, idx, d2, Hs, Hi, Hd, bs, es, ms)
+        return (sym(Hs.sum(axis=0)), bs.sum(axis=0), float(es.sum()), int(ms.sum()), sym(Hi.sum(axis=0)),
+                sym(Hd.sum(axis=0)))
 
     T = init @ tf.translation_matrix(offset)
     converged, it = False, 0
     for it in range(1, max_iterations + 1):
-        H, b, _, m, _ = run(LINEARIZE, T)
+        # the step and the statistics (information, fitness, constraints) from one search: the last
+        # step was below the tolerance, so its starting pose's statistics are the result's
+        H, b, chi2, m, Hinfo, D = run(BOTH, T)
+        T_stats = T
         if m < need:
             raise RegistrationError(f"only {m} correspondences within {max_distance:.4g} (need {need}); "
                                     "the initial guess is too far off or the clouds do not overlap")
@@ -191,14 +208,11 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
         if drot < rotation_tolerance_rad and dtrans < translation_tolerance:
             converged = True
             break
-    H, _, chi2, m, D = run(INFORMATION, T)  # correspondences searched at the final pose
-    if m < need:
-        raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")
     sigma2 = chi2 / max(3 * m - 6, 1)
     try:
-        cov = np.linalg.inv(H) * sigma2
+        cov = np.linalg.inv(Hinfo) * sigma2
     except np.linalg.LinAlgError:
-        cov = np.linalg.pinv(H) * sigma2
+        cov = np.linalg.pinv(Hinfo) * sigma2
     eig, vec = np.linalg.eigh(D)
     free = eig < degeneracy_ratio * max(eig[-1], 1e-300)
     ok = idx >= 0
@@ -212,4 +226,4 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
         time_s=time.perf_counter() - t0, covariance=cov, covariance_order=["rx", "ry", "rz", "tx", "ty", "tz"],
         degenerate_directions=[vec[:, i].tolist() for i in np.flatnonzero(free)],
         constraint_eigenvalues=eig.tolist(), voxel_size=float(target.hash.cell),
-        max_correspondence_distance=float(max_distance), covariance_point=T[:3, 3].copy())
+        max_correspondence_distance=float(max_distance), covariance_point=T_stats[:3, 3].copy())
