@@ -320,13 +320,13 @@ def test_local_map_covariances_kept_across_keyframes_equal_a_full_estimate(envir
 
 
 def test_hashed_map_normals_kept_across_keyframes_equal_a_full_estimate(environment):
-    """FGICP's voxel-hashed map recomputes only the normals a keyframe can change (a new point nearer
-    than the k-th neighbour, a forgotten one within it); after keyframes with forgetting they must equal
-    a full estimate over the final map."""
+    """FGICP's voxel-hashed map with refreshed normals recomputes only those a keyframe can change (a new
+    point nearer than the k-th neighbour, a forgotten one within it); after keyframes with forgetting they
+    must equal a full estimate over the final map."""
     from mapfuse.mapping.point_hash import PointHash
 
     scans = cut_scans(environment, loop_path(12, 8.0), 30.0, 8000, seed=2)
-    odo = Odometry3D(Odometry3DConfig(max_range=12.0))
+    odo = Odometry3D(Odometry3DConfig(max_range=12.0, refresh_map_normals=True))
     for s in scans:
         odo.add(s)
     assert len(odo.keyframes) >= 4 and 0 < odo._map_normals.recomputed < len(odo.map)  # some were reused

@@ -25,6 +25,11 @@ class Odometry3DConfig:
     # nearest of a voxel-spaced surface lie within ~1.8 voxels for k = 10, and the 27 cells hold every
     # point within one cell; the map's cells are its voxel (its points are >= 4x denser)
     normal_cell_factor: Pos = 2.0
+    # FGICP's map normals: False estimates a point's normal once, when it enters the map (from the map with
+    # its keyframe in it); True also re-estimates, at each keyframe, every older point whose k nearest the
+    # keyframe changed (the normals of a full estimate; ~25% more CPU per scan on bench/mapping3d.py for
+    # 0.1-0.2 mm less ATE / RPE, see BENCHMARKS.md)
+    refresh_map_normals: Bool = False
     fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness (FineConfig's FGICP default)
     degeneracy_ratio: Pos = Field(1e-4, lt=1)  # constraint eigenvalue ratio below which a direction is free (FineConfig's)
     min_correspondences: Int = Field(10, ge=6)  # fewer matches than this: the registration failed (FineConfig's)

@@ -162,10 +162,12 @@ class MapNormals:
     """k-NN normals of a 3D local map kept across insertions, searched in a voxel hash of the map's own
     cells (point_hash.PointHash, cell = the map voxel): a point's k nearest come from its 27 cells, and
     they change only when a new point lands nearer than its k-th neighbour or a forgotten point was one of
-    them; only those points are recomputed, the same normals as a full estimate."""
+    them; only those points are recomputed, the same normals as a full estimate. With ``refresh`` off a
+    point's normal is estimated once, when it enters the map (from the map with its keyframe in it)."""
 
-    def __init__(self, k: int):
+    def __init__(self, k: int, refresh: bool = True):
         self.k = int(k)
+        self.refresh = bool(refresh)
         self.normals = np.empty((0, 3))
         self.kth_d2 = np.empty(0)
         self.recomputed = 0  # points recomputed at the last update (the rest reused)
@@ -187,7 +189,7 @@ class MapNormals:
             normals, kth, is_new = normals[kept], kth[kept], is_new[kept]
         dirty = is_new.copy()
         for changed in (points[is_new], removed):
-            if not len(changed) or is_new.all():
+            if not self.refresh or not len(changed) or is_new.all():
                 continue
             # candidates: old points within one cell of a changed point (their 27 cells hold it) ...
             cand = hashed.near_cells_of(changed)

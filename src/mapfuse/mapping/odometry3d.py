@@ -137,7 +137,7 @@ class Odometry3D:
         # FGICP reads the map from a voxel hash (no tree, normals kept across keyframes); the other
         # methods from a PreparedCloud for mapfuse's register
         self.hashed = self.cfg.method == "fgicp"
-        self._map_normals = MapNormals(self.cfg.k_neighbors)
+        self._map_normals = MapNormals(self.cfg.k_neighbors, self.cfg.refresh_map_normals)
         self._htarget: HashedTarget | None = None
         self.stage_s = dict.fromkeys(("deskew_crop", "downsample", "source_prep", "registration", "map_insert",
                                       "map_prep"), 0.0)
