@@ -124,6 +124,21 @@ def _accumulate(J, M, r, MJ, H, b):
         for l in range(k, 6):
             H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
 
+@njit(cache=True, nogil=True)
+def _mean_and_bounds(pts):
+    """(mean, min, max) of (n, 3) points in one pass (numpy's axis-0 min / max stride slowly)."""
+    mean, lo, hi = np.zeros(3), np.full(3, np.inf), np.full(3, -np.inf)
+    for i in range(pts.shape[0]):
+        for a in range(3):
+            v = pts[i, a]
+            mean[a] += v
+            lo[a] = min(lo[a], v)
+            hi[a] = max(hi[a], v)
+    if pts.shape[0] == 0:
+        return mean, np.zeros(3), np.zeros(3)
+    return mean / pts.shape[0], lo, hi
+
+
 class HashedTarget:
     """The local map as FGICP reads it: a point hash, the unit normal of each sorted point, and the
     centre / half extent the constraint analysis measures rotation with."""
@@ -131,9 +146,8 @@ class HashedTarget:
     def __init__(self, hashed: PointHash, normals: np.ndarray):
         self.hash = hashed
         self.normals_sorted = np.ascontiguousarray(normals[hashed.order])
-        pts = hashed.sorted_points
-        self.center = pts.mean(axis=0) if len(pts) else np.zeros(3)
-        self.length = max(float(np.linalg.norm(pts.max(0) - pts.min(0))) / 2.0, 1e-12) if len(pts) else 1.0
+        self.center, lo, hi = _mean_and_bounds(hashed.sorted_points)
+        self.length = max(float(np.linalg.norm(hi - lo)) / 2.0, 1e-12)
 
     def __len__(self) -> int:
         return len(self.hash)

@@ -1,4 +1,4 @@
-"""A compiled voxel hash over a 3D point set: points sorted by cell, an open-addressing table from a cell
+"""A compiled voxel hash over a 3D point set: points grouped by cell, an open-addressing table from a cell
 to its run of points, and the two searches odometry needs from it (KISS-ICP's idea): the nearest point
 and the k nearest points among the 27 cells around a query, no tree to build.
 
@@ -45,43 +45,42 @@ def lookup(tkeys, mask, ix, iy, iz):
         s = (s + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _build(points, cell):
+    """A counting sort by table slot (no comparison sort): points grouped by cell, in input order inside
+    a cell, each cell's run found through the table."""
     n = points.shape[0]
-    cells = np.empty((n, 3), np.int64)
-    keys = np.empty(n, np.int64)
-    for i in range(n):
-        for a in range(3):
-            cells[i, a] = np.int64(np.floor(points[i, a] / cell))
-        keys[i] = _pack(cells[i, 0], cells[i, 1], cells[i, 2])
-    order = np.argsort(keys, kind="mergesort")  # stable: points keep their order inside a cell
-    nu = 0
-    for r in range(n):
-        if r == 0 or keys[order[r]] != keys[order[r - 1]]:
-            nu += 1
     size = 16
-    while size < 2 * nu:
+    while size < 2 * n:
         size *= 2
     mask = size - 1
     tkeys = np.full(size, _EMPTY, np.int64)
-    tstart = np.zeros(size, np.int64)
     tcount = np.zeros(size, np.int64)
-    for r in range(n):
-        i = order[r]
-        if r > 0 and keys[i] == keys[order[r - 1]]:
-            continue
-        s = _slot(cells[i, 0], cells[i, 1], cells[i, 2], mask)
-        while tkeys[s] != _EMPTY:
+    slot_of = np.empty(n, np.int64)
+    for i in range(n):
+        ix = np.int64(np.floor(points[i, 0] / cell))
+        iy = np.int64(np.floor(points[i, 1] / cell))
+        iz = np.int64(np.floor(points[i, 2] / cell))
+        key = _pack(ix, iy, iz)
+        s = _slot(ix, iy, iz, mask)
+        while tkeys[s] != _EMPTY and tkeys[s] != key:
             s = (s + 1) & mask
-        tkeys[s] = keys[i]
-        tstart[s] = r
-        e = r + 1
-        while e < n and keys[order[e]] == keys[i]:
-            e += 1
-        tcount[s] = e - r
+        tkeys[s] = key
+        tcount[s] += 1
+        slot_of[i] = s
+    tstart = np.zeros(size, np.int64)
+    total = 0
+    for s in range(size):
+        tstart[s] = total
+        total += tcount[s]
+    fill = tstart.copy()
+    order = np.empty(n, np.int64)
     sorted_pts = np.empty((n, 3))
-    for r in range(n):
-        sorted_pts[r] = points[order[r]]
+    for i in range(n):
+        r = fill[slot_of[i]]
+        fill[slot_of[i]] = r + 1
+        order[r] = i
+        sorted_pts[r, 0], sorted_pts[r, 1], sorted_pts[r, 2] = points[i, 0], points[i, 1], points[i, 2]
     return sorted_pts, order, tkeys, tstart, tcount, mask
 
 
@@ -150,32 +149,31 @@ def nearest_one(q0, q1, q2, best_d2, pts, tkeys, tstart, tcount, mask, cell):
     lo0, lo1, lo2 = q0 - ix * cell, q1 - iy * cell, q2 - iz * cell  # distances to the cell's lower faces
     hi0, hi1, hi2 = cell - lo0, cell - lo1, cell - lo2
     best = -1
-    for n in range(27):
-        # n = 0 is the own cell (0, 0, 0); then the other 26 in a fixed order
-        dx, dy, dz = (n % 3 + 1) % 3 - 1, ((n // 3) % 3 + 1) % 3 - 1, ((n // 9) + 1) % 3 - 1
-        box = 0.0
-        if dx < 0:
-            box += lo0 * lo0
-        elif dx > 0:
-            box += hi0 * hi0
-        if dy < 0:
-            box += lo1 * lo1
-        elif dy > 0:
-            box += hi1 * hi1
-        if dz < 0:
-            box += lo2 * lo2
-        elif dz > 0:
-            box += hi2 * hi2
-        if box >= best_d2:
+    # the own cell first, then the neighbours; a slab of cells farther than the best so far is skipped
+    # whole (per axis: the face distance), so a near match reads one cell
+    for ax in range(3):
+        dx = 0 if ax == 0 else (-1 if ax == 1 else 1)
+        bx = 0.0 if ax == 0 else (lo0 * lo0 if ax == 1 else hi0 * hi0)
+        if bx >= best_d2:
             continue
-        s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
-        if s < 0:
-            continue
-        for r in range(tstart[s], tstart[s] + tcount[s]):
-            e0, e1, e2 = pts[r, 0] - q0, pts[r, 1] - q1, pts[r, 2] - q2
-            d2 = e0 * e0 + e1 * e1 + e2 * e2
-            if d2 < best_d2:
-                best_d2, best = d2, r
+        for ay in range(3):
+            dy = 0 if ay == 0 else (-1 if ay == 1 else 1)
+            bxy = bx + (0.0 if ay == 0 else (lo1 * lo1 if ay == 1 else hi1 * hi1))
+            if bxy >= best_d2:
+                continue
+            for az in range(3):
+                dz = 0 if az == 0 else (-1 if az == 1 else 1)
+                box = bxy + (0.0 if az == 0 else (lo2 * lo2 if az == 1 else hi2 * hi2))
+                if box >= best_d2:
+                    continue
+                s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
+                if s < 0:
+                    continue
+                for r in range(tstart[s], tstart[s] + tcount[s]):
+                    e0, e1, e2 = pts[r, 0] - q0, pts[r, 1] - q1, pts[r, 2] - q2
+                    d2 = e0 * e0 + e1 * e1 + e2 * e2
+                    if d2 < best_d2:
+                        best_d2, best = d2, r
     return best, best_d2
 
 
