@@ -258,13 +258,16 @@ def _normals_by_cell(c, chunks, slots, wanted, k, pts, tkeys, tstart, tcount, ma
     """Normal and k-th squared distance (into ``out`` / ``kth``, by sorted index) of the wanted points of
     the cells ``slots[chunk]``, from their k nearest in the 27 cells around their cell (the point itself
     included; ascending distance, ties to the earlier cell): each cell's 27 neighbours are read once into
-    a buffer that all its points search."""
+    a buffer that all its points search, skipping the neighbours farther than their k-th so far."""
     m = slots.shape[0]
     buf = np.empty((256, 3))
     bidx = np.empty(256, np.int64)
     nb = np.empty(k, np.int64)
     nd = np.empty(k)
     cov = np.empty((1, 3, 3))
+    seg_lo = np.empty(27, np.int64)
+    seg_hi = np.empty(27, np.int64)
+    seg_d = np.empty((27, 3), np.int64)
     for a in range(c * m // chunks, (c + 1) * m // chunks):
         s0 = slots[a]
         lo, hi = tstart[s0], tstart[s0] + tcount[s0]
@@ -279,40 +282,63 @@ def _normals_by_cell(c, chunks, slots, wanted, k, pts, tkeys, tstart, tcount, ma
         iy = np.int64(np.floor(pts[lo, 1] / cell))
         iz = np.int64(np.floor(pts[lo, 2] / cell))
         nbuf = 0
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
-                for dz in range(-1, 2):
-                    s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
-                    if s < 0:
-                        continue
-                    for r in range(tstart[s], tstart[s] + tcount[s]):
-                        if nbuf == buf.shape[0]:
-                            grown = np.empty((2 * nbuf, 3))
-                            grown[:nbuf] = buf
-                            gi = np.empty(2 * nbuf, np.int64)
-                            gi[:nbuf] = bidx
-                            buf, bidx = grown, gi
-                        buf[nbuf, 0], buf[nbuf, 1], buf[nbuf, 2] = pts[r, 0], pts[r, 1], pts[r, 2]
-                        bidx[nbuf] = r
-                        nbuf += 1
+        nseg = 0
+        for n in range(27):  # the own cell first: its points fill the k nearest, the rest may be skipped
+            dx, dy, dz = (n % 3 + 1) % 3 - 1, ((n // 3) % 3 + 1) % 3 - 1, ((n // 9) + 1) % 3 - 1
+            s = lookup(tkeys, mask, ix + dx, iy + dy, iz + dz)
+            if s < 0:
+                continue
+            seg_d[nseg, 0], seg_d[nseg, 1], seg_d[nseg, 2] = dx, dy, dz
+            seg_lo[nseg] = nbuf
+            for r in range(tstart[s], tstart[s] + tcount[s]):
+                if nbuf == buf.shape[0]:
+                    grown = np.empty((2 * nbuf, 3))
+                    grown[:nbuf] = buf
+                    gi = np.empty(2 * nbuf, np.int64)
+                    gi[:nbuf] = bidx
+                    buf, bidx = grown, gi
+                buf[nbuf, 0], buf[nbuf, 1], buf[nbuf, 2] = pts[r, 0], pts[r, 1], pts[r, 2]
+                bidx[nbuf] = r
+                nbuf += 1
+            seg_hi[nseg] = nbuf
+            nseg += 1
         for r0 in range(lo, hi):
             if not wanted[r0]:
                 continue
             q0, q1, q2 = pts[r0, 0], pts[r0, 1], pts[r0, 2]
+            f0, f1, f2 = q0 - ix * cell, q1 - iy * cell, q2 - iz * cell  # to the cell's lower faces
+            g0, g1, g2 = cell - f0, cell - f1, cell - f2
             cnt = 0
-            for b in range(nbuf):
-                e0, e1, e2 = buf[b, 0] - q0, buf[b, 1] - q1, buf[b, 2] - q2
-                d2 = e0 * e0 + e1 * e1 + e2 * e2
-                if cnt == k and d2 >= nd[k - 1]:
-                    continue
-                u = cnt if cnt < k else k - 1
-                while u > 0 and nd[u - 1] > d2:
-                    if u < k:
-                        nd[u], nb[u] = nd[u - 1], nb[u - 1]
-                    u -= 1
-                nd[u], nb[u] = d2, bidx[b]
-                if cnt < k:
-                    cnt += 1
+            for sg in range(nseg):
+                if cnt == k:  # a cell farther than the k-th so far holds none of the k nearest
+                    box = 0.0
+                    if seg_d[sg, 0] < 0:
+                        box += f0 * f0
+                    elif seg_d[sg, 0] > 0:
+                        box += g0 * g0
+                    if seg_d[sg, 1] < 0:
+                        box += f1 * f1
+                    elif seg_d[sg, 1] > 0:
+                        box += g1 * g1
+                    if seg_d[sg, 2] < 0:
+                        box += f2 * f2
+                    elif seg_d[sg, 2] > 0:
+                        box += g2 * g2
+                    if box >= nd[k - 1]:
+                        continue
+                for b in range(seg_lo[sg], seg_hi[sg]):
+                    e0, e1, e2 = buf[b, 0] - q0, buf[b, 1] - q1, buf[b, 2] - q2
+                    d2 = e0 * e0 + e1 * e1 + e2 * e2
+                    if cnt == k and d2 >= nd[k - 1]:
+                        continue
+                    u = cnt if cnt < k else k - 1
+                    while u > 0 and nd[u - 1] > d2:
+                        if u < k:
+                            nd[u], nb[u] = nd[u - 1], nb[u - 1]
+                        u -= 1
+                    nd[u], nb[u] = d2, bidx[b]
+                    if cnt < k:
+                        cnt += 1
             if cnt == k:
                 kth[r0] = nd[k - 1]
             if cnt < 3:  # no surface to speak of: an isotropic point (its FGICP covariance stays the identity)
