@@ -310,7 +310,8 @@ def test_local_map_covariances_kept_across_keyframes_equal_a_full_estimate(envir
 
     scans = cut_scans(environment, loop_path(12, 8.0), 30.0, 8000, seed=2)
     # GICP: the methods other than FGICP register against a PreparedCloud of the map (FGICP: the test below)
-    odo = Odometry3D(Odometry3DConfig(max_range=12.0, method="gicp"))  # a short range: far voxels are forgotten each keyframe
+    # a short range: far voxels are forgotten each keyframe
+    odo = Odometry3D(Odometry3DConfig(max_range=12.0, method="gicp"))
     for s in scans:
         odo.add(s)
     target = odo._target

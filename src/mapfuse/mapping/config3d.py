@@ -31,7 +31,7 @@ class Odometry3DConfig:
     # 0.1-0.2 mm less ATE / RPE, see BENCHMARKS.md)
     refresh_map_normals: Bool = False
     fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness (FineConfig's FGICP default)
-    degeneracy_ratio: Pos = Field(1e-4, lt=1)  # constraint eigenvalue ratio below which a direction is free (FineConfig's)
+    degeneracy_ratio: Pos = Field(1e-4, lt=1)  # constraint eigenvalue ratio below which a direction is free
     min_correspondences: Int = Field(10, ge=6)  # fewer matches than this: the registration failed (FineConfig's)
     keyframe_distance: Optional[Pos] = None  # m since the last keyframe; None: 3 voxels
     keyframe_angle_deg: Pos = 10.0  # a new map costs its normals: every few scans, not every scan

@@ -129,8 +129,9 @@ class LoopDetector3D:
         chk = LoopCheck3D(int(k), int(j), source, sc_distance)
         src, tgt = self._cloud(k, pts_k), self._cloud(j, pts_j)
         pts_k, pts_j = src.original_points, tgt.original_points
-        fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=cfg.verify_k_neighbors, num_threads=self.num_threads,
-                          translation_tolerance=1e-3 * self.voxel, max_iterations=cfg.verify_max_iterations)
+        fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=cfg.verify_k_neighbors,
+                          num_threads=self.num_threads, translation_tolerance=1e-3 * self.voxel,
+                          max_iterations=cfg.verify_max_iterations)
         try:
             r = register(src, tgt, init=T0, config=fine, max_correspondence_distance=cfg.coarse_factor * self.voxel)
             r = register(src, tgt, init=r.T_target_source, config=fine,

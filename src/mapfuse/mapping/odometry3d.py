@@ -9,9 +9,10 @@ covariance and the event is counted.
 
 FGICP (the default) runs on the voxel hash itself (hashed_fgicp, point_hash): the correspondence is the
 nearest map point in the 27 cells around the moved scan point, the scan's normals come from a hash k-NN
-each scan, and the map's normals are kept across keyframes, recomputed only where a keyframe changed a
-point's k nearest: no k-d tree is built, for the scan or the map. GICP and point-to-plane register
-through mapfuse's ``register`` against a PreparedCloud of the map (a k-d tree rebuilt at keyframes).
+each scan, and a map point's normal is estimated when it enters the map (``refresh_map_normals``: also
+re-estimated wherever a keyframe changed its k nearest): no k-d tree is built, for the scan or the map.
+GICP and point-to-plane register through mapfuse's ``register`` against a PreparedCloud of the map (a
+k-d tree rebuilt at keyframes).
 """
 
 from __future__ import annotations
@@ -297,7 +298,8 @@ class Odometry3D:
                 raise InputError(f"{len(src)} points after downsampling")
             if self._htarget is None or len(self._htarget) < cfg.k_neighbors:
                 raise InputError(f"the local map has {0 if self._htarget is None else len(self._htarget)} points")
-            normals = PointHash(src, cfg.normal_cell_factor * v, cfg.num_threads).normals(np.arange(len(src)), cfg.k_neighbors)[0]
+            scan_hash = PointHash(src, cfg.normal_cell_factor * v, cfg.num_threads)
+            normals = scan_hash.normals(np.arange(len(src)), cfg.k_neighbors)[0]
             t1 = time.perf_counter()
             self.stage_s["source_prep"] += t1 - t0
             r = register_hashed_fgicp(
