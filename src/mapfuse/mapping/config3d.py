@@ -71,6 +71,7 @@ class Loop3DConfig:
     sc_rings: Int = Field(20, ge=1)
     sc_sectors: Int = Field(60, ge=4)
     sc_max_range: Optional[Pos] = None  # m; None: the odometry's max range
+    sc_min_points: Int = Field(20, ge=1)  # fewer points in range: no descriptor (found by proximity only)
     sc_ring_key_candidates: Int = Field(10, ge=1)  # nearest ring keys whose full distance is computed
     sc_max_distance: Fraction = 0.4  # Scan Context distance for a candidate (Kim and Kim use 0.3-0.5)
     proximity: Bool = True  # also keyframes whose estimated position lies within the search radius
@@ -87,6 +88,7 @@ class Loop3DConfig:
     # the verification's own registration (scan to scan at the odometry voxel)
     verify_k_neighbors: Int = Field(10, ge=3)  # the odometry's k: both clouds are at its voxel
     verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
+    verify_tolerance_factor: Pos = 1e-3  # x voxel: a loop edge is one registration, refined further than a step
     free_space_tolerance_factor: Pos = 1.5  # x voxel: a point this close to a surface seen is not in free space
     robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many

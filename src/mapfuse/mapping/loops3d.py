@@ -69,7 +69,7 @@ class LoopDetector3D:
         if cfg.up_axis not in (0, 1, 2):
             raise InputError(f"loops3d.up_axis must be 0, 1 or 2, got {cfg.up_axis!r}")
         self.sc_cfg = ScanContextConfig(rings=cfg.sc_rings, sectors=cfg.sc_sectors,
-                                        max_range=float(cfg.sc_max_range or max_range), min_points=20)
+                                        max_range=float(cfg.sc_max_range or max_range), min_points=cfg.sc_min_points)
         self.descriptors: dict[int, ScanContext] = {}
         self._prepared: dict[int, PreparedCloud] = {}
 
@@ -130,7 +130,7 @@ class LoopDetector3D:
         src, tgt = self._cloud(k, pts_k), self._cloud(j, pts_j)
         pts_k, pts_j = src.original_points, tgt.original_points
         fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=cfg.verify_k_neighbors,
-                          num_threads=self.num_threads, translation_tolerance=1e-3 * self.voxel,
+                          num_threads=self.num_threads, translation_tolerance=cfg.verify_tolerance_factor * self.voxel,
                           max_iterations=cfg.verify_max_iterations)
         try:
             r = register(src, tgt, init=T0, config=fine, max_correspondence_distance=cfg.coarse_factor * self.voxel)
