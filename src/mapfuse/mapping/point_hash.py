@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from mapfuse.errors import InputError
 from mapfuse.geometry.compiled import neighbour_covariance_into
 from mapfuse.mapping.chunk_pool import chunk_count, run_chunks
 
@@ -91,6 +92,9 @@ class PointHash:
         self.num_threads = int(num_threads)
         self.cell = float(cell)
         pts = np.ascontiguousarray(points, dtype=np.float64)
+        if len(pts) and float(np.abs(pts).max()) / self.cell >= _OFF - 1:  # the packed keys would collide
+            raise InputError(f"points up to {float(np.abs(pts).max()):.4g} from the origin do not fit a voxel hash "
+                             f"of {self.cell:g} cells (centre them first)")
         self.sorted_points, self.order, self.tkeys, self.tstart, self.tcount, self.mask = _build(pts, self.cell)
 
     def __len__(self) -> int:
