@@ -13,7 +13,11 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-MIN_POINTS_PER_THREAD = 2048  # below this a thread costs more than it saves
+# below this many points per thread a thread costs more than it saves (a hand-over is ~50 us): the
+# nearest-point search takes ~0.1 us per point, the FGICP pass ~0.5, a k-NN normal ~1
+MIN_POINTS_PER_THREAD = 2048
+MIN_POINTS_PER_THREAD_FGICP = 1024
+MIN_POINTS_PER_THREAD_NORMALS = 512
 CHUNKS_PER_THREAD = 4
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -37,9 +41,9 @@ def _reset_after_fork() -> None:
 os.register_at_fork(after_in_child=_reset_after_fork)
 
 
-def chunk_count(num_threads: int, n: int) -> int:
+def chunk_count(num_threads: int, n: int, min_per_thread: int = MIN_POINTS_PER_THREAD) -> int:
     """How many chunks ``n`` points split into for ``num_threads`` (0: all cores)."""
-    threads = max(1, min(int(num_threads) or (os.cpu_count() or 1), n // MIN_POINTS_PER_THREAD))
+    threads = max(1, min(int(num_threads) or (os.cpu_count() or 1), n // min_per_thread))
     return 1 if threads == 1 else threads * CHUNKS_PER_THREAD
 
 

@@ -19,7 +19,7 @@ from numba import njit
 
 from mapfuse import transforms as tf
 from mapfuse.errors import RegistrationError
-from mapfuse.mapping.chunk_pool import chunk_count, run_chunks
+from mapfuse.mapping.chunk_pool import MIN_POINTS_PER_THREAD_FGICP, chunk_count, run_chunks
 from mapfuse.mapping.point_hash import PointHash, nearest_one
 from mapfuse.registration.result import RegistrationResult
 
@@ -183,7 +183,7 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
     N = np.ascontiguousarray(src_normals, dtype=np.float64)
     arrays = target.hash.arrays
     n = len(P)
-    chunks = chunk_count(num_threads, n)
+    chunks = chunk_count(num_threads, n, MIN_POINTS_PER_THREAD_FGICP)
     idx, d2 = np.empty(n, np.int64), np.empty(n)
     max_d2 = float(max_distance) ** 2
     need = max(min_correspondences, 6)

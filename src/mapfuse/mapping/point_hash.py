@@ -15,7 +15,7 @@ from numba import njit
 
 from mapfuse.errors import InputError
 from mapfuse.geometry.compiled import neighbour_covariance_into
-from mapfuse.mapping.chunk_pool import chunk_count, run_chunks
+from mapfuse.mapping.chunk_pool import MIN_POINTS_PER_THREAD_NORMALS, chunk_count, run_chunks
 
 _OFF = 1 << 20  # cell indices within +-1e6 cells fit 21 bits per axis
 _EMPTY = -1
@@ -126,8 +126,8 @@ class PointHash:
         wanted[ranks] = True
         # by cell: the 27 cells' points gathered once for all the wanted points of a cell
         slots = np.flatnonzero(self.tcount > 0)
-        run_chunks(chunk_count(self.num_threads, len(ranks)), _normals_by_cell, slots, wanted, int(k), *self.arrays,
-                   out_sorted, kth_sorted)
+        chunks = chunk_count(self.num_threads, len(ranks), MIN_POINTS_PER_THREAD_NORMALS)
+        run_chunks(chunks, _normals_by_cell, slots, wanted, int(k), *self.arrays, out_sorted, kth_sorted)
         return out_sorted[ranks], kth_sorted[ranks]
 
     def near_cells_of(self, query: np.ndarray) -> np.ndarray:
