@@ -27,8 +27,8 @@ class Odometry3DConfig:
     normal_cell_factor: Pos = 2.0
     # FGICP's map normals: False estimates a point's normal once, when it enters the map (from the map with
     # its keyframe in it); True also re-estimates, at each keyframe, every older point whose k nearest the
-    # keyframe changed (the normals of a full estimate; ~25% more CPU per scan on bench/mapping3d.py for
-    # 0.1-0.2 mm less ATE / RPE, see BENCHMARKS.md)
+    # keyframe changed (the normals of a full estimate; bench/mapping3d.py: 17-44 % more CPU per scan for
+    # an RPE of 1.5 instead of 1.7 mm on 60 scans, mixed on 40: BENCHMARKS.md)
     refresh_map_normals: Bool = False
     fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness (FineConfig's FGICP default)
     degeneracy_ratio: Pos = Field(1e-4, lt=1)  # constraint eigenvalue ratio below which a direction is free
