@@ -21,6 +21,18 @@ class Odometry3DConfig:
     window_keyframes: Int = Field(0, ge=0)  # > 0: the local map holds only the last N keyframes (a sliding window)
     map_radius_factor: Pos = 1.0  # voxels farther than factor x max_range from the sensor are forgotten
     k_neighbors: Int = Field(10, ge=3)  # normals of scan and map (FGICP plane covariances; 6: see BENCHMARKS.md)
+    # FGICP searches the scan's normals in a voxel hash of cells this factor x the scan's voxel: the k
+    # nearest of a voxel-spaced surface lie within ~1.8 voxels for k = 10, and the 27 cells hold every
+    # point within one cell; the map's cells are its voxel (its points are >= 4x denser)
+    normal_cell_factor: Pos = 2.0
+    # FGICP's map normals: False estimates a point's normal once, when it enters the map (from the map with
+    # its keyframe in it); True also re-estimates, at each keyframe, every older point whose k nearest the
+    # keyframe changed (the normals of a full estimate; bench/mapping3d.py: 17-44 % more CPU per scan for
+    # an RPE of 1.5 instead of 1.7 mm on 60 scans, mixed on 40: BENCHMARKS.md)
+    refresh_map_normals: Bool = False
+    fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness (FineConfig's FGICP default)
+    degeneracy_ratio: Pos = Field(1e-4, lt=1)  # constraint eigenvalue ratio below which a direction is free
+    min_correspondences: Int = Field(10, ge=6)  # fewer matches than this: the registration failed (FineConfig's)
     keyframe_distance: Optional[Pos] = None  # m since the last keyframe; None: 3 voxels
     keyframe_angle_deg: Pos = 10.0  # a new map costs its normals: every few scans, not every scan
     # adaptive correspondence threshold (KISS-ICP): 3 sigma of the constant-velocity model's error
@@ -59,6 +71,7 @@ class Loop3DConfig:
     sc_rings: Int = Field(20, ge=1)
     sc_sectors: Int = Field(60, ge=4)
     sc_max_range: Optional[Pos] = None  # m; None: the odometry's max range
+    sc_min_points: Int = Field(20, ge=1)  # fewer points in range: no descriptor (found by proximity only)
     sc_ring_key_candidates: Int = Field(10, ge=1)  # nearest ring keys whose full distance is computed
     sc_max_distance: Fraction = 0.4  # Scan Context distance for a candidate (Kim and Kim use 0.3-0.5)
     proximity: Bool = True  # also keyframes whose estimated position lies within the search radius
@@ -72,6 +85,11 @@ class Loop3DConfig:
     coarse_factor: Pos = 6.0  # a first pass at factor x voxel pulls the estimate in
     free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
     max_free_space_violation: Fraction = 0.08
+    # the verification's own registration (scan to scan at the odometry voxel)
+    verify_k_neighbors: Int = Field(10, ge=3)  # the odometry's k: both clouds are at its voxel
+    verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
+    verify_tolerance_factor: Pos = 1e-3  # x voxel: a loop edge is one registration, refined further than a step
+    free_space_tolerance_factor: Pos = 1.5  # x voxel: a point this close to a surface seen is not in free space
     robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
     # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;

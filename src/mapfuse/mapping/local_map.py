@@ -11,6 +11,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from mapfuse.geometry.compiled import neighbour_covariance_into
+from mapfuse.mapping.point_hash import PointHash
 
 _OFFSET = np.int64(1 << 20)  # voxel indices within +-1e6 voxels fit 21 bits per axis
 
@@ -155,3 +156,48 @@ class MapCovariances:
             covs[q], kth[q] = knn_covariances(points, tree, q, self.k)
         self.covs, self.kth_d2, self.recomputed = covs, kth, len(q)
         return covs
+
+
+class MapNormals:
+    """k-NN normals of a 3D local map kept across insertions, searched in a voxel hash of the map's own
+    cells (point_hash.PointHash, cell = the map voxel): a point's k nearest come from its 27 cells, and
+    they change only when a new point lands nearer than its k-th neighbour or a forgotten point was one of
+    them; only those points are recomputed, the same normals as a full estimate. With ``refresh`` off a
+    point's normal is estimated once, when it enters the map (from the map with its keyframe in it)."""
+
+    def __init__(self, k: int, refresh: bool = True):
+        self.k = int(k)
+        self.refresh = bool(refresh)
+        self.normals = np.empty((0, 3))
+        self.kth_d2 = np.empty(0)
+        self.recomputed = 0  # points recomputed at the last update (the rest reused)
+
+    def reset(self) -> None:
+        self.normals, self.kth_d2 = np.empty((0, 3)), np.empty(0)
+
+    def update(self, hashed, points: np.ndarray, n_old: int, kept: np.ndarray | None,
+               removed: np.ndarray) -> np.ndarray:
+        """``hashed``: PointHash of the map's ``points`` after insertion and forgetting (cell = the map
+        voxel); its first points are the last update's, in order, then the new ones;
+        ``kept`` the forgetting mask over old + new (None: none went), ``removed`` the forgotten points."""
+        n_old = min(n_old, len(self.normals))
+        n_total = len(points) if kept is None else len(kept)
+        normals = np.concatenate([self.normals[:n_old], np.zeros((n_total - n_old, 3))])
+        kth = np.concatenate([self.kth_d2[:n_old], np.full(n_total - n_old, np.inf)])
+        is_new = np.arange(n_total) >= n_old
+        if kept is not None:
+            normals, kth, is_new = normals[kept], kth[kept], is_new[kept]
+        dirty = is_new.copy()
+        for changed in (points[is_new], removed):
+            if not self.refresh or not len(changed) or is_new.all():
+                continue
+            # candidates: old points within one cell of a changed point (their 27 cells hold it) ...
+            cand = hashed.near_cells_of(changed)
+            cand = cand[~dirty[cand]]
+            # ... whose k-th neighbour is farther than the nearest changed point
+            dirty[cand[PointHash(changed, hashed.cell, hashed.num_threads).any_within(points[cand], kth[cand])]] = True
+        q = np.flatnonzero(dirty)
+        if len(q):
+            normals[q], kth[q] = hashed.normals(q, self.k)
+        self.normals, self.kth_d2, self.recomputed = normals, kth, len(q)
+        return normals
