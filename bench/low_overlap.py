@@ -1,10 +1,14 @@
 """Low-overlap pairs without sensor positions (issue 10, item 6): how often the global stage finds the
 pose, how often it trusts it, and whether it ever trusts a wrong one.
 
-    python bench/low_overlap.py [--poses 5] [--scale] [--clique greedy|full] [--only lidar] [--kiss]
+    python bench/low_overlap.py [--poses 5] [--scale] [--clique greedy|full] [--only bunny|lidar|scanners]
+                                [--distances 20 21 22] [--kiss]
 
-Pairs from the real data: bun090 -> bun000 and bun270 -> bun000 (side scans 90 deg apart), and crops of the
-LiDAR pair cut so that 15-30 % of the source lies within 2 voxels of the target. Poses are random
+Pairs from the real data: bun090 -> bun000 and bun270 -> bun000 (side scans 90 deg apart), crops of the
+LiDAR pair cut by two half-spaces so that 15-30 % of the source's points lie within 2 voxels of the target
+(5 % by area: the overlap is the strip next to the sensor, where the points crowd), and "scanner crops": what
+two scanners of 12 m reach would see from 20 / 21 / 22 m apart (18-26 %, 12-18 %, 5-10 % overlap by area),
+on three lines through the sensor. Poses are random
 rotations (any angle) and translations of the source; success: < 2 deg and < 2 voxels from the reference.
 The bunny reference is bun.conf's pose refined by plane-to-plane ICP (2 mm voxels, 5 mm window): for
 bun270 the data settle 2.1 deg away from bun.conf's pose (printed), which would otherwise count every
@@ -56,7 +60,33 @@ def lidar_crop(overlap_lo=0.15, overlap_hi=0.30):
     raise RuntimeError("no crop with the requested overlap")
 
 
-def pairs(only: str | None = None):
+def scanner_crops(distance, angle, reach=12.0):
+    """What two scanners of ``reach`` m (horizontal) would see from ``distance`` m apart, cut from the LiDAR
+    pair around two positions on a line through its sensor at ``angle`` rad (target frame); occlusion is
+    not simulated. Returns the crops, the reference and their overlap by area (0.25 m voxels within 0.5 m)."""
+    from mapfuse.geometry.neighbors import NeighborIndex
+    from mapfuse.geometry.voxel import voxel_downsample
+
+    d = DATA / "lidar_pair_koide_gicp/small_gicp"
+    src, tgt = read_cloud(d / "source.ply").points, read_cloud(d / "target.ply").points
+    T = np.loadtxt(d / "T_target_source.txt")
+    u = np.array([np.cos(angle), np.sin(angle), 0.0]) * distance / 2.0
+    s_t = tf.apply(T, src)
+    s, t = src[np.linalg.norm((s_t + u)[:, :2], axis=1) < reach], tgt[np.linalg.norm((tgt - u)[:, :2], axis=1) < reach]
+    _, d2 = NeighborIndex(voxel_downsample(t, 0.25)).nearest(voxel_downsample(tf.apply(T, s), 0.25))
+    return s, t, T, float((d2 <= 0.5 ** 2).mean())
+
+
+def area_overlap(src, tgt, T, voxel):
+    """The source's voxels within 2 voxels of the target's, aligned (the overlap by area)."""
+    from mapfuse.geometry.neighbors import NeighborIndex
+    from mapfuse.geometry.voxel import voxel_downsample
+
+    _, d2 = NeighborIndex(voxel_downsample(tgt, voxel)).nearest(voxel_downsample(tf.apply(T, src), voxel))
+    return float((d2 <= (2 * voxel) ** 2).mean())
+
+
+def pairs(only: str | None = None, distances=(20.0, 21.0, 22.0)):
     b = DATA / "stanford_bunny_scans/data"
     T0 = tf.invert(bunny_pose("bun000.ply"))
     out = {}
@@ -71,7 +101,13 @@ def pairs(only: str | None = None):
         out[f"{name[:-4]}->bun000"] = (src, tgt, T_ref, 0.002)
     if only in (None, "lidar"):
         s, t, T, voxel, ov = lidar_crop()
-        out[f"lidar crops ({ov:.0%} overlap)"] = (s, t, T, voxel)
+        # 15-30 % of the raw points, but they crowd near the sensor: by area the overlap is far smaller
+        out[f"lidar half-space crops ({ov:.0%} of the points, {area_overlap(s, t, T, 0.25):.0%} by area)"] = (s, t, T, voxel)
+    if only in (None, "scanners"):
+        for dist in distances:
+            for ang in (0.0, 1.6, 3.1):
+                s, t, T, ov = scanner_crops(dist, ang)
+                out[f"lidar scanners {dist:g} m apart, line {ang:g} rad ({ov:.0%} overlap by area)"] = (s, t, T, 0.25)
     return out
 
 
@@ -80,11 +116,13 @@ def main() -> int:
     ap.add_argument("--poses", type=int, default=5)
     ap.add_argument("--scale", action="store_true")
     ap.add_argument("--clique", choices=("greedy", "full"), default="greedy")
-    ap.add_argument("--only", choices=("bunny", "lidar"))
+    ap.add_argument("--only", choices=("bunny", "lidar", "scanners"))
+    ap.add_argument("--distances", type=float, nargs="+", default=[20.0, 21.0, 22.0],
+                    help="scanner crops: distances between the two virtual scanners (m)")
     ap.add_argument("--kiss", action="store_true")
     args = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, clique search {args.clique}")
-    for name, (src, tgt, T_gt, voxel) in pairs(args.only).items():
+    for name, (src, tgt, T_gt, voxel) in pairs(args.only, args.distances).items():
         rng = np.random.default_rng(0)
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         gvoxel = float(np.sqrt(np.mean(np.sum((tgt - tgt.mean(0)) ** 2, axis=1)))) / 30.0

@@ -79,3 +79,54 @@ def test_full_graph_clique_recovers_the_true_matches_among_outliers(lidar_pair):
     true = int((cliques[0] < 150).sum())
     # the greedy growth (PMC's heuristic, not an exact search) measured 136 true + 3 wrong here
     assert true >= 130 and len(cliques[0]) - true <= 5
+
+
+def _scanner_crops(lidar_pair, distance, angle, reach=12.0):
+    """What two scanners of ``reach`` m (horizontal) would see from ``distance`` m apart, cut from the real
+    LiDAR pair: the source keeps what lies near the first position, the target what lies near the second
+    (both on a line through the sensor at ``angle`` rad, target frame). Occlusion is not simulated; the
+    point density stays the real sensor's."""
+    src, tgt, T = lidar_pair
+    u = np.array([np.cos(angle), np.sin(angle), 0.0]) * distance / 2.0
+    s_t = tf.apply(T, src.points)
+    return (src.points[np.linalg.norm((s_t + u)[:, :2], axis=1) < reach],
+            tgt.points[np.linalg.norm((tgt.points - u)[:, :2], axis=1) < reach], T)
+
+
+def _area_overlap(src, tgt, T, voxel=0.25):
+    """The source's overlap by area: its voxels (0.25 m) within 2 voxels of the target's, aligned."""
+    from mapfuse.geometry.voxel import voxel_downsample
+
+    _, d2 = NeighborIndex(voxel_downsample(tgt, voxel)).nearest(voxel_downsample(tf.apply(T, src), voxel))
+    return float((d2 <= (2 * voxel) ** 2).mean())
+
+
+@pytest.mark.parametrize("angle", [0.0, 1.6, 3.1])
+def test_scans_from_scanners_20_m_apart_are_solved_and_trusted(lidar_pair, angle):
+    """18-26 % overlap by area, no sensor positions: found and trusted from random poses (bench/low_overlap.py
+    measured 6 of 6 and 20 of 20 over the three lines; the overlap is below min_overlap, so the low-overlap
+    evidence - inlier RMSE, consensus, constraint - is what trusts them)."""
+    src, tgt, T = _scanner_crops(lidar_pair, 20.0, angle)
+    assert 0.15 <= _area_overlap(src, tgt, T) <= 0.30
+    rng = np.random.default_rng(5)
+    for _ in range(2):
+        P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
+        g = register_global(tf.apply(P, src), tgt, with_scale=False)
+        e = tf.transform_errors(g.T_target_source @ P, T)
+        assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target, (e, g.reason)
+        assert g.trustworthy, g.reason
+        assert np.sqrt(g.fitness * g.coverage) < 0.45  # solved through the low-overlap path, not the old one
+
+
+@pytest.mark.parametrize("distance, angle", [(21.0, 3.1), (22.0, 0.0), (24.0, 1.6)])
+def test_scanner_crops_with_less_overlap_are_never_trusted_wrong(lidar_pair, distance, angle):
+    """12-18 % (21 m: a pose slid 1.1 m along the overlap's wall and floor is among the answers), 5-10 %
+    (22 m) and no overlap at all (24 m): found or refused, never trusted when wrong."""
+    src, tgt, T = _scanner_crops(lidar_pair, distance, angle)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
+        g = register_global(tf.apply(P, src), tgt, with_scale=False)
+        e = tf.transform_errors(g.T_target_source @ P, T)
+        right = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
+        assert right or not g.trustworthy, (e, g.reason)

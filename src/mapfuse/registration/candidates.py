@@ -16,8 +16,10 @@ from scipy.spatial import cKDTree
 from mapfuse import transforms as tf
 from mapfuse.alignment import umeyama
 from mapfuse.geometry.neighbors import NeighborIndex
+from mapfuse.registration.features import FeatureNeighbours, feature_neighbours
 from mapfuse.registration.hypotheses import pair_hypotheses
 from mapfuse.registration.max_clique import compatibility, largest_cliques
+from mapfuse.registration.pool import resolve_threads
 
 
 @dataclass
@@ -112,21 +114,26 @@ def robust_similarity(src: np.ndarray, tgt: np.ndarray, scale_guess: float, scal
     return out
 
 
-def nearest_both_ways(f_s: np.ndarray, f_t: np.ndarray, tree_t: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+def nearest_both_ways(f_s: np.ndarray, f_t: np.ndarray, tree_t: cKDTree, num_threads: int = 2,
+                      neighbours: FeatureNeighbours | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every source point's nearest target feature and every target point's nearest source feature:
-    no mutual or ratio filter, which would drop the few true matches of a grazing overlap."""
-    _, st = tree_t.query(f_s, k=1, workers=2)
-    _, ts = cKDTree(f_s).query(f_t, k=1, workers=2)
+    no mutual or ratio filter, which would drop the few true matches of a grazing overlap.
+    ``num_threads``: the query threads (0: every core); ``neighbours``: the queries, made already."""
+    nb = neighbours if neighbours is not None else feature_neighbours(f_s, f_t, tree_t, num_threads)
+    st, ts = nb.nearest[:, 0], nb.back
     pairs = np.unique(np.concatenate([np.c_[np.arange(len(f_s)), st], np.c_[ts, np.arange(len(f_t))]]), axis=0)
     return pairs[:, 0], pairs[:, 1]
 
 
-def top_k_both_ways(f_s: np.ndarray, f_t: np.ndarray, k: int, tree_t: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+def top_k_both_ways(f_s: np.ndarray, f_t: np.ndarray, k: int, tree_t: cKDTree,
+                    num_threads: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Each source feature's k nearest target features and each target feature's k nearest source
-    features, no mutual or ratio filter (KISS-Matcher / TEASER++'s larger candidate set)."""
+    features, no mutual or ratio filter (KISS-Matcher / TEASER++'s larger candidate set).
+    ``num_threads``: the query threads (0: every core), the config's ``num_threads``."""
     k_s, k_t = min(k, len(f_t)), min(k, len(f_s))
-    _, st = tree_t.query(f_s, k=k_s, workers=2)
-    _, ts = cKDTree(f_s).query(f_t, k=k_t, workers=2)
+    workers = resolve_threads(num_threads)
+    _, st = tree_t.query(f_s, k=k_s, workers=workers)
+    _, ts = cKDTree(f_s).query(f_t, k=k_t, workers=workers)
     pairs = np.unique(np.concatenate([np.c_[np.repeat(np.arange(len(f_s)), k_s), np.reshape(st, -1)],
                                       np.c_[np.reshape(ts, -1), np.repeat(np.arange(len(f_t)), k_t)]]), axis=0)
     return pairs[:, 0], pairs[:, 1]

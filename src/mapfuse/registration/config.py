@@ -154,6 +154,13 @@ class GlobalConfig:
     min_fitness: Fraction = 0.25  # fraction of source points near the target after alignment
     min_coverage: Fraction = 0.05  # fraction of target points near the aligned source
     min_overlap: Fraction = 0.45  # sqrt(fitness x coverage): true poses >= 0.69, wrong ones <= 0.37 (BENCHMARKS.md)
+    # below min_overlap (no sensor positions), trusted only if the overlapping points coincide: inlier RMSE / voxel,
+    # true 0.47-0.72, wrong 0.78-1.03 (LiDAR scanner crops, bunny pairs; BENCHMARKS.md)
+    max_low_overlap_rmse: Pos = 0.74
+    min_low_overlap: Fraction = 0.15  # that path's floor on sqrt(fitness x coverage) (true: >= 0.20 at 25 % overlap)
+    min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 13-117 matches)
+    # that path's verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
+    min_low_overlap_constraint: Fraction = 0.03
     max_points: Int = Field(4000, ge=20)  # per cloud after downsampling (features are O(n k))
     clique_seeds: Int = Field(5, ge=1)  # greedy cliques grown per scale hypothesis
     # "full": top-k matches and cliques of the whole compatibility graph (TEASER++ / KISS-Matcher style);

@@ -8,12 +8,15 @@ how the normals were oriented. 11 bins each, 33 values per point, as in PCL/Open
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
 from mapfuse.errors import InputError
 from mapfuse.registration.neighbors import local_covariances, normals_from_covariances
+from mapfuse.registration.pool import resolve_threads
 
 BINS = 11
 
@@ -107,18 +110,42 @@ def _fpfh_kernel(c: np.ndarray, normals: np.ndarray, pairs: np.ndarray, signed: 
     return feat
 
 
-def match_features(f_source: np.ndarray, f_target: np.ndarray, mutual: bool = True, ratio: float = 0.95,
-                   max_matches: int | None = None, tree_target: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Source/target index pairs of nearest features (mutual and Lowe-ratio filtered), best first."""
+@dataclass
+class FeatureNeighbours:
+    """The feature-space queries every matcher of one scale hypothesis reads, made once: each source
+    feature's two nearest target features and each target feature's nearest source feature."""
+
+    distances: np.ndarray  # (n_source, 2)
+    nearest: np.ndarray  # (n_source, 2) target indices
+    back: np.ndarray  # (n_target,) source indices
+
+
+def feature_neighbours(f_source: np.ndarray, f_target: np.ndarray, tree_target: cKDTree | None = None,
+                       num_threads: int = 2) -> FeatureNeighbours:
+    """Both queries (``num_threads``: query threads, 0: every core)."""
     tree_t = tree_target if tree_target is not None else cKDTree(f_target)
-    d, idx = tree_t.query(f_source, k=2, workers=2)
+    workers = resolve_threads(num_threads)
+    d, idx = tree_t.query(f_source, k=min(2, len(f_target)), workers=workers)
+    d, idx = np.reshape(d, (len(f_source), -1)), np.reshape(idx, (len(f_source), -1))
+    if d.shape[1] == 1:
+        d, idx = np.c_[d, np.full(len(d), np.inf)], np.c_[idx, idx]
+    _, back = cKDTree(f_source).query(f_target, k=1, workers=workers)
+    return FeatureNeighbours(d, idx, back)
+
+
+def match_features(f_source: np.ndarray, f_target: np.ndarray, mutual: bool = True, ratio: float = 0.95,
+                   max_matches: int | None = None, tree_target: cKDTree | None = None,
+                   num_threads: int = 2, neighbours: FeatureNeighbours | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Source/target index pairs of nearest features (mutual and Lowe-ratio filtered), best first.
+    ``num_threads``: the query threads (0: every core); ``neighbours``: the queries, made already."""
+    nb = neighbours if neighbours is not None else feature_neighbours(f_source, f_target, tree_target, num_threads)
+    d, idx = nb.distances, nb.nearest
     src = np.arange(len(f_source))
     tgt = idx[:, 0]
     score = d[:, 0] / np.maximum(d[:, 1], 1e-12)
     keep = score <= ratio if ratio < 1.0 else np.ones(len(src), bool)
     if mutual:
-        _, back = cKDTree(f_source).query(f_target, k=1, workers=2)
-        keep &= back[tgt] == src
+        keep &= nb.back[tgt] == src
     src, tgt, score = src[keep], tgt[keep], score[keep]
     order = np.argsort(score)
     if max_matches is not None:

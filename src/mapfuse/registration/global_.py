@@ -43,11 +43,11 @@ from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, rob
     top_k_both_ways,
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
-from mapfuse.registration.features import fpfh, match_features
+from mapfuse.registration.features import feature_neighbours, fpfh, match_features
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
-from mapfuse.registration.verify import REFINE_NEIGHBOURS, verify
+from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, verify
 from mapfuse.registration.visibility import as_viewpoint
 
 log = logging.getLogger(__name__)
@@ -144,15 +144,19 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
             continue
         if cfg.clique_search == "full":
-            si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t)
+            si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t, cfg.num_threads)
             found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
         else:
-            si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
+            # one pair of feature queries for every matcher of this hypothesis
+            nb = feature_neighbours(f_s, f_t, tree_t, cfg.num_threads)
+            si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences,
+                                    neighbours=nb)
             if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
-                si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
+                si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, neighbours=nb)
             found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
         if oriented:
-            wi, wj = nearest_both_ways(f_s, f_t, tree_t)
+            wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
+                                       num_threads=cfg.num_threads)
             found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
         index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
         for T, inl in found:
@@ -187,14 +191,16 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             if len(taken) == per_group:
                 break
         chosen += taken
-    best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented,
-                  PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads))
+    tgt_prep = PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads)
+    best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep)
+    constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ best.T @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
     evidence = GlobalEvidence(consensus=len(best.candidate.inliers), fitness=best.fitness, coverage=best.coverage,
                               free_space_violation=best.free_space_violation, score=best.score, scale=scale,
-                              ambiguity=best.ambiguity, oriented=oriented)
+                              ambiguity=best.ambiguity, oriented=oriented, rmse_voxels=best.rmse / vt,
+                              constraint=constraint)
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),

@@ -28,6 +28,27 @@ class GlobalEvidence:
     scale: float
     ambiguity: float
     oriented: bool  # both sensors known: free space vouches for a smaller overlap
+    rmse_voxels: float | None = None  # RMS distance of the overlapping points / the target voxel
+    constraint: float | None = None  # verify.overlap_constraint: ~0 when the overlap lets the pose slide
+
+
+def low_overlap_admitted(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
+    """Below ``min_overlap`` (no sensor positions) an answer may still be trusted when its overlapping
+    points coincide as only a true alignment makes them (a wrong pose brings surfaces near each other,
+    not onto each other) and a consensus larger than chance backs it."""
+    ov = float(np.sqrt(e.fitness * e.coverage))
+    return (not e.oriented and e.rmse_voxels is not None and e.rmse_voxels <= cfg.max_low_overlap_rmse
+            and ov >= cfg.min_low_overlap and e.consensus >= cfg.min_low_overlap_consensus
+            and e.constraint is not None and e.constraint >= cfg.min_low_overlap_constraint)
+
+
+def _low_overlap_hint(e: GlobalEvidence, cfg: GlobalConfig) -> str:
+    if e.oriented or e.rmse_voxels is None:
+        return ""
+    return (f"; a smaller overlap needs inlier RMSE <= {cfg.max_low_overlap_rmse} voxel "
+            f"(got {e.rmse_voxels:.2f}), consensus >= {cfg.min_low_overlap_consensus} (got {e.consensus}) and an "
+            f"overlap that pins the pose down, constraint >= {cfg.min_low_overlap_constraint} "
+            f"(got {-1.0 if e.constraint is None else e.constraint:.3f})")
 
 
 Check = Callable[[GlobalEvidence, GlobalConfig], "str | None"]
@@ -57,7 +78,9 @@ def _contradictions(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
 
 def _fitness(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     lo = cfg.min_fitness_with_viewpoints if e.oriented else cfg.min_fitness
-    return f"fitness {e.fitness:.3f} below {lo}" if e.fitness < lo else None
+    if e.fitness >= lo or low_overlap_admitted(e, cfg):
+        return None
+    return f"fitness {e.fitness:.3f} below {lo}" + _low_overlap_hint(e, cfg)
 
 
 def _coverage(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
@@ -69,7 +92,9 @@ def _coverage(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
 def _overlap(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     lo = cfg.min_overlap_with_viewpoints if e.oriented else cfg.min_overlap
     ov = float(np.sqrt(e.fitness * e.coverage))
-    return f"overlap sqrt(fitness x coverage) = {ov:.3f} below {lo}" if ov < lo else None
+    if ov >= lo or low_overlap_admitted(e, cfg):
+        return None
+    return f"overlap sqrt(fitness x coverage) = {ov:.3f} below {lo}" + _low_overlap_hint(e, cfg)
 
 
 def _scale_range(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:

@@ -157,3 +157,22 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     ambiguity = float(rivals[0] / top.score) if rivals and top.score > 0 else 0.0
     fitness, coverage, rmse = overlap(top.T, top.candidate.src_d, tgt_d, index_t, eps, source_aids(top.candidate.src_d)[0])
     return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score)
+
+
+def overlap_constraint(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex, target_normals: np.ndarray,
+                       eps: float) -> float:
+    """How well the overlapping points pin the pose down: the smallest / largest eigenvalue of the
+    point-to-plane information matrix of the source points within ``eps`` of the target (rotation rows
+    scaled by the overlap's RMS radius, so the number has no unit). ~0: the overlap is one plane or two
+    (a floor and a wall), along which a wrong pose slides with every point still on a surface."""
+    moved = tf.apply(T, src_d)
+    j, d2 = index_t.nearest(moved)
+    near = d2 <= eps * eps
+    if near.sum() < 6:
+        return 0.0
+    p, n = moved[near], target_normals[j[near]]
+    c = p - p.mean(axis=0)
+    rho = max(float(np.sqrt(np.mean(np.sum(c * c, axis=1)))), 1e-12)
+    J = np.hstack([np.cross(c, n) / rho, n])
+    ev = np.linalg.eigvalsh(J.T @ J / len(J))
+    return float(max(ev[0], 0.0) / max(ev[-1], 1e-300))
