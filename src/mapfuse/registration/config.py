@@ -170,9 +170,9 @@ class GlobalConfig:
     max_graph_matches: Int = Field(12_000, ge=3)  # "full": matches in the graph (n^2 bytes of adjacency)
     graph_tolerance: Pos = 0.5  # "full": pairwise distances agree within this x the inlier threshold
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing
-    # a candidate this good ends the scan over scale hypotheses (bunny: true 0.71 / 234-259, wrong <= 0.40 / <= 38)
-    decisive_overlap: Fraction = 0.6
-    decisive_consensus: Int = Field(60, ge=3)
+    # a candidate with both of these ends the scan over scale hypotheses (no viewpoints; BENCHMARKS.md):
+    decisive_overlap: Fraction = 0.6  # sqrt(fitness x coverage): true 0.71 bunny / 0.83-0.86 LiDAR, wrong scales <= 0.40
+    decisive_consensus: Int = Field(60, ge=3)  # true 234-259 bunny / 170-281 LiDAR, wrong scales <= 42
     max_ambiguity: Fraction = 0.6  # a distinct rival scoring above this fraction of the winner: untrusted
     # sensor positions in each cloud's own frame (single scans: LiDAR sweep, range scan, depth frame).
     # Given, an alignment that puts points where the other sensor saw empty space is rejected.
