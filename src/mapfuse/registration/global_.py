@@ -44,6 +44,7 @@ from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, rob
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
 from mapfuse.registration.features import feature_neighbours, fpfh, match_features
+from mapfuse.registration.pool import run_pair
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
@@ -107,10 +108,6 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
     # both sensors known: normals get their true sign, features keep it, and oriented pairs propose poses
     oriented = both_viewpoints(cfg)
-    n_t = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
-    f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt, normals=n_t, signed=oriented)
-    index_t = NeighborIndex(tgt_d)
-    tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
     eps = cfg.inlier_factor * vt
 
     if cfg.with_scale:
@@ -122,27 +119,44 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         band = cfg.scale_hypothesis_span ** (1.0 / max(cfg.scale_hypotheses - 1, 1)) * 1.05
     else:
         hyps, band = np.array([1.0]), 1.0
-
     if not oriented:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
         # oriented search keeps its order: its pair sampling draws from one random stream)
         hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
-    pool: list[dict] = []
-    report: list[dict] = []
-    rng = np.random.default_rng(cfg.seed)
-    for s_h in hyps:
-        if pool and not oriented and _decisive(pool, cfg):
-            break
+
+    def target_features():
+        n = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
+        return n, fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt, normals=n, signed=oriented)
+
+    def source_features(s_h):
+        """(points, oriented normals, features) of the source at hypothesis ``s_h``; None: too sparse for it."""
         try:
             src_d, _ = _downsample_to(src_c, vt / s_h, cfg.max_points, cfg.seed)
             if len(src_d) < 20:
-                continue
+                return None
             n_s = _oriented_normals(src_d, cfg.normal_radius_factor * vt / s_h, viewpoints[0]) if oriented else None
-            f_s = fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h,
-                       normals=n_s, signed=oriented)
+            return src_d, n_s, fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h,
+                                    normals=n_s, signed=oriented)
         except InputError as exc:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
+            return None
+
+    # the target's features and the first hypothesis' source features at the same time (a rigid call has
+    # only that one); the target's errors propagate, a source too sparse at one scale only skips it
+    (n_t, f_t), first_source = run_pair(target_features, lambda: source_features(hyps[0]), cfg.num_threads)
+    index_t = NeighborIndex(tgt_d)
+    tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
+
+    pool: list[dict] = []
+    report: list[dict] = []
+    rng = np.random.default_rng(cfg.seed)
+    for k, s_h in enumerate(hyps):
+        if pool and not oriented and _decisive(pool, cfg):
+            break
+        features = first_source if k == 0 else source_features(s_h)
+        if features is None:
             continue
+        src_d, n_s, f_s = features
         if cfg.clique_search == "full":
             si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t, cfg.num_threads)
             found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
