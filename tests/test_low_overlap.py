@@ -40,10 +40,11 @@ def test_side_scans_90_deg_apart_are_solved_from_random_poses(data_dir, name):
     assert solved >= 1
 
 
-@pytest.mark.parametrize("clique_search", ["greedy", "full"])
-def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair, clique_search):
-    """The LiDAR pair cut by two half-spaces to 15-30 % overlap: not solved today (0 of 3 poses with either
-    clique search; KISS-Matcher 0 of 3 too, bench/low_overlap.py), and refused every time."""
+def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair):
+    """The LiDAR pair cut by two half-spaces to 15-30 % of the points overlapping (5 % by area: the shared strip
+    lies next to the sensor, where the points crowd): not solved (0 of 3 poses with either clique search;
+    KISS-Matcher 0 of 3 too, bench/low_overlap.py), and refused every time. The greedy search's refusal
+    escalates to the full-graph search (escalate_to_full), so both run here."""
     src, tgt, T = lidar_pair
     s_t = tf.apply(T, src.points)
     cut = float(np.median(s_t[:, 0]))
@@ -58,7 +59,7 @@ def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair, cli
     rng = np.random.default_rng(11)
     for _ in range(2):
         P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
-        g = register_global(tf.apply(P, s_keep), t_keep, with_scale=False, clique_search=clique_search)
+        g = register_global(tf.apply(P, s_keep), t_keep, with_scale=False)
         e = tf.transform_errors(g.T_target_source @ P, T)
         right = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
         assert right or not g.trustworthy, (e, g.reason)
@@ -118,10 +119,24 @@ def test_scans_from_scanners_20_m_apart_are_solved_and_trusted(lidar_pair, angle
         assert np.sqrt(g.fitness * g.coverage) < 0.45  # solved through the low-overlap path, not the old one
 
 
-@pytest.mark.parametrize("distance, angle", [(21.0, 3.1), (22.0, 0.0), (24.0, 1.6)])
+@pytest.mark.parametrize("angle", [0.0, 3.1])
+def test_scans_from_scanners_21_m_apart_are_solved_by_the_full_graph_search(lidar_pair, angle):
+    """12-18 % overlap by area: the greedy search's answer is refused (or wrong), the full-graph search it
+    escalates to finds the pose, and its low-overlap evidence trusts it (measured 6 of 6 on these lines)."""
+    src, tgt, T = _scanner_crops(lidar_pair, 21.0, angle)
+    assert 0.10 <= _area_overlap(src, tgt, T) <= 0.20
+    P = random_similarity(np.random.default_rng(5), np.pi, 20.0, (1.0, 1.0))
+    g = register_global(tf.apply(P, src), tgt, with_scale=False)
+    e = tf.transform_errors(g.T_target_source @ P, T)
+    assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target, (e, g.reason)
+    assert g.trustworthy, g.reason
+
+
+@pytest.mark.parametrize("distance, angle", [(21.0, 1.6), (22.0, 0.0), (24.0, 1.6)])
 def test_scanner_crops_with_less_overlap_are_never_trusted_wrong(lidar_pair, distance, angle):
-    """12-18 % (21 m: a pose slid 1.1 m along the overlap's wall and floor is among the answers), 5-10 %
-    (22 m) and no overlap at all (24 m): found or refused, never trusted when wrong."""
+    """12-18 % on the line the search does not solve (answers 37-143 deg off), 5-10 % (22 m: near misses 4-5 deg
+    off whose overlap lets the pose turn) and no overlap at all (24 m): found or refused, never trusted when
+    wrong (each refusal also runs the full-graph search)."""
     src, tgt, T = _scanner_crops(lidar_pair, distance, angle)
     rng = np.random.default_rng(0)
     for _ in range(2):

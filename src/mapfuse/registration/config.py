@@ -157,7 +157,7 @@ class GlobalConfig:
     # below min_overlap (no sensor positions), trusted only if the overlapping points coincide: inlier RMSE / voxel,
     # true 0.47-0.72, wrong 0.78-1.03 (LiDAR scanner crops, bunny pairs; BENCHMARKS.md)
     max_low_overlap_rmse: Pos = 0.74
-    min_low_overlap: Fraction = 0.15  # that path's floor on sqrt(fitness x coverage) (true: >= 0.20 at 25 % overlap)
+    min_low_overlap: Fraction = 0.13  # that path's sqrt(fitness x coverage): true >= 0.144, near misses 4-13 deg off <= 0.125
     min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 13-117 matches)
     # that path's verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
     min_low_overlap_constraint: Fraction = 0.03
@@ -167,6 +167,9 @@ class GlobalConfig:
     # on the LiDAR crops (15-30 % overlap) it finds no better pose than "greedy" (BENCHMARKS.md), so not the default
     clique_search: Literal["greedy", "full"] = "greedy"
     top_k_matches: Int = Field(2, ge=1)  # "full": nearest features per point, both ways
+    # greedy, rigid, no viewpoints: an untrusted answer is searched again with "full" (scanner crops at 12-18 %
+    # overlap by area: found 6 of 9 poses vs 2 of 12 greedy; BENCHMARKS.md)
+    escalate_to_full: Bool = True
     max_graph_matches: Int = Field(12_000, ge=3)  # "full": matches in the graph (n^2 bytes of adjacency)
     graph_tolerance: Pos = 0.5  # "full": pairwise distances agree within this x the inlier threshold
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing

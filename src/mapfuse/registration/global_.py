@@ -85,8 +85,25 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                     config: GlobalConfig | None = None, **overrides) -> GlobalResult:
-    """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess."""
+    """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
+
+    A rigid pair without sensor positions that the greedy clique search cannot trust is searched again
+    over the full compatibility graph (``escalate_to_full``): slower, but it finds the few true matches of a
+    small overlap among many more wrong ones. Its answer replaces the first only if it is trusted."""
     cfg = replace(config or GlobalConfig(), **overrides)
+    t0 = time.perf_counter()
+    first = _register_once(source, target, cfg)
+    if (first.trustworthy or not cfg.escalate_to_full or cfg.clique_search != "greedy" or cfg.with_scale
+            or both_viewpoints(cfg)):
+        return first
+    full = _register_once(source, target, replace(cfg, clique_search="full"))
+    chosen = full if full.trustworthy else first
+    if not full.trustworthy:
+        chosen = replace(first, reason=f"{first.reason} (the full-graph search: {full.reason})")
+    return replace(chosen, time_s=time.perf_counter() - t0)
+
+
+def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     t0 = time.perf_counter()
     src_all, tgt_all = as_points(source), as_points(target)
     for name, pts in (("source", src_all), ("target", tgt_all)):
@@ -214,7 +231,7 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     evidence = GlobalEvidence(consensus=len(best.candidate.inliers), fitness=best.fitness, coverage=best.coverage,
                               free_space_violation=best.free_space_violation, score=best.score, scale=scale,
                               ambiguity=best.ambiguity, oriented=oriented, rmse_voxels=best.rmse / vt,
-                              constraint=constraint)
+                              constraint=constraint, full_graph=cfg.clique_search == "full")
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),

@@ -30,6 +30,7 @@ class GlobalEvidence:
     oriented: bool  # both sensors known: free space vouches for a smaller overlap
     rmse_voxels: float | None = None  # RMS distance of the overlapping points / the target voxel
     constraint: float | None = None  # verify.overlap_constraint: ~0 when the overlap lets the pose slide
+    full_graph: bool = False  # from the full-graph clique search: its larger graphs hold larger wrong cliques too
 
 
 def low_overlap_admitted(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
@@ -97,6 +98,17 @@ def _overlap(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     return f"overlap sqrt(fitness x coverage) = {ov:.3f} below {lo}" + _low_overlap_hint(e, cfg)
 
 
+def _coincidence(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
+    """The full-graph search finds wrong poses with a wide overlap too (top2 -> bun000: 0.46, 134 deg off):
+    its answers must show the low-overlap evidence whatever their overlap."""
+    if not e.full_graph or e.oriented:
+        return None
+    if e.rmse_voxels is not None and e.rmse_voxels <= cfg.max_low_overlap_rmse and (
+            e.constraint is not None and e.constraint >= cfg.min_low_overlap_constraint):
+        return None
+    return ("full-graph search: the overlapping points do not coincide closely enough" + _low_overlap_hint(e, cfg))
+
+
 def _scale_range(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     if cfg.with_scale and not (cfg.scale_range[0] <= e.scale <= cfg.scale_range[1]):
         return f"scale {e.scale:.4g} outside {cfg.scale_range}"
@@ -110,8 +122,8 @@ def _ambiguity(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
 
 
 # in the order they are reported: the global stage names the first that fails
-GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _fitness, _coverage, _overlap, _scale_range,
-                              _ambiguity]
+GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _fitness, _coverage, _overlap, _coincidence,
+                              _scale_range, _ambiguity]
 
 
 def first_failure(checks: list[Check], evidence: GlobalEvidence, cfg: GlobalConfig) -> str | None:
