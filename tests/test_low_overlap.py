@@ -56,10 +56,14 @@ def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair):
             break
     else:
         pytest.fail("no crop with 15-30 % overlap")
-    rng = np.random.default_rng(11)
-    for _ in range(2):
+    _never_trusted_wrong(s_keep, t_keep, T, np.random.default_rng(11))
+
+
+def _never_trusted_wrong(src, tgt, T, rng, poses=2):
+    """Rigid global registration from ``poses`` random poses: right (< 2 deg, < 2 voxels) or refused."""
+    for _ in range(poses):
         P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
-        g = register_global(tf.apply(P, s_keep), t_keep, with_scale=False)
+        g = register_global(tf.apply(P, src), tgt, with_scale=False)
         e = tf.transform_errors(g.T_target_source @ P, T)
         right = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
         assert right or not g.trustworthy, (e, g.reason)
@@ -138,10 +142,4 @@ def test_scanner_crops_with_less_overlap_are_never_trusted_wrong(lidar_pair, dis
     off whose overlap lets the pose turn) and no overlap at all (24 m): found or refused, never trusted when
     wrong (each refusal also runs the full-graph search)."""
     src, tgt, T = _scanner_crops(lidar_pair, distance, angle)
-    rng = np.random.default_rng(0)
-    for _ in range(2):
-        P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
-        g = register_global(tf.apply(P, src), tgt, with_scale=False)
-        e = tf.transform_errors(g.T_target_source @ P, T)
-        right = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
-        assert right or not g.trustworthy, (e, g.reason)
+    _never_trusted_wrong(src, tgt, T, np.random.default_rng(0))

@@ -1,0 +1,93 @@
+"""The evidence behind the low-overlap trust thresholds (GlobalConfig.max_low_overlap_rmse, min_low_overlap,
+min_low_overlap_consensus, min_low_overlap_constraint): one JSON line per answer, right or wrong, with what the
+trust checks read.
+
+    PYTHONPATH=src python bench/low_overlap_evidence.py [--poses 3] [--distances 16 18 20 21 22 24 26]
+                                                        [--only disc] [--scale] [--set clique_search=full]
+
+Cases: scanner crops of the LiDAR pair (bench/low_overlap.py, 12 m reach, three lines), its half-space crops
+("slab"), and top2 / bun090 / bun270 / bun180 / top3 -> bun000. Right: < 2 deg (bunny 3 deg) and < 2 voxels
+(and < 2 % scale). ``rmse_v``: inlier RMSE / target voxel; ``con``: verify.overlap_constraint of the answer
+(of the last search that ran: the full-graph one when the greedy answer escalated).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import pin_threads  # noqa: E402
+
+pin_threads()
+
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
+
+import low_overlap as lo  # noqa: E402
+import mapfuse.registration.global_ as global_  # noqa: E402
+from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.io import read_cloud  # noqa: E402
+from mapfuse.registration import register_global  # noqa: E402
+from mapfuse.simulate import random_similarity  # noqa: E402
+from run import DATA, bunny_pose  # noqa: E402
+
+_constraint = global_.overlap_constraint
+_last: dict[str, float] = {}
+
+
+def _recorded(*args, **kwargs):
+    _last["c"] = _constraint(*args, **kwargs)
+    return _last["c"]
+
+
+global_.overlap_constraint = _recorded  # the constraint is evidence, not a result field: read it on its way
+
+
+def cases(distances):
+    out = {}
+    for dist in distances:
+        for ang in (0.0, 1.6, 3.1):
+            s, t, T, ov = lo.scanner_crops(dist, ang)
+            out[f"scanners {dist:g} m, line {ang:g} ({ov:.0%} by area)"] = (s, t, T, 20.0)
+    s, t, T, _, _ = lo.lidar_crop()
+    out["slab"] = (s, t, T, 20.0)
+    b = DATA / "stanford_bunny_scans/data"
+    T0 = tf.invert(bunny_pose("bun000.ply"))
+    for n in ("top2.ply", "bun090.ply", "bun270.ply", "bun180.ply", "top3.ply"):
+        out[n[:-4]] = (read_cloud(b / n).points, read_cloud(b / "bun000.ply").points, T0 @ bunny_pose(n), 0.2)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--poses", type=int, default=3)
+    ap.add_argument("--distances", type=float, nargs="+", default=[16, 18, 20, 21, 22, 24, 26])
+    ap.add_argument("--only", default="", help="cases whose name contains this")
+    ap.add_argument("--scale", action="store_true")
+    ap.add_argument("--set", action="append", default=[], help="a GlobalConfig override, key=value (YAML value)")
+    args = ap.parse_args()
+    overrides = {k: yaml.safe_load(v) for k, v in (x.split("=", 1) for x in args.set)}
+    for name, (s, t, T_gt, extent) in cases(args.distances).items():
+        if args.only not in name:
+            continue
+        rng = np.random.default_rng(0)
+        for k in range(args.poses):
+            P = random_similarity(rng, np.pi, extent, (0.3, 3.0) if args.scale else (1.0, 1.0))
+            g = register_global(tf.apply(P, s), t, with_scale=args.scale, **overrides)
+            e = tf.transform_errors(g.T_target_source @ P, T_gt)
+            ok = (e["scale_error"] < 0.02 and e["rotation_error_deg"] < (3.0 if extent < 1 else 2.0)
+                  and e["translation_error"] < 2 * g.voxel_size_target)
+            print(json.dumps(dict(
+                case=name, k=k, ok=bool(ok), rot=round(e["rotation_error_deg"], 1), tr=round(e["translation_error"], 3),
+                cons=g.consensus, fit=round(g.fitness, 3), cov=round(g.coverage, 3),
+                ov=round(float(np.sqrt(g.fitness * g.coverage)), 3), amb=round(g.ambiguity, 3),
+                rmse_v=round(g.inlier_rmse / g.voxel_size_target, 3), con=round(_last.get("c", -1.0), 4),
+                trusted=g.trustworthy)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
