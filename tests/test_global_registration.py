@@ -136,3 +136,23 @@ def test_initial_guess_alone_when_global_finds_nothing(lidar_pair, monkeypatch):
     assert r.chosen == "initial_guess" and r.global_result is None and rot < 0.6 and trans < 0.1
     with pytest.raises(RegistrationError, match="no consistent"):
         register_coarse_to_fine(src, tgt)
+
+
+def test_feature_matching_takes_the_configs_thread_count(bunny_pair):
+    """Real FPFH features of bun045 / bun000: the matches are the same on 1, 2 and every core (num_threads 0)."""
+    from scipy.spatial import cKDTree
+
+    from mapfuse.geometry.voxel import voxel_downsample
+    from mapfuse.registration.candidates import nearest_both_ways, top_k_both_ways
+    from mapfuse.registration.features import fpfh, match_features
+
+    src, tgt, _ = bunny_pair
+    a, b = voxel_downsample(src.points, 0.004), voxel_downsample(tgt.points, 0.004)
+    fa, fb = fpfh(a, 0.02, 0.01), fpfh(b, 0.02, 0.01)
+    tree = cKDTree(fb)
+    for fn in (lambda n: top_k_both_ways(fa, fb, 3, tree, n), lambda n: nearest_both_ways(fa, fb, tree, n),
+               lambda n: match_features(fa, fb, True, 0.95, None, tree, n)):
+        one, two, every = fn(1), fn(2), fn(0)
+        assert len(one[0]) > 100
+        for other in (two, every):
+            assert np.array_equal(one[0], other[0]) and np.array_equal(one[1], other[1])
