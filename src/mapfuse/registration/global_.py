@@ -44,7 +44,6 @@ from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, rob
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
 from mapfuse.registration.features import feature_neighbours, fpfh, match_features
-from mapfuse.registration.pool import run_pair
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
@@ -158,9 +157,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
             return None
 
-    # the target's features and the first hypothesis' source features at the same time (a rigid call has
-    # only that one); the target's errors propagate, a source too sparse at one scale only skips it
-    (n_t, f_t), first_source = run_pair(target_features, lambda: source_features(hyps[0]), cfg.num_threads)
+    # one after the other: made side by side on two threads (run_pair) they took 1.2-1.4x the wall time on
+    # this shared 2-core machine (load 3, BENCHMARKS.md); a source too sparse at one scale only skips it
+    n_t, f_t = target_features()
     index_t = NeighborIndex(tgt_d)
     tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
 
@@ -170,7 +169,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     for k, s_h in enumerate(hyps):
         if pool and not oriented and _decisive(pool, cfg):
             break
-        features = first_source if k == 0 else source_features(s_h)
+        features = source_features(s_h)
         if features is None:
             continue
         src_d, n_s, f_s = features
