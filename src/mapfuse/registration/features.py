@@ -48,7 +48,7 @@ def _bin(value: float, lo: float, hi: float) -> int:
     return min(max(b, 0), BINS - 1)
 
 
-@numba.njit(cache=True, nogil=True)  # nogil: the source's and the target's features are made side by side
+@numba.njit(cache=True)
 def _fpfh_kernel(c: np.ndarray, normals: np.ndarray, pairs: np.ndarray, signed: bool) -> np.ndarray:
     """SPFH per point from every neighbour pair (both directions), then FPFH_i = SPFH_i + the
     1/distance-weighted mean of the neighbours' SPFH, each sub-histogram scaled to sum 100 (PCL).
