@@ -40,10 +40,11 @@ def test_side_scans_90_deg_apart_are_solved_from_random_poses(data_dir, name):
     assert solved >= 1
 
 
-@pytest.mark.parametrize("clique_search", ["greedy", "full"])
-def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair, clique_search):
-    """The LiDAR pair cut by two half-spaces to 15-30 % overlap: not solved today (0 of 3 poses with either
-    clique search; KISS-Matcher 0 of 3 too, bench/low_overlap.py), and refused every time."""
+def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair):
+    """The LiDAR pair cut by two half-spaces to 15-30 % of the points overlapping (5 % by area: the shared strip
+    lies next to the sensor, where the points crowd): not solved (0 of 3 poses with either clique search;
+    KISS-Matcher 0 of 3 too, bench/low_overlap.py), and refused every time. The greedy search's refusal
+    escalates to the full-graph search (escalate_to_full), so both run here."""
     src, tgt, T = lidar_pair
     s_t = tf.apply(T, src.points)
     cut = float(np.median(s_t[:, 0]))
@@ -55,10 +56,14 @@ def test_lidar_crops_with_little_overlap_are_never_trusted_wrong(lidar_pair, cli
             break
     else:
         pytest.fail("no crop with 15-30 % overlap")
-    rng = np.random.default_rng(11)
-    for _ in range(2):
+    _never_trusted_wrong(s_keep, t_keep, T, np.random.default_rng(11))
+
+
+def _never_trusted_wrong(src, tgt, T, rng, poses=2):
+    """Rigid global registration from ``poses`` random poses: right (< 2 deg, < 2 voxels) or refused."""
+    for _ in range(poses):
         P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
-        g = register_global(tf.apply(P, s_keep), t_keep, with_scale=False, clique_search=clique_search)
+        g = register_global(tf.apply(P, src), tgt, with_scale=False)
         e = tf.transform_errors(g.T_target_source @ P, T)
         right = e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target
         assert right or not g.trustworthy, (e, g.reason)
@@ -79,3 +84,62 @@ def test_full_graph_clique_recovers_the_true_matches_among_outliers(lidar_pair):
     true = int((cliques[0] < 150).sum())
     # the greedy growth (PMC's heuristic, not an exact search) measured 136 true + 3 wrong here
     assert true >= 130 and len(cliques[0]) - true <= 5
+
+
+def _scanner_crops(lidar_pair, distance, angle, reach=12.0):
+    """What two scanners of ``reach`` m (horizontal) would see from ``distance`` m apart, cut from the real
+    LiDAR pair: the source keeps what lies near the first position, the target what lies near the second
+    (both on a line through the sensor at ``angle`` rad, target frame). Occlusion is not simulated; the
+    point density stays the real sensor's."""
+    src, tgt, T = lidar_pair
+    u = np.array([np.cos(angle), np.sin(angle), 0.0]) * distance / 2.0
+    s_t = tf.apply(T, src.points)
+    return (src.points[np.linalg.norm((s_t + u)[:, :2], axis=1) < reach],
+            tgt.points[np.linalg.norm((tgt.points - u)[:, :2], axis=1) < reach], T)
+
+
+def _area_overlap(src, tgt, T, voxel=0.25):
+    """The source's overlap by area: its voxels (0.25 m) within 2 voxels of the target's, aligned."""
+    from mapfuse.geometry.voxel import voxel_downsample
+
+    _, d2 = NeighborIndex(voxel_downsample(tgt, voxel)).nearest(voxel_downsample(tf.apply(T, src), voxel))
+    return float((d2 <= (2 * voxel) ** 2).mean())
+
+
+@pytest.mark.parametrize("angle", [0.0, 1.6, 3.1])
+def test_scans_from_scanners_20_m_apart_are_solved_and_trusted(lidar_pair, angle):
+    """18-26 % overlap by area, no sensor positions: found and trusted from random poses (bench/low_overlap.py
+    measured 6 of 6 and 20 of 20 over the three lines; the overlap is below min_overlap, so the low-overlap
+    evidence - inlier RMSE, consensus, constraint - is what trusts them)."""
+    src, tgt, T = _scanner_crops(lidar_pair, 20.0, angle)
+    assert 0.15 <= _area_overlap(src, tgt, T) <= 0.30
+    rng = np.random.default_rng(5)
+    for _ in range(2):
+        P = random_similarity(rng, np.pi, 20.0, (1.0, 1.0))
+        g = register_global(tf.apply(P, src), tgt, with_scale=False)
+        e = tf.transform_errors(g.T_target_source @ P, T)
+        assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target, (e, g.reason)
+        assert g.trustworthy, g.reason
+        assert np.sqrt(g.fitness * g.coverage) < 0.45  # solved through the low-overlap path, not the old one
+
+
+@pytest.mark.parametrize("angle", [0.0, 3.1])
+def test_scans_from_scanners_21_m_apart_are_solved_by_the_full_graph_search(lidar_pair, angle):
+    """12-18 % overlap by area: the greedy search's answer is refused (or wrong), the full-graph search it
+    escalates to finds the pose, and its low-overlap evidence trusts it (measured 6 of 6 on these lines)."""
+    src, tgt, T = _scanner_crops(lidar_pair, 21.0, angle)
+    assert 0.10 <= _area_overlap(src, tgt, T) <= 0.20
+    P = random_similarity(np.random.default_rng(5), np.pi, 20.0, (1.0, 1.0))
+    g = register_global(tf.apply(P, src), tgt, with_scale=False)
+    e = tf.transform_errors(g.T_target_source @ P, T)
+    assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target, (e, g.reason)
+    assert g.trustworthy, g.reason
+
+
+@pytest.mark.parametrize("distance, angle", [(21.0, 1.6), (22.0, 0.0), (24.0, 1.6)])
+def test_scanner_crops_with_less_overlap_are_never_trusted_wrong(lidar_pair, distance, angle):
+    """12-18 % on the line the search does not solve (answers 37-143 deg off), 5-10 % (22 m: near misses 4-5 deg
+    off whose overlap lets the pose turn) and no overlap at all (24 m): found or refused, never trusted when
+    wrong (each refusal also runs the full-graph search)."""
+    src, tgt, T = _scanner_crops(lidar_pair, distance, angle)
+    _never_trusted_wrong(src, tgt, T, np.random.default_rng(0))

@@ -154,18 +154,28 @@ class GlobalConfig:
     min_fitness: Fraction = 0.25  # fraction of source points near the target after alignment
     min_coverage: Fraction = 0.05  # fraction of target points near the aligned source
     min_overlap: Fraction = 0.45  # sqrt(fitness x coverage): true poses >= 0.69, wrong ones <= 0.37 (BENCHMARKS.md)
+    # below min_overlap (no sensor positions), trusted only if the overlapping points coincide: inlier RMSE / voxel,
+    # true 0.47-0.72, wrong 0.78-1.03 (LiDAR scanner crops, bunny pairs; BENCHMARKS.md)
+    max_low_overlap_rmse: Pos = 0.74
+    min_low_overlap: Fraction = 0.13  # that path's sqrt(fitness x coverage): true >= 0.144, near misses 4-13 deg off <= 0.125
+    min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 13-117 matches)
+    # that path's verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
+    min_low_overlap_constraint: Fraction = 0.03
     max_points: Int = Field(4000, ge=20)  # per cloud after downsampling (features are O(n k))
     clique_seeds: Int = Field(5, ge=1)  # greedy cliques grown per scale hypothesis
     # "full": top-k matches and cliques of the whole compatibility graph (TEASER++ / KISS-Matcher style);
     # on the LiDAR crops (15-30 % overlap) it finds no better pose than "greedy" (BENCHMARKS.md), so not the default
     clique_search: Literal["greedy", "full"] = "greedy"
     top_k_matches: Int = Field(2, ge=1)  # "full": nearest features per point, both ways
+    # greedy, rigid, no viewpoints: an untrusted answer is searched again with "full" (scanner crops at 12-18 %
+    # overlap by area: found 6 of 9 poses vs 2 of 12 greedy; BENCHMARKS.md)
+    escalate_to_full: Bool = True
     max_graph_matches: Int = Field(12_000, ge=3)  # "full": matches in the graph (n^2 bytes of adjacency)
     graph_tolerance: Pos = 0.5  # "full": pairwise distances agree within this x the inlier threshold
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing
-    # a candidate this good ends the scan over scale hypotheses (bunny: true 0.71 / 234-259, wrong <= 0.40 / <= 38)
-    decisive_overlap: Fraction = 0.6
-    decisive_consensus: Int = Field(60, ge=3)
+    # a candidate with both of these ends the scan over scale hypotheses (no viewpoints; BENCHMARKS.md):
+    decisive_overlap: Fraction = 0.6  # sqrt(fitness x coverage): true 0.71 bunny / 0.83-0.86 LiDAR, wrong scales <= 0.40
+    decisive_consensus: Int = Field(60, ge=3)  # true 234-259 bunny / 170-281 LiDAR, wrong scales <= 42
     max_ambiguity: Fraction = 0.6  # a distinct rival scoring above this fraction of the winner: untrusted
     # sensor positions in each cloud's own frame (single scans: LiDAR sweep, range scan, depth frame).
     # Given, an alignment that puts points where the other sensor saw empty space is rejected.

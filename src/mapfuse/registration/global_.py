@@ -43,11 +43,11 @@ from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, rob
     top_k_both_ways,
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
-from mapfuse.registration.features import fpfh, match_features
+from mapfuse.registration.features import feature_neighbours, fpfh, match_features
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
-from mapfuse.registration.verify import REFINE_NEIGHBOURS, verify
+from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, verify
 from mapfuse.registration.visibility import as_viewpoint
 
 log = logging.getLogger(__name__)
@@ -84,8 +84,25 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                     config: GlobalConfig | None = None, **overrides) -> GlobalResult:
-    """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess."""
+    """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
+
+    A rigid pair without sensor positions that the greedy clique search cannot trust is searched again
+    over the full compatibility graph (``escalate_to_full``): slower, but it finds the few true matches of a
+    small overlap among many more wrong ones. Its answer replaces the first only if it is trusted."""
     cfg = replace(config or GlobalConfig(), **overrides)
+    t0 = time.perf_counter()
+    first = _register_once(source, target, cfg)
+    if (first.trustworthy or not cfg.escalate_to_full or cfg.clique_search != "greedy" or cfg.with_scale
+            or both_viewpoints(cfg)):
+        return first
+    full = _register_once(source, target, replace(cfg, clique_search="full"))
+    chosen = full if full.trustworthy else first
+    if not full.trustworthy:
+        chosen = replace(first, reason=f"{first.reason} (the full-graph search: {full.reason})")
+    return replace(chosen, time_s=time.perf_counter() - t0)
+
+
+def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     t0 = time.perf_counter()
     src_all, tgt_all = as_points(source), as_points(target)
     for name, pts in (("source", src_all), ("target", tgt_all)):
@@ -107,10 +124,6 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
     # both sensors known: normals get their true sign, features keep it, and oriented pairs propose poses
     oriented = both_viewpoints(cfg)
-    n_t = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
-    f_t = fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt, normals=n_t, signed=oriented)
-    index_t = NeighborIndex(tgt_d)
-    tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
     eps = cfg.inlier_factor * vt
 
     if cfg.with_scale:
@@ -122,37 +135,58 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         band = cfg.scale_hypothesis_span ** (1.0 / max(cfg.scale_hypotheses - 1, 1)) * 1.05
     else:
         hyps, band = np.array([1.0]), 1.0
-
     if not oriented:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
         # oriented search keeps its order: its pair sampling draws from one random stream)
         hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
-    pool: list[dict] = []
-    report: list[dict] = []
-    rng = np.random.default_rng(cfg.seed)
-    for s_h in hyps:
-        if pool and not oriented and _decisive(pool, cfg):
-            break
+
+    def target_features():
+        n = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
+        return n, fpfh(tgt_d, cfg.feature_radius_factor * vt, cfg.normal_radius_factor * vt, normals=n, signed=oriented)
+
+    def source_features(s_h):
+        """(points, oriented normals, features) of the source at hypothesis ``s_h``; None: too sparse for it."""
         try:
             src_d, _ = _downsample_to(src_c, vt / s_h, cfg.max_points, cfg.seed)
             if len(src_d) < 20:
-                continue
+                return None
             n_s = _oriented_normals(src_d, cfg.normal_radius_factor * vt / s_h, viewpoints[0]) if oriented else None
-            f_s = fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h,
-                       normals=n_s, signed=oriented)
+            return src_d, n_s, fpfh(src_d, cfg.feature_radius_factor * vt / s_h, cfg.normal_radius_factor * vt / s_h,
+                                    normals=n_s, signed=oriented)
         except InputError as exc:
             log.debug("scale hypothesis %.4g skipped: %s", s_h, exc)
+            return None
+
+    # one after the other: made side by side on two threads (run_pair) they took 1.2-1.4x the wall time on
+    # this shared 2-core machine (load 3, BENCHMARKS.md); a source too sparse at one scale only skips it
+    n_t, f_t = target_features()
+    index_t = NeighborIndex(tgt_d)
+    tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
+
+    pool: list[dict] = []
+    report: list[dict] = []
+    rng = np.random.default_rng(cfg.seed)
+    for k, s_h in enumerate(hyps):
+        if pool and not oriented and _decisive(pool, cfg):
+            break
+        features = source_features(s_h)
+        if features is None:
             continue
+        src_d, n_s, f_s = features
         if cfg.clique_search == "full":
-            si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t)
+            si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t, cfg.num_threads)
             found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
         else:
-            si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences, tree_t)
+            # one pair of feature queries for every matcher of this hypothesis
+            nb = feature_neighbours(f_s, f_t, tree_t, cfg.num_threads)
+            si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences,
+                                    neighbours=nb)
             if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
-                si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, tree_t)
+                si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, neighbours=nb)
             found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
         if oriented:
-            wi, wj = nearest_both_ways(f_s, f_t, tree_t)
+            wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
+                                       num_threads=cfg.num_threads)
             found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
         index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
         for T, inl in found:
@@ -187,14 +221,16 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
             if len(taken) == per_group:
                 break
         chosen += taken
-    best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented,
-                  PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads))
+    tgt_prep = PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads)
+    best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep)
+    constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ best.T @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
     evidence = GlobalEvidence(consensus=len(best.candidate.inliers), fitness=best.fitness, coverage=best.coverage,
                               free_space_violation=best.free_space_violation, score=best.score, scale=scale,
-                              ambiguity=best.ambiguity, oriented=oriented)
+                              ambiguity=best.ambiguity, oriented=oriented, rmse_voxels=best.rmse / vt,
+                              constraint=constraint, full_graph=cfg.clique_search == "full")
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),
