@@ -143,3 +143,18 @@ def test_scanner_crops_with_less_overlap_are_never_trusted_wrong(lidar_pair, dis
     wrong (each refusal also runs the full-graph search)."""
     src, tgt, T = _scanner_crops(lidar_pair, distance, angle)
     _never_trusted_wrong(src, tgt, T, np.random.default_rng(0))
+
+
+def test_low_overlap_answer_survives_the_coarse_to_fine_pipeline(lidar_pair):
+    """The pipeline (georef's and `mapfuse register`'s) keeps a trusted low-overlap answer: 12-18 % overlap by
+    area explains under 20 % of the source at the fine stage, which is no reason to refuse a pose the global
+    stage's evidence vouched for and the refinement kept in place."""
+    from mapfuse.registration import register_coarse_to_fine
+
+    src, tgt, T = _scanner_crops(lidar_pair, 21.0, 3.1)
+    P = random_similarity(np.random.default_rng(5), np.pi, 20.0, (1.0, 1.0))
+    r = register_coarse_to_fine(tf.apply(P, src), tgt, with_scale=False)
+    assert r.global_result.low_overlap and r.fine_result.fitness < 0.2
+    e = tf.transform_errors(r.T_target_source @ P, T)
+    assert r.trustworthy, r.reason
+    assert e["rotation_error_deg"] < 1.0 and e["translation_error"] < 0.3, e

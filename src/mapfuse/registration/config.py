@@ -191,6 +191,8 @@ class GlobalConfig:
     pair_candidates: Int = Field(12, ge=1)  # distinct poses kept from them
     min_fitness_with_viewpoints: Fraction = 0.15
     min_fine_fitness_with_viewpoints: Fraction = 0.1  # the pipeline's fine stage (top2 -> bun000, true: 0.135-0.144)
+    # the pipeline's fine stage after a low-overlap answer it keeps in place (scanner crops 21 m apart: true 0.18)
+    min_fine_fitness_low_overlap: Fraction = 0.1
     min_overlap_with_viewpoints: Fraction = 0.15
     max_trusted_scale_change: Fraction = 0.01  # a trusted Sim(3): refinements from +-scale_probe agree this well
     scale_probe: Fraction = 0.03  # the scale errors seen trusted on a partial room-scale overlap

@@ -238,4 +238,5 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         ambiguity=best.ambiguity, free_space_violation=best.free_space_violation,
         reason=failure or "consensus and overlap above thresholds", time_s=time.perf_counter() - t0,
         voxel_size_target=float(vt), scale_hypotheses=report,
+        low_overlap=failure is None and not oriented and np.sqrt(best.fitness * best.coverage) < cfg.min_overlap,
     )

@@ -56,6 +56,13 @@ class PipelineResult:
         })
 
 
+def _kept_in_place(fine, g, src: np.ndarray, gcfg: GlobalConfig) -> bool:
+    """No source point moved by the refinement farther than the global stage's inlier threshold."""
+    pts = voxel_downsample(src, g.voxel_size_target / g.scale)
+    moved = np.linalg.norm(tf.apply(fine.T_target_source, pts) - tf.apply(g.T_target_source, pts), axis=1)
+    return bool(moved.max() <= gcfg.inlier_factor * g.voxel_size_target)
+
+
 def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                             init: np.ndarray | None = None, with_scale: bool = True,
                             global_config: GlobalConfig | None = None,
@@ -133,6 +140,10 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     # two independent starts that end in the same pose support each other
     agree = len(refined) == 2 and not distinct_poses(refined["global"].T_target_source,
                                                 refined["initial_guess"].T_target_source, g_voxel)
+    if chosen == "global" and g.trustworthy and g.low_overlap and _kept_in_place(fine, g, src, gcfg):
+        # the global stage's low-overlap evidence vouched for this pose and the refinement kept it: a small
+        # overlap explains only a small fraction of the source
+        min_fitness = min(min_fitness, gcfg.min_fine_fitness_low_overlap)
     problems = []  # every failed check is reported, the global stage's first
     if chosen == "global" and not g.trustworthy and not agree:
         problems.append(f"global registration unreliable: {g.reason}")

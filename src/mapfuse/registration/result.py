@@ -124,11 +124,13 @@ class GlobalResult:
     ambiguity: float = 0.0  # best distinct rival's verified score / the winner's (1: indistinguishable)
     free_space_violation: float | None = None  # None: no viewpoint given, not tested
     scale_hypotheses: list[dict] = field(default_factory=list)
+    low_overlap: bool = False  # trusted on the low-overlap evidence (overlap below min_overlap, trust.py)
 
     def to_dict(self) -> dict:
         return jsonable({
             "T_target_source": self.T_target_source,
             "scale": self.scale,
+            "low_overlap": self.low_overlap,
             "consensus": self.consensus,
             "num_correspondences": self.num_correspondences,
             "fitness": self.fitness,
