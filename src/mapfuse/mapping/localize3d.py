@@ -25,7 +25,7 @@ from mapfuse.errors import InputError, MapfuseError, RegistrationError
 from mapfuse.geometry.voxel import voxel_downsample
 from mapfuse.mapping.deskew import deskew, normalized_stamps
 from mapfuse.mapping.config3d import Localize3DConfig, Odometry3DConfig
-from mapfuse.mapping.odometry3d import MIN_SCAN_POINTS, AdaptiveThreshold, body_covariance, check_config
+from mapfuse.mapping.odometry3d import MIN_SCAN_POINTS, body_covariance, check_config, scales_from_first_scan
 from mapfuse.registration import FineConfig, GlobalConfig, PreparedCloud, register, register_coarse_to_fine
 
 log = logging.getLogger(__name__)
@@ -83,14 +83,7 @@ class Localizer3D:
     # ------------------------------------------------------------ set-up from the first scan
     def _init(self, scan: np.ndarray) -> None:
         cfg = self.cfg
-        r = np.linalg.norm(scan, axis=1)
-        self.max_range = float(cfg.max_range or np.percentile(r, 99))
-        if self.max_range <= 0:
-            raise InputError("the first scan has all its points at the sensor origin")
-        self.voxel = float(cfg.voxel_size or self.max_range / 100.0)
-        self.threshold = AdaptiveThreshold(float(cfg.initial_threshold or 2.0 * self.voxel),
-                                           cfg.min_threshold_factor * self.voxel, cfg.max_threshold_factor * self.voxel,
-                                           float(cfg.min_motion_for_threshold or 0.1 * self.voxel), self.max_range)
+        self.max_range, self.voxel, self.threshold = scales_from_first_scan(cfg, scan)
         # the map is prepared once: tree and covariances serve every scan
         self.target = PreparedCloud.prepare(self.map_raw, cfg.source_voxel_factor * self.voxel,
                                             k_neighbors=cfg.k_neighbors, num_threads=cfg.num_threads)

@@ -113,6 +113,19 @@ def check_config(cfg: Odometry3DConfig) -> None:
             raise InputError(f"odometry3d.{name} must be a positive number, got {v!r}")
 
 
+def scales_from_first_scan(cfg: Odometry3DConfig, pts: np.ndarray) -> tuple[float, float, AdaptiveThreshold]:
+    """What the config leaves to the data, from the first scan (sensor frame): the range (99th percentile),
+    the voxel (1 % of it) and the adaptive correspondence threshold built on them."""
+    max_range = float(cfg.max_range or np.percentile(np.linalg.norm(pts, axis=1), 99))
+    if max_range <= 0:
+        raise InputError("the first scan has all its points at the sensor origin")
+    voxel = float(cfg.voxel_size or max_range / 100.0)
+    threshold = AdaptiveThreshold(float(cfg.initial_threshold or 2.0 * voxel), cfg.min_threshold_factor * voxel,
+                                  cfg.max_threshold_factor * voxel, float(cfg.min_motion_for_threshold or 0.1 * voxel),
+                                  max_range)
+    return max_range, voxel, threshold
+
+
 class Odometry3D:
     """Scan-to-map odometry, fed one scan at a time (memory is the local map and the keyframe scans)."""
 
@@ -146,16 +159,9 @@ class Odometry3D:
     # ------------------------------------------------------------ set-up from the first scan
     def _init(self, pts: np.ndarray) -> None:
         cfg = self.cfg
-        r = np.linalg.norm(pts, axis=1)
-        self.max_range = float(cfg.max_range or np.percentile(r, 99))
-        if self.max_range <= 0:
-            raise InputError("the first scan has all its points at the sensor origin")
-        self.voxel = float(cfg.voxel_size or self.max_range / 100.0)
+        self.max_range, self.voxel, self.threshold = scales_from_first_scan(cfg, pts)
         self.kf_distance = float(cfg.keyframe_distance or 3.0 * self.voxel)
         self.map = VoxelHashMap(3, self.voxel, cfg.max_points_per_voxel, cfg.map_radius_factor * self.max_range)
-        self.threshold = AdaptiveThreshold(float(cfg.initial_threshold or 2.0 * self.voxel),
-                                           cfg.min_threshold_factor * self.voxel, cfg.max_threshold_factor * self.voxel,
-                                           float(cfg.min_motion_for_threshold or 0.1 * self.voxel), self.max_range)
 
     def _crop(self, pts: np.ndarray) -> np.ndarray:
         r2 = np.einsum("ij,ij->i", pts, pts)
