@@ -29,6 +29,11 @@ class Odometry2DConfig:
     max_threshold: float = 1.0
     min_motion_for_threshold: float = 0.02  # m; standing still says nothing about prediction errors
     use_odometry_prior: bool = True  # predict with the log's wheel odometry when it has one
+    # the wheel odometry interpolated from the log's ODOM messages at each scan's stamp instead of the
+    # FLASER line's copy (the last message received, up to a period old); measured on ACES: increments
+    # correlate 0.92 instead of 0.83 with the scan matcher's, short relations 0.0361 -> 0.0335 m (fused chain)
+    scan_time_odometry: bool = True
+    odometry_max_gap_s: float = 0.5  # ODOM messages farther apart than this are a dropout: not interpolated
     # the wheel odometry also enters each registration as a prior with these sigmas per scan increment
     odometry_prior: bool = False  # measured on ACES: the log's yaw increments hurt more than its translation helps
     odometry_sigma_floor_m: float = 0.005

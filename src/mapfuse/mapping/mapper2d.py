@@ -18,6 +18,7 @@ from mapfuse.mapping.loops2d import LoopCheck, submap, verify_loop
 from mapfuse.mapping.odometry2d import Odometry2DResult, run_odometry2d
 from mapfuse.mapping.planar_icp import between, compose, wrap
 from mapfuse.mapping.posegraph import Edge, OptimizationResult, PoseGraph, optimize
+from mapfuse.mapping.scan_time_odometry import with_scan_time_odometry
 from mapfuse.mapping.sequences import LaserLog
 
 log = logging.getLogger(__name__)
@@ -169,7 +170,23 @@ def search_loops(odo: Odometry2DResult, graph: PoseGraph, cfg: MapConfig) -> lis
 
 def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DResult:
     t0 = time.perf_counter()
+    log_, n_interp = scan_time_log(log_, cfg)
     odo = run_odometry2d(log_, cfg.odometry2d, progress)
+    odo.events["odometry_at_scan_stamp"] = n_interp
+    res = map_from_odometry(log_, odo, cfg)
+    res.timings_s = {"odometry": time.perf_counter() - t0 - sum(res.timings_s.values()), **res.timings_s}
+    return res
+
+
+def scan_time_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, int]:
+    """The log with its wheel odometry at the scans' stamps when the config asks for it (scan_time_odometry)."""
+    if not cfg.odometry2d.scan_time_odometry:
+        return log_, 0
+    return with_scan_time_odometry(log_, cfg.odometry2d.odometry_max_gap_s)
+
+
+def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig) -> Mapping2DResult:
+    """The stages after the odometry: the graph, the loop search, the batch optimisation."""
     t1 = time.perf_counter()
     wheel = log_.odometry if cfg.posegraph.wheel_odometry and log_.odometry is not None else None
     graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel)
@@ -187,4 +204,4 @@ def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DRes
     t3 = time.perf_counter()
     out_graph = opt.graph if opt is not None else graph
     return Mapping2DResult(log_.stamps, odometry_poses, poses, odo, loops, out_graph, opt,
-                           {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2})
+                           {"loop_search": t2 - t1, "optimisation": t3 - t2})

@@ -31,6 +31,10 @@ class LaserLog:
     odometry: np.ndarray  # (N, 3) x, y, yaw of the wheel odometry
     skipped_lines: list[int] = field(default_factory=list)  # 1-based numbers of corrupt FLASER lines
     stamp_backsteps: int = 0  # scans whose stamp is earlier than the one before (kept in log order)
+    # the log's ODOM messages (M, 4: stamp, x, y, yaw) in log order, and per scan how many came before it:
+    # the FLASER line's own odometry is the last message received, up to one message period old
+    odom_messages: np.ndarray | None = None
+    odom_before: np.ndarray | None = None  # (N,) int
 
     def __len__(self) -> int:
         return len(self.stamps)
@@ -55,7 +59,8 @@ class LaserLog:
 
     def subset(self, sel) -> LaserLog:
         return LaserLog(self.source, self.stamps[sel], self.ranges[sel], self.odometry[sel],
-                        list(self.skipped_lines), self.stamp_backsteps)
+                        list(self.skipped_lines), self.stamp_backsteps, self.odom_messages,
+                        None if self.odom_before is None else self.odom_before[sel])
 
 
 def _open_text(path: Path):
@@ -96,10 +101,20 @@ def read_carmen(path: str | Path, max_bad_fraction: float = 0.01, max_stamp_back
     if not path.is_file():
         raise FileFormatError(f"{path}: no such log file")
     stamps, ranges, odo, bad = [], [], [], []
+    odom_msgs, odom_before = [], []
     beams = None
     try:
         with _open_text(path) as fh:
             for lineno, line in _bounded_lines(fh, path):
+                if line.startswith("ODOM"):
+                    tok = line.split()
+                    try:  # ODOM x y theta tv rv accel ipc_timestamp ...; a corrupt one is just not used
+                        m = [float(tok[7]), float(tok[1]), float(tok[2]), float(tok[3])]
+                    except (ValueError, IndexError):
+                        continue
+                    if np.all(np.isfinite(m)):
+                        odom_msgs.append(m)
+                    continue
                 if not line.startswith("FLASER"):
                     continue
                 tok = line.split()
@@ -117,6 +132,7 @@ def read_carmen(path: str | Path, max_bad_fraction: float = 0.01, max_stamp_back
                 ranges.append(vals[:n])
                 odo.append(vals[n + 3:n + 6])
                 stamps.append(vals[n + 6])
+                odom_before.append(len(odom_msgs))
     except (OSError, EOFError, UnicodeDecodeError) as exc:
         raise FileFormatError(f"{path}: cannot read the log ({type(exc).__name__}: {exc})") from None
     if not stamps:
@@ -136,7 +152,9 @@ def read_carmen(path: str | Path, max_bad_fraction: float = 0.01, max_stamp_back
     if backsteps:
         log.warning("%s: %d scan stamps step back (at most %.3f s); scans kept in log order", path, backsteps,
                     -float(d.min()))
-    return LaserLog(str(path), st, np.vstack(ranges), np.vstack(odo), skipped_lines=bad, stamp_backsteps=backsteps)
+    msgs = np.asarray(odom_msgs, dtype=np.float64).reshape(-1, 4) if odom_msgs else None
+    return LaserLog(str(path), st, np.vstack(ranges), np.vstack(odo), skipped_lines=bad, stamp_backsteps=backsteps,
+                    odom_messages=msgs, odom_before=np.asarray(odom_before, dtype=np.int64) if msgs is not None else None)
 
 
 CLOUD_SUFFIXES = (".bin", ".pcd", ".ply", ".las", ".laz", ".npy")
