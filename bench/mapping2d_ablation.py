@@ -66,6 +66,7 @@ def main() -> int:
     ap.add_argument("--log", default="aces")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--cache", default="/tmp/mapfuse_ablation_cache")
+    ap.add_argument("--save", help="write the (N, 3) loop-closed and odometry-only poses to this .npz")
     ap.add_argument("--beams", choices=["carmen", "span", "centred"], default="carmen",
                     help="beam angle convention: -90 + i deg (carmen), spanning -90..90 (span), -89.5 + i (centred)")
     args = ap.parse_args()
@@ -106,10 +107,12 @@ def main() -> int:
     reasons = collections.Counter(c.reason for c in res.loops)
     print(f"sets {args.set} load {load0:.1f} odometry {t1 - t0:.1f} s (cached: {cached}) "
           f"loops+graph {t2 - t1:.1f} s {dict(res.timings_s)}")
-    print(f"  odometry at scan stamps: {n_interp} of {len(log_)} scans")
+    print(f"  odometry at scan stamps: {n_interp} of {len(log_)} scans; events {odo.events}")
     print(f"  loops {reasons.get('accepted', 0)}/{len(res.loops)} {dict(reasons)}")
     print(f"  odometry   {fmt(relation_split(log_.stamps, res.odometry_poses, rel))}")
     print(f"  with loops {fmt(relation_split(log_.stamps, res.poses, rel))}")
+    if args.save:
+        np.savez(args.save, poses=res.poses, odometry=res.odometry_poses, stamps=log_.stamps)
     return 0
 
 

@@ -34,6 +34,11 @@ class Odometry2DConfig:
     # correlate 0.92 instead of 0.83 with the scan matcher's, short relations 0.0361 -> 0.0335 m (fused chain)
     scan_time_odometry: bool = True
     odometry_max_gap_s: float = 0.5  # ODOM messages farther apart than this are a dropout: not interpolated
+    # the laser-to-odometry time offset, estimated after the odometry from the agreement of the two yaw-rate
+    # signals (scan_time_odometry.estimate_time_offset), applied to the wheel factors of the pose graph
+    estimate_time_offset: bool = True
+    time_offset_max_s: float = 0.25  # searched within +- this (a few message periods)
+    time_offset_step_s: float = 0.0125
     # the wheel odometry also enters each registration as a prior with these sigmas per scan increment
     odometry_prior: bool = False  # measured on ACES: the log's yaw increments hurt more than its translation helps
     odometry_sigma_floor_m: float = 0.005

@@ -18,7 +18,7 @@ from mapfuse.mapping.loops2d import LoopCheck, submap, verify_loop
 from mapfuse.mapping.odometry2d import Odometry2DResult, run_odometry2d
 from mapfuse.mapping.planar_icp import between, compose, wrap
 from mapfuse.mapping.posegraph import Edge, OptimizationResult, PoseGraph, optimize
-from mapfuse.mapping.scan_time_odometry import with_scan_time_odometry
+from mapfuse.mapping.scan_time_odometry import estimate_time_offset, with_scan_time_odometry, with_time_offset
 from mapfuse.mapping.sequences import LaserLog
 
 log = logging.getLogger(__name__)
@@ -188,6 +188,14 @@ def scan_time_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, int]:
 def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig) -> Mapping2DResult:
     """The stages after the odometry: the graph, the loop search, the batch optimisation."""
     t1 = time.perf_counter()
+    oc = cfg.odometry2d
+    if oc.scan_time_odometry and oc.estimate_time_offset and log_.odom_messages is not None:
+        off, rms, rms0 = estimate_time_offset(log_, odo.poses, oc.time_offset_max_s, oc.time_offset_step_s,
+                                              oc.odometry_max_gap_s)
+        odo.events["odometry_time_offset_s"] = round(off, 4)
+        odo.events["odometry_yaw_rms_deg"] = {"at_offset": round(float(np.degrees(rms)), 4),
+                                              "at_zero": round(float(np.degrees(rms0)), 4)}
+        log_ = with_time_offset(log_, off, oc.odometry_max_gap_s)
     wheel = log_.odometry if cfg.posegraph.wheel_odometry and log_.odometry is not None else None
     graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel)
     loops: list[LoopCheck] = []

@@ -50,3 +50,41 @@ def with_scan_time_odometry(log: LaserLog, max_gap_s: float) -> tuple[LaserLog, 
     """The log with its odometry interpolated at the scan stamps (see odometry_at_scan_stamps)."""
     odo, n = odometry_at_scan_stamps(log, max_gap_s)
     return (dataclasses.replace(log, odometry=odo) if n else log), n
+
+
+def _yaw_increments(poses: np.ndarray) -> np.ndarray:
+    return wrap(np.diff(poses[:, 2]))
+
+
+def estimate_time_offset(log: LaserLog, scan_poses: np.ndarray, max_offset_s: float, step_s: float,
+                         max_gap_s: float) -> tuple[float, float, float]:
+    """The shift of the scan stamps (s) at which the odometry's yaw increments agree best with the scan
+    matcher's: (offset, rms yaw disagreement there, at zero) in radians.
+
+    A laser's stamp is when its message arrived, not when it swept; the odometry's latency differs. The
+    agreement of the two yaw-rate signals over the whole log is a convex curve with a clear minimum (ACES:
+    -0.075 s, 0.36 deg rms against 0.59 at zero), refined by a parabola through the best grid step.
+    """
+    if log.odom_messages is None or len(scan_poses) < 3:
+        return 0.0, float("nan"), float("nan")
+    ys = _yaw_increments(scan_poses)
+    offsets = np.arange(-max_offset_s, max_offset_s + 1e-9, step_s)
+    cost = np.empty(len(offsets))
+    for k, off in enumerate(offsets):
+        odo, _ = odometry_at_scan_stamps(dataclasses.replace(log, stamps=log.stamps + off), max_gap_s)
+        cost[k] = np.sqrt(np.mean(wrap(ys - _yaw_increments(odo)) ** 2))
+    zero = float(cost[np.argmin(np.abs(offsets))])
+    b = int(np.argmin(cost))
+    best = float(offsets[b])
+    if 0 < b < len(offsets) - 1:
+        c0, c1, c2 = cost[b - 1], cost[b], cost[b + 1]
+        den = c0 - 2 * c1 + c2
+        if den > 0:
+            best += float(np.clip(0.5 * (c0 - c2) / den, -0.5, 0.5)) * step_s
+    return best, float(cost[b]), zero
+
+
+def with_time_offset(log: LaserLog, offset_s: float, max_gap_s: float) -> LaserLog:
+    """The log with its odometry interpolated at the scan stamps shifted by ``offset_s`` (stamps unchanged)."""
+    odo, n = odometry_at_scan_stamps(dataclasses.replace(log, stamps=log.stamps + offset_s), max_gap_s)
+    return dataclasses.replace(log, odometry=odo) if n else log
