@@ -222,8 +222,7 @@ def test_localize_on_the_prior_map_of_the_same_area(data_dir, aces_mapped, aces_
 
     log, res = aces_mapped
     kf = res.odometry.keyframes
-    # loop-closed poses (measured, from the exact start: 1 of 1000 failed, inliers 0.98); the odometry-only
-    # chains of this round give maps this pass loses (17-45 failed; round 1's did not: see BENCHMARKS.md)
+    # loop-closed poses (measured, bench/localize_aces.py: 1 of 1000 failed, inliers 0.99)
     one_pass = dataclasses.replace(res, odometry=dataclasses.replace(res.odometry, keyframes=kf[kf >= 1800]))
     write_cloud(tmp_path / "prior.ply", map_cloud_2d(one_pass, 0.05))
     start = 2000
@@ -246,19 +245,19 @@ def test_localize_on_the_prior_map_of_the_same_area(data_dir, aces_mapped, aces_
     assert m["initial_search"]["accepted"] and m["events"]["registration_failed"] <= 10  # of 1000
     assert m["inlier_fraction"]["median"] > 0.9
     tum = np.loadtxt(out / "trajectory.tum")
-    # the localised poses agree with the mapping's own poses of the same scans (measured: 11 cm median; round 1
-    # 5 cm against its odometry-only map; the track slides along the corridor from scan 2593 on, up to 3.5 m)
+    # the localised poses agree with the mapping's own poses of the same scans (measured: 5.4 cm median, at
+    # most 0.79 m; last round 11 cm and up to 3.5 m, sliding along the corridor)
     ref = res.poses[start:ACES_SUBSET]
     d = np.hypot(tum[:, 1] - ref[:, 0], tum[:, 2] - ref[:, 1])
-    assert np.median(d) < 0.15
+    assert np.median(d) < 0.08 and d.max() < 1.5
     rel = _subset_relations(aces_relations, log.subset(slice(start, ACES_SUBSET)))
     yaw_l = 2 * np.arctan2(tum[:, 6], tum[:, 7])
     loc = relation_metric(Trajectory(tum[:, 0], planar_to_se3(np.column_stack([tum[:, 1], tum[:, 2], yaw_l]))), rel)
     odo = relation_metric(Trajectory(log.stamps, planar_to_se3(res.odometry_poses)), rel)
-    # measured: localised 0.108 m / 1.25 deg (round 1: 0.071 m / 0.72 deg on its map; a regression of this
-    # round, see BENCHMARKS.md), the odometry 0.030 m on these relations: tracking in a fixed map is worse
-    # than scan-to-local-map odometry here (an open issue)
-    assert loc.translation["mean_m"] < 0.15 and loc.rotation["mean_deg"] < 1.5
+    # measured: localised 0.054 m / 0.72 deg (round 1: 0.071 m / 0.72 deg; last round's regression 0.108 m /
+    # 1.25 deg came from its map, whose wheel factors lagged the scans by a message), the odometry 0.026 m /
+    # 0.40 deg on these relations: tracking in a fixed map is still worse than scan-to-local-map odometry
+    assert loc.translation["mean_m"] < 0.075 and loc.rotation["mean_deg"] < 0.85
     assert odo.translation["mean_m"] < loc.translation["mean_m"] + 0.05
 
 
@@ -391,3 +390,52 @@ def test_point_grid_searches_equal_the_kd_tree_on_a_real_map(aces_mapped):
     field = DistanceField(pts, 0.1, 1.0)
     hyps = np.column_stack([res.poses[::300, 0], res.poses[::300, 1], res.poses[::300, 2]])
     assert np.allclose(field.score(q[:300], hyps, 0.2), field.score_numpy(q[:300], hyps, 0.2))
+
+
+def test_odometry_at_the_scan_stamps_agrees_with_scan_matching(aces_mapped):
+    """ACES's FLASER lines carry the last ODOM message received; interpolated at the scan stamps (and at the
+    estimated laser-to-odometry offset) the wheel yaw increments agree better with the scan matcher's."""
+    from mapfuse.mapping.planar_icp import wrap
+    from mapfuse.mapping.scan_time_odometry import estimate_time_offset, odometry_at_scan_stamps
+
+    log, res = aces_mapped
+    assert log.odom_messages is not None and len(log.odom_messages) > len(log)
+    interp, n = odometry_at_scan_stamps(log, 0.5)
+    assert n >= 0.99 * len(log)
+    assert res.odometry.events["odometry_at_scan_stamp"] == n
+
+    def yaw_rms(p):
+        return np.degrees(np.sqrt(np.mean(wrap(np.diff(res.odometry.poses[:, 2]) - np.diff(p[:, 2])) ** 2)))
+
+    off, rms, rms0 = estimate_time_offset(log, res.odometry.poses, 0.25, 0.0125, 0.5)
+    # measured on these 3000 scans: FLASER copy 0.75 deg, at the stamps 0.63, at the offset (-0.08 s) 0.40
+    assert yaw_rms(interp) < yaw_rms(log.odometry) - 0.05
+    assert np.degrees(rms) < np.degrees(rms0) - 0.1 and -0.15 < off < -0.03
+    assert res.odometry.events["odometry_time_offset_s"] == pytest.approx(off, abs=1e-3)
+
+
+def test_odometry_interpolation_never_pairs_across_a_clock_step(data_dir, tmp_path):
+    """Intel's host clock steps back (real, first 1500 scans with their ODOM lines): a scan is interpolated
+    only between the ODOM messages next to it in the log, so it stays near its FLASER odometry; a log without
+    ODOM lines keeps the FLASER odometry untouched."""
+    from mapfuse.mapping.scan_time_odometry import odometry_at_scan_stamps
+
+    lines, k = [], 0
+    with bz2.open(data_dir / LOGS / "intel.clf.bz2", "rt") as fh:
+        for line in fh:
+            if line.startswith("FLASER"):
+                k += 1
+            if line.startswith(("FLASER", "ODOM")):
+                lines.append(line.rstrip("\n"))
+            if k == 1500:
+                break
+    log = read_carmen(_write_log(tmp_path / "intel.clf", lines))
+    assert np.any(np.diff(log.odom_messages[:, 0]) < 0)  # the ODOM clock steps back too
+    interp, n = odometry_at_scan_stamps(log, 0.5)
+    assert n > 0.8 * len(log)  # measured 1304 of 1500; the others have no bracketing pair next to them
+    step = np.hypot(*np.diff(log.odometry[:, :2], axis=0).T)
+    moved = np.hypot(*(interp[:, :2] - log.odometry[:, :2]).T)
+    assert moved.max() < 3 * step.max() + 0.05  # within about one message of motion, never across the log
+    flaser_only = read_carmen(_write_log(tmp_path / "intel_flaser.clf", [ln for ln in lines if ln.startswith("FLASER")]))
+    same, n0 = odometry_at_scan_stamps(flaser_only, 0.5)
+    assert n0 == 0 and np.array_equal(same, flaser_only.odometry)

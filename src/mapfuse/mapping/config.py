@@ -74,6 +74,12 @@ class Loop2DConfig:
     ambiguity_distance_m: float = 0.5  # a second peak this far from the best ...
     max_ambiguity: float = 0.95  # ... scoring above this fraction of the best makes the match ambiguous
     icp_min_inlier_fraction: float = 0.1
+    # the submap's line normals for the verifying ICP (as the odometry's: k neighbours within a radius,
+    # flat enough to be a line) and the cell of its search grid (searches visit rings of cells)
+    normal_neighbours: int = 7
+    normal_radius: float = 0.5  # m
+    normal_max_flatness: float = 0.2
+    grid_cell: float = 0.25  # m
     robust_kernel: str = "cauchy"  # cauchy | huber | none
     # in sigmas (whitened residual); measured on ACES: 1 sigma ignores true loops that correct 0.85 m of
     # drift (their residual starts at ~85 sigma), 10 keeps them (long relations 0.15 -> 0.06 m), 30 lets bad ones pull
@@ -87,6 +93,9 @@ class GlobalLocalization2DConfig:
     query_points: int = 150  # of them scored per coarse hypothesis
     coarse_step_m: float = 0.4  # exhaustive grid over the map's free cells ...
     coarse_step_deg: float = 3.0  # ... and every heading
+    # the distance fields are this many times finer than the hypothesis steps (a score sharper than the step
+    # it is sampled at); the candidate positions are every this many field cells
+    field_subdivision: int = 2
     min_clearance_m: float = 0.2  # a candidate position this far from any map point (free space)
     refine_peaks: int = 20  # best coarse peaks refined ...
     peak_separation_m: float = 1.0  # ... at least this far apart

@@ -62,9 +62,9 @@ def global_localize(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig
     if len(q) < cfg.icp.min_correspondences:
         raise InputError(f"the first scans have {len(q)} points; too few to search the map with")
     sub = q[:: max(1, len(q) // g.query_points)]
-    coarse = DistanceField(map_points, g.coarse_step_m / 2, margin=g.coarse_step_m)
+    stride = g.field_subdivision
+    coarse = DistanceField(map_points, g.coarse_step_m / stride, margin=g.coarse_step_m)
     # candidate positions: free cells (the sensor stands in free space), on the coarse grid
-    stride = 2
     ii, jj = np.meshgrid(np.arange(0, coarse.shape[0], stride), np.arange(0, coarse.shape[1], stride), indexing="ij")
     free = coarse.dist[ii, jj] >= g.min_clearance_m
     xy = np.column_stack([ii[free], jj[free]]) * coarse.res + coarse.origin + coarse.res / 2
@@ -72,7 +72,7 @@ def global_localize(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig
     hyps = np.column_stack([np.repeat(xy, len(yaws), axis=0), np.tile(yaws, len(xy))])
     scores = coarse.score(sub, hyps, g.coarse_step_m)
     # refine the best-separated coarse peaks on a fine grid
-    fine = DistanceField(map_points, g.fine_step_m / 2, margin=g.coarse_step_m)
+    fine = DistanceField(map_points, g.fine_step_m / stride, margin=g.coarse_step_m)
     fs = np.arange(-g.coarse_step_m, g.coarse_step_m + 1e-9, g.fine_step_m)
     fy = np.deg2rad(np.arange(-g.coarse_step_deg, g.coarse_step_deg + 1e-9, g.fine_step_deg))
     dx, dy, dyaw = (a.ravel() for a in np.meshgrid(fs, fs, fy, indexing="ij"))

@@ -40,15 +40,21 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
     """
     if len(map_points) < cfg.icp.min_correspondences:
         raise InputError(f"the prior map has {len(map_points)} points; too few to localise in")
-    normals, lines, tree = line_points(map_points, cfg.normal_neighbours, cfg.normal_radius, cfg.normal_max_flatness)
+    normals, lines, tree = line_points(map_points, cfg.normal_neighbours, cfg.normal_radius, cfg.normal_max_flatness,
+                                       cfg.grid_cell)
     if len(lines) < cfg.icp.min_correspondences:
         raise InputError("the prior map has no line structure to localise against")
     full_tree = cKDTree(map_points)
+    n_interp = 0
+    if cfg.scan_time_odometry:  # the prediction from the odometry at the scans' own stamps (odometry2d)
+        from mapfuse.mapping.scan_time_odometry import with_scan_time_odometry
+
+        log, n_interp = with_scan_time_odometry(log, cfg.odometry_max_gap_s)
     n = len(log)
     poses = np.zeros((n, 3))
     frac = np.zeros(n)
     times = np.zeros(n)
-    events = {"registration_failed": 0, "degenerate": 0}
+    events = {"registration_failed": 0, "degenerate": 0, "odometry_at_scan_stamp": n_interp}
     search = None
     if initial_pose is None:
         from mapfuse.mapping.global_localize2d import global_localize

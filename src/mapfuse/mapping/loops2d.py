@@ -86,7 +86,7 @@ class DistanceField:
         return np.where(inside, np.exp(-0.5 * (d / sigma) ** 2), 0.0).mean(axis=1)
 
 
-def line_points(points: np.ndarray, k: int, radius: float, max_flatness: float, cell: float = 0.25):
+def line_points(points: np.ndarray, k: int, radius: float, max_flatness: float, cell: float = Loop2DConfig.grid_cell):
     """(normals, points, search grid) of the points that lie on a line; ICP matches only those, so a point
     without a direction never hides a good neighbour."""
     grid = PointGrid2D(points, cell)
@@ -140,7 +140,8 @@ def verify_loop(query_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarr
     if check.second_score > cfg.max_ambiguity * check.coarse_score:
         check.reason = "ambiguous (a second match as good)"
         return check
-    normals, lines, tree = line_points(crop, 7, 0.5, 0.2)
+    normals, lines, tree = line_points(crop, cfg.normal_neighbours, cfg.normal_radius, cfg.normal_max_flatness,
+                                       cfg.grid_cell)
     pose = fh[fbest]
     # partial overlap is normal for a loop: the loop's own inlier test below decides, not ICP's
     icp = replace(icp, min_inlier_fraction=cfg.icp_min_inlier_fraction)
