@@ -66,6 +66,8 @@ def main() -> int:
     ap.add_argument("--log", default="aces")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--cache", default="/tmp/mapfuse_ablation_cache")
+    ap.add_argument("--offset", type=float, default=None,
+                    help="interpolate the odometry at the stamps shifted by this (s) before the odometry too")
     ap.add_argument("--save", help="write the (N, 3) loop-closed and odometry-only poses to this .npz")
     ap.add_argument("--beams", choices=["carmen", "span", "centred"], default="carmen",
                     help="beam angle convention: -90 + i deg (carmen), spanning -90..90 (span), -89.5 + i (centred)")
@@ -88,17 +90,26 @@ def main() -> int:
     from mapfuse.mapping.sequences import read_carmen
 
     cfg = from_dict(MapConfig, nested(args.set))
-    log_, n_interp = mapper2d.scan_time_log(read_carmen(DATA / f"{args.log}.clf.bz2"), cfg)
+    log_, at_stamp, offset_events = mapper2d.time_aligned_log(read_carmen(DATA / f"{args.log}.clf.bz2"), cfg)
+    if args.offset is not None:
+        from mapfuse.mapping.scan_time_odometry import odometry_at_scan_stamps
+        import dataclasses
+
+        raw = read_carmen(DATA / f"{args.log}.clf.bz2")
+        shifted, at_stamp = odometry_at_scan_stamps(dataclasses.replace(raw, stamps=raw.stamps + args.offset),
+                                                    cfg.odometry2d.odometry_max_gap_s, return_mask=True)
+        log_ = dataclasses.replace(log_, odometry=shifted)
+    n_interp = int(at_stamp.sum())
     rel = read_relations(DATA / f"{args.log}.relations")
-    key = hashlib.sha1(json.dumps(to_dict(cfg.odometry2d), sort_keys=True).encode()).hexdigest()[:12]
-    cache = Path(args.cache) / f"{args.log}_{args.beams}_{key}.pkl"
+    key = hashlib.sha1((json.dumps(to_dict(cfg.odometry2d), sort_keys=True) + "prior-at-stamp-offset").encode()).hexdigest()[:12]
+    cache = Path(args.cache) / f"{args.log}_{args.beams}_{key}_{args.offset}.pkl"
     load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     cached = cache.is_file()
     if cached:
         odo = pickle.loads(cache.read_bytes())
     else:
-        odo = run_odometry2d(log_, cfg.odometry2d)
+        odo = run_odometry2d(log_, cfg.odometry2d, None, at_stamp)
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_bytes(pickle.dumps(odo))
     t1 = time.perf_counter()
@@ -107,7 +118,7 @@ def main() -> int:
     reasons = collections.Counter(c.reason for c in res.loops)
     print(f"sets {args.set} load {load0:.1f} odometry {t1 - t0:.1f} s (cached: {cached}) "
           f"loops+graph {t2 - t1:.1f} s {dict(res.timings_s)}")
-    print(f"  odometry at scan stamps: {n_interp} of {len(log_)} scans; events {odo.events}")
+    print(f"  odometry at scan stamps: {n_interp} of {len(log_)} scans; events {odo.events} {offset_events}")
     print(f"  loops {reasons.get('accepted', 0)}/{len(res.loops)} {dict(reasons)}")
     print(f"  odometry   {fmt(relation_split(log_.stamps, res.odometry_poses, rel))}")
     print(f"  with loops {fmt(relation_split(log_.stamps, res.poses, rel))}")

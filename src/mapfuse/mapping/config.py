@@ -34,13 +34,19 @@ class Odometry2DConfig:
     # correlate 0.92 instead of 0.83 with the scan matcher's, short relations 0.0361 -> 0.0335 m (fused chain)
     scan_time_odometry: bool = True
     odometry_max_gap_s: float = 0.5  # ODOM messages farther apart than this are a dropout: not interpolated
-    # the laser-to-odometry time offset, estimated after the odometry from the agreement of the two yaw-rate
-    # signals (scan_time_odometry.estimate_time_offset), applied to the wheel factors of the pose graph
+    # the laser-to-odometry time offset, estimated from the agreement of the two yaw-rate signals
+    # (scan_time_odometry.estimate_time_offset) over a first odometry pass of the log's first scans, then
+    # applied to the prediction, the prior and the pose graph's wheel factors (ACES: -0.08 s; with loops
+    # 0.0350 m / 0.335 deg without it, 0.0346 / 0.325 with it; odometry only 0.121 -> 0.050 m)
     estimate_time_offset: bool = True
+    time_offset_scans: int = 1000  # of the first pass (ACES: 2 min of driving with a dozen turns)
     time_offset_max_s: float = 0.25  # searched within +- this (a few message periods)
     time_offset_step_s: float = 0.0125
     # the wheel odometry also enters each registration as a prior with these sigmas per scan increment
-    odometry_prior: bool = False  # measured on ACES: the log's yaw increments hurt more than its translation helps
+    # only on scans whose odometry is at their stamp (scan_time_odometry): measured on ACES, with loops
+    # 0.0344 m / 0.375 deg without it, 0.0346 / 0.345 with it (0.0342-0.0346 m / 0.335-0.345 deg for
+    # icp.point_sigma 0.015-0.03); with the lagging FLASER copies it hurt (yaw increments a message late)
+    odometry_prior: bool = True
     odometry_sigma_floor_m: float = 0.005
     odometry_sigma_per_m: float = 0.1
     odometry_sigma_floor_rad: float = 0.002

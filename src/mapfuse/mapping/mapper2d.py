@@ -7,6 +7,7 @@ between keyframes that passed verification.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from mapfuse.mapping.loops2d import LoopCheck, submap, verify_loop
 from mapfuse.mapping.odometry2d import Odometry2DResult, run_odometry2d
 from mapfuse.mapping.planar_icp import between, compose, wrap
 from mapfuse.mapping.posegraph import Edge, OptimizationResult, PoseGraph, optimize
-from mapfuse.mapping.scan_time_odometry import estimate_time_offset, with_scan_time_odometry, with_time_offset
+from mapfuse.mapping.scan_time_odometry import estimate_time_offset, odometry_at_scan_stamps, with_scan_time_odometry
 from mapfuse.mapping.sequences import LaserLog
 
 log = logging.getLogger(__name__)
@@ -170,32 +171,48 @@ def search_loops(odo: Odometry2DResult, graph: PoseGraph, cfg: MapConfig) -> lis
 
 def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DResult:
     t0 = time.perf_counter()
-    log_, n_interp = scan_time_log(log_, cfg)
-    odo = run_odometry2d(log_, cfg.odometry2d, progress)
-    odo.events["odometry_at_scan_stamp"] = n_interp
+    log_, at_stamp, offset_events = time_aligned_log(log_, cfg)
+    odo = run_odometry2d(log_, cfg.odometry2d, progress, at_stamp)
+    odo.events["odometry_at_scan_stamp"] = int(at_stamp.sum())
+    odo.events.update(offset_events)
     res = map_from_odometry(log_, odo, cfg)
     res.timings_s = {"odometry": time.perf_counter() - t0 - sum(res.timings_s.values()), **res.timings_s}
     return res
 
 
-def scan_time_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, int]:
-    """The log with its wheel odometry at the scans' stamps when the config asks for it (scan_time_odometry)."""
+def scan_time_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, np.ndarray]:
+    """The log with its wheel odometry at the scans' stamps when the config asks for it (scan_time_odometry),
+    and the (N,) mask of the scans that got it."""
     if not cfg.odometry2d.scan_time_odometry:
-        return log_, 0
-    return with_scan_time_odometry(log_, cfg.odometry2d.odometry_max_gap_s)
+        return log_, np.zeros(len(log_), dtype=bool)
+    return with_scan_time_odometry(log_, cfg.odometry2d.odometry_max_gap_s, return_mask=True)
+
+
+def time_aligned_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, np.ndarray, dict]:
+    """The log with its wheel odometry at the scans' stamps, shifted by the laser-to-odometry time offset
+    when the config asks for its estimate: the odometry runs once over the first ``time_offset_scans``
+    scans, the offset is where its yaw increments and the odometry's agree best (estimate_time_offset).
+    Returns the log, the (N,) mask of scans with interpolated odometry, and the events to report."""
+    oc = cfg.odometry2d
+    log_, at_stamp = scan_time_log(log_, cfg)
+    if not (oc.scan_time_odometry and oc.estimate_time_offset and at_stamp.any()):
+        return log_, at_stamp, {}
+    k = min(len(log_), oc.time_offset_scans)
+    head = log_.subset(slice(0, k))
+    pre = run_odometry2d(head, oc, None, at_stamp[:k])
+    off, rms, rms0 = estimate_time_offset(head, pre.poses, oc.time_offset_max_s, oc.time_offset_step_s,
+                                          oc.odometry_max_gap_s)
+    events = {"odometry_time_offset_s": round(off, 4), "odometry_time_offset_scans": k,
+              "odometry_yaw_rms_deg": {"at_offset": round(float(np.degrees(rms)), 4),
+                                       "at_zero": round(float(np.degrees(rms0)), 4)}}
+    shifted, at_stamp = odometry_at_scan_stamps(dataclasses.replace(log_, stamps=log_.stamps + off),
+                                                oc.odometry_max_gap_s, return_mask=True)
+    return dataclasses.replace(log_, odometry=shifted), at_stamp, events
 
 
 def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig) -> Mapping2DResult:
     """The stages after the odometry: the graph, the loop search, the batch optimisation."""
     t1 = time.perf_counter()
-    oc = cfg.odometry2d
-    if oc.scan_time_odometry and oc.estimate_time_offset and log_.odom_messages is not None:
-        off, rms, rms0 = estimate_time_offset(log_, odo.poses, oc.time_offset_max_s, oc.time_offset_step_s,
-                                              oc.odometry_max_gap_s)
-        odo.events["odometry_time_offset_s"] = round(off, 4)
-        odo.events["odometry_yaw_rms_deg"] = {"at_offset": round(float(np.degrees(rms)), 4),
-                                              "at_zero": round(float(np.degrees(rms0)), 4)}
-        log_ = with_time_offset(log_, off, oc.odometry_max_gap_s)
     wheel = log_.odometry if cfg.posegraph.wheel_odometry and log_.odometry is not None else None
     graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel)
     loops: list[LoopCheck] = []

@@ -48,7 +48,10 @@ def odometry_information(odo_a: np.ndarray, odo_b: np.ndarray, yaw_world: float,
     return np.diag([1 / st ** 2, 1 / st ** 2, 1 / sr ** 2])
 
 
-def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None) -> Odometry2DResult:
+def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None,
+                   odometry_at_stamp: np.ndarray | None = None) -> Odometry2DResult:
+    """``odometry_at_stamp`` (N,) marks the scans whose wheel odometry is at the scan's own stamp
+    (scan_time_odometry); only their increments enter the registration as a prior (``odometry_prior``)."""
     n = len(log)
     poses = np.zeros((n, 3))
     covs = np.zeros((n, 3, 3))
@@ -81,7 +84,9 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None) -> Odome
                 poses[i], covs[i] = pred, np.diag([0.05, 0.05, 0.01]) ** 2
             else:
                 thr = adaptive_threshold_update(deviations, cfg)
-                info = odometry_information(log.odometry[i - 1], log.odometry[i], pred[2], cfg) if have_odo and cfg.odometry_prior else None
+                use_prior = (have_odo and cfg.odometry_prior and odometry_at_stamp is not None
+                             and odometry_at_stamp[i] and odometry_at_stamp[i - 1])
+                info = odometry_information(log.odometry[i - 1], log.odometry[i], pred[2], cfg) if use_prior else None
                 res = register_planar(pts, lmap.points, lmap.normals, grid, pred, thr, cfg.icp, info)
                 if res.failed:
                     events["registration_failed"] += 1

@@ -17,17 +17,17 @@ from mapfuse.mapping.planar_icp import wrap
 from mapfuse.mapping.sequences import LaserLog
 
 
-def odometry_at_scan_stamps(log: LaserLog, max_gap_s: float, window: int = 3) -> tuple[np.ndarray, int]:
+def odometry_at_scan_stamps(log: LaserLog, max_gap_s: float, window: int = 3, return_mask: bool = False):
     """(N, 3) odometry poses at the scan stamps and how many scans were interpolated.
 
     For each scan the ODOM pairs (a, a + 1) within ``window`` messages of it in log order are tried; the
     first whose stamps bracket the scan's stamp and lie at most ``max_gap_s`` apart is interpolated
-    (yaw along the shorter arc).
+    (yaw along the shorter arc). With ``return_mask`` the count is the (N,) mask of interpolated scans.
     """
     out = log.odometry.copy()
     msgs, before = log.odom_messages, log.odom_before
     if msgs is None or before is None or len(msgs) < 2:
-        return out, 0
+        return out, (np.zeros(len(out), dtype=bool) if return_mask else 0)
     t = log.stamps
     done = np.zeros(len(t), dtype=bool)
     for off in range(-window, window):
@@ -43,13 +43,14 @@ def odometry_at_scan_stamps(log: LaserLog, max_gap_s: float, window: int = 3) ->
         out[ok, :2] = pa[:, :2] + f[:, None] * (pb[:, :2] - pa[:, :2])
         out[ok, 2] = wrap(pa[:, 2] + f * wrap(pb[:, 2] - pa[:, 2]))
         done |= ok
-    return out, int(done.sum())
+    return out, (done if return_mask else int(done.sum()))
 
 
-def with_scan_time_odometry(log: LaserLog, max_gap_s: float) -> tuple[LaserLog, int]:
+def with_scan_time_odometry(log: LaserLog, max_gap_s: float, return_mask: bool = False):
     """The log with its odometry interpolated at the scan stamps (see odometry_at_scan_stamps)."""
-    odo, n = odometry_at_scan_stamps(log, max_gap_s)
-    return (dataclasses.replace(log, odometry=odo) if n else log), n
+    odo, done = odometry_at_scan_stamps(log, max_gap_s, return_mask=True)
+    out = dataclasses.replace(log, odometry=odo) if done.any() else log
+    return out, (done if return_mask else int(done.sum()))
 
 
 def _yaw_increments(poses: np.ndarray) -> np.ndarray:
