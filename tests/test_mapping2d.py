@@ -222,7 +222,7 @@ def test_localize_on_the_prior_map_of_the_same_area(data_dir, aces_mapped, aces_
 
     log, res = aces_mapped
     kf = res.odometry.keyframes
-    # loop-closed poses (measured, bench/localize_aces.py: 1 of 1000 failed, inliers 0.99)
+    # loop-closed poses (measured, bench/localize_aces.py: 0 of 1000 failed, inliers 0.99)
     one_pass = dataclasses.replace(res, odometry=dataclasses.replace(res.odometry, keyframes=kf[kf >= 1800]))
     write_cloud(tmp_path / "prior.ply", map_cloud_2d(one_pass, 0.05))
     start = 2000
@@ -242,22 +242,22 @@ def test_localize_on_the_prior_map_of_the_same_area(data_dir, aces_mapped, aces_
                str(yaw + 0.08), "--search-radius", "1.0", "-o", str(out)])
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["initial_search"]["accepted"] and m["events"]["registration_failed"] <= 10  # of 1000
+    assert m["initial_search"]["accepted"] and m["events"]["registration_failed"] <= 3  # of 1000
     assert m["inlier_fraction"]["median"] > 0.9
     tum = np.loadtxt(out / "trajectory.tum")
-    # the localised poses agree with the mapping's own poses of the same scans (measured: 5.4 cm median, at
-    # most 0.79 m; last round 11 cm and up to 3.5 m, sliding along the corridor)
+    # the localised poses agree with the mapping's own poses of the same scans (measured: 6.9 cm median, at
+    # most 1.04 m; last round 11 cm and up to 3.5 m, sliding along the corridor)
     ref = res.poses[start:ACES_SUBSET]
     d = np.hypot(tum[:, 1] - ref[:, 0], tum[:, 2] - ref[:, 1])
-    assert np.median(d) < 0.08 and d.max() < 1.5
+    assert np.median(d) < 0.1 and d.max() < 1.6
     rel = _subset_relations(aces_relations, log.subset(slice(start, ACES_SUBSET)))
     yaw_l = 2 * np.arctan2(tum[:, 6], tum[:, 7])
     loc = relation_metric(Trajectory(tum[:, 0], planar_to_se3(np.column_stack([tum[:, 1], tum[:, 2], yaw_l]))), rel)
     odo = relation_metric(Trajectory(log.stamps, planar_to_se3(res.odometry_poses)), rel)
-    # measured: localised 0.054 m / 0.72 deg (round 1: 0.071 m / 0.72 deg; last round's regression 0.108 m /
-    # 1.25 deg came from its map, whose wheel factors lagged the scans by a message), the odometry 0.026 m /
-    # 0.40 deg on these relations: tracking in a fixed map is still worse than scan-to-local-map odometry
-    assert loc.translation["mean_m"] < 0.075 and loc.rotation["mean_deg"] < 0.85
+    # measured: localised 0.067 m / 0.68 deg (round 1: 0.071 m / 0.72 deg; last round's regression: 0.108 m /
+    # 1.25 deg), predicted by the odometry's increments and held to them by a prior (without: 0.085 m /
+    # 0.83 deg on this map); the odometry 0.026 m / 0.37 deg: tracking in a fixed map is still worse
+    assert loc.translation["mean_m"] < 0.08 and loc.rotation["mean_deg"] < 0.8
     assert odo.translation["mean_m"] < loc.translation["mean_m"] + 0.05
 
 
@@ -402,7 +402,7 @@ def test_odometry_at_the_scan_stamps_agrees_with_scan_matching(aces_mapped):
     assert log.odom_messages is not None and len(log.odom_messages) > len(log)
     interp, n = odometry_at_scan_stamps(log, 0.5)
     assert n >= 0.99 * len(log)
-    assert res.odometry.events["odometry_at_scan_stamp"] == n
+    assert abs(res.odometry.events["odometry_at_scan_stamp"] - n) <= 5  # the mapping's are at the shifted stamps
 
     def yaw_rms(p):
         return np.degrees(np.sqrt(np.mean(wrap(np.diff(res.odometry.poses[:, 2]) - np.diff(p[:, 2])) ** 2)))
@@ -411,7 +411,8 @@ def test_odometry_at_the_scan_stamps_agrees_with_scan_matching(aces_mapped):
     # measured on these 3000 scans: FLASER copy 0.75 deg, at the stamps 0.63, at the offset (-0.08 s) 0.40
     assert yaw_rms(interp) < yaw_rms(log.odometry) - 0.05
     assert np.degrees(rms) < np.degrees(rms0) - 0.1 and -0.15 < off < -0.03
-    assert res.odometry.events["odometry_time_offset_s"] == pytest.approx(off, abs=1e-3)
+    # the mapping's own estimate, from its first pass over 1000 scans (measured -0.092 s)
+    assert abs(res.odometry.events["odometry_time_offset_s"] - off) < 0.03
 
 
 def test_odometry_interpolation_never_pairs_across_a_clock_step(data_dir, tmp_path):

@@ -52,6 +52,11 @@ class Odometry2DConfig:
     odometry_sigma_floor_rad: float = 0.002
     odometry_sigma_rad_per_rad: float = 0.1
     odometry_sigma_rad_per_m: float = 0.05
+    # localisation on a prior map (localize2d): each scan predicted by this odometry's increment and held to
+    # it by a prior of these sigmas per scan (loose against the map's pull, firm along a corridor)
+    localize_with_odometry: bool = True
+    localize_prior_sigma_m: float = 0.02
+    localize_prior_sigma_rad: float = 0.005
     icp: PlanarICPConfig = field(default_factory=PlanarICPConfig)
 
 

@@ -54,7 +54,7 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
     poses = np.zeros((n, 3))
     frac = np.zeros(n)
     times = np.zeros(n)
-    events = {"registration_failed": 0, "degenerate": 0, "odometry_at_scan_stamp": n_interp}
+    events = {"registration_failed": 0, "degenerate": 0, "retried_wide": 0, "odometry_at_scan_stamp": n_interp}
     search = None
     if initial_pose is None:
         from mapfuse.mapping.global_localize2d import global_localize
@@ -75,18 +75,35 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
         start = np.array(chk.relative_pose)
     thr = cfg.max_threshold
     dev: list[float] = []  # prediction deviations for the adaptive threshold, as in the odometry
+    odo = None
+    if cfg.localize_with_odometry:
+        # the scan-to-local-map odometry's increments predict each scan and hold it as a prior: along a
+        # corridor the fixed map cannot say where the scan is, and the wheels alone let the track slide
+        from mapfuse.mapping.odometry2d import run_odometry2d
+
+        odo = run_odometry2d(log, cfg)
+        prior_info = np.diag([1 / cfg.localize_prior_sigma_m ** 2] * 2 + [1 / cfg.localize_prior_sigma_rad ** 2])
     for i in range(n):
         t0 = time.perf_counter()
         pts = log.points(i, cfg.min_range, cfg.max_range)
+        info = None
         if i == 0:
             pred = start
+        elif odo is not None:
+            pred = compose(poses[i - 1], between(odo.poses[i - 1], odo.poses[i]))
+            info = prior_info
         elif cfg.use_odometry_prior:
             pred = compose(poses[i - 1], between(log.odometry[i - 1], log.odometry[i]))
         else:
             prev2 = poses[i - 2] if i >= 2 else poses[i - 1]
             pred = compose(poses[i - 1], between(prev2, poses[i - 1]))
-        res = register_planar(pts, lines, normals, tree, pred, thr if i == 0 else adaptive_threshold_update(dev, cfg),
-                              cfg.icp)
+        thr_i = thr if i == 0 else adaptive_threshold_update(dev, cfg)
+        res = register_planar(pts, lines, normals, tree, pred, thr_i, cfg.icp, info)
+        if res.failed and thr_i < cfg.max_threshold:
+            # a prediction off by more than the adaptive threshold (a turn, a slip): one wider try before the
+            # prediction stands in, as a failed registration would leave the track to drift on the odometry
+            events["retried_wide"] += 1
+            res = register_planar(pts, lines, normals, tree, pred, cfg.max_threshold, cfg.icp, info)
         if res.failed:
             events["registration_failed"] += 1
             poses[i] = pred
