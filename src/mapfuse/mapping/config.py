@@ -40,6 +40,9 @@ class Odometry2DConfig:
     # 0.0350 m / 0.335 deg without it, 0.0346 / 0.325 with it; odometry only 0.121 -> 0.050 m)
     estimate_time_offset: bool = True
     time_offset_scans: int = 1000  # of the first pass (ACES: 2 min of driving with a dozen turns)
+    # the offset is adopted only when it lowers the yaw disagreement by this fraction (ACES: 0.68 -> 0.25 deg);
+    # a start without turns leaves a flat curve whose minimum means nothing
+    time_offset_min_gain: float = 0.1
     time_offset_max_s: float = 0.25  # searched within +- this (a few message periods)
     time_offset_step_s: float = 0.0125
     # the wheel odometry also enters each registration as a prior with these sigmas per scan increment

@@ -202,6 +202,9 @@ def time_aligned_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, np.ndarr
     pre = run_odometry2d(head, oc, None, at_stamp[:k])
     off, rms, rms0 = estimate_time_offset(head, pre.poses, oc.time_offset_max_s, oc.time_offset_step_s,
                                           oc.odometry_max_gap_s)
+    if not (np.isfinite(rms) and np.isfinite(rms0) and rms < (1.0 - oc.time_offset_min_gain) * rms0):
+        # too short or too straight a start to say: the stamps as they are
+        return log_, at_stamp, {"odometry_time_offset_s": 0.0, "odometry_time_offset_scans": k}
     events = {"odometry_time_offset_s": round(off, 4), "odometry_time_offset_scans": k,
               "odometry_yaw_rms_deg": {"at_offset": round(float(np.degrees(rms)), 4),
                                        "at_zero": round(float(np.degrees(rms0)), 4)}}
