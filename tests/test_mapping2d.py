@@ -348,7 +348,9 @@ def test_localize_without_initial_pose_searches_the_whole_map(data_dir, aces_map
     m = json.loads((out / "metrics.json").read_text())
     found = np.array(m["initial_search"]["pose"])
     ref = res.odometry_poses[2000]
-    # measured: 4.5 cm, 0.1 deg from the mapping's pose; the second-best place scores 0.60 of 0.96
+    # measured: 4.5 cm, 0.1 deg from the mapping's pose; the second-best place scores 0.60 of 0.96; this map
+    # asks for ~3 M exhaustive hypotheses, so branch and bound searches it (search "auto")
+    assert m["initial_search"]["search"] == "branch_and_bound"
     assert np.hypot(*(found[:2] - ref[:2])) < 0.15 and abs(np.rad2deg(found[2] - ref[2])) < 1.5
     assert m["initial_search"]["second_score"] < 0.9 * m["initial_search"]["score"]
     tum = np.loadtxt(out / "trajectory.tum")
@@ -440,3 +442,44 @@ def test_odometry_interpolation_never_pairs_across_a_clock_step(data_dir, tmp_pa
     flaser_only = read_carmen(_write_log(tmp_path / "intel_flaser.clf", [ln for ln in lines if ln.startswith("FLASER")]))
     same, n0 = odometry_at_scan_stamps(flaser_only, 0.5)
     assert n0 == 0 and np.array_equal(same, flaser_only.odometry)
+
+
+def test_branch_and_bound_finds_the_exhaustive_searchs_best(data_dir, aces_mapped, aces_one_pass_map):
+    """Branch and bound over the real one-pass ACES map returns exactly the best (and the best rival) of the
+    exhaustive score over every free cell and heading, and global localisation with it finds ACES 2000 where
+    the mapping put it; Intel's first scans are refused as with the exhaustive search."""
+    from mapfuse.errors import InputError
+    from mapfuse.io import read_cloud
+    from mapfuse.mapping.branch_bound2d import branch_and_bound
+    from mapfuse.mapping.config import GlobalLocalization2DConfig
+    from mapfuse.mapping.global_localize2d import global_localize, query_points
+    from mapfuse.mapping.grid2d import field_scores
+    from mapfuse.mapping.loops2d import DistanceField
+
+    log, res = aces_mapped
+    m = read_cloud(aces_one_pass_map).points[:, :2]
+    part = log.subset(slice(2000, 2200))
+    q = query_points(part, Odometry2DConfig(), 10)
+    q = q[:: max(1, len(q) // 60)]
+    field = DistanceField(m, 0.4, margin=0.4)  # coarse enough for the exhaustive reference to stay cheap
+    grid = field.score_grid(0.4)
+    free = field.dist >= 0.2
+    yaws = np.deg2rad(np.arange(-180.0, 180.0, 6.0))
+    best, score, rival, rival_score, scored = branch_and_bound(grid, field.origin, field.res, free, q, yaws, 5, 1.0)
+    ii, jj = np.nonzero(free)
+    xy = np.column_stack([ii, jj]) * field.res + field.origin + field.res / 2
+    hyps = np.column_stack([np.repeat(xy, len(yaws), axis=0), np.tile(yaws, len(xy))])
+    all_scores = field_scores(grid, float(field.origin[0]), float(field.origin[1]), field.res, q, hyps)
+    k = int(np.argmax(all_scores))
+    assert score == pytest.approx(all_scores[k], abs=1e-12) and np.allclose(best, hyps[k])
+    far = np.hypot(*(hyps[:, :2] - hyps[k, :2]).T) >= 1.0
+    assert rival_score == pytest.approx(all_scores[far].max(), abs=1e-12)
+    assert scored < len(hyps) / 4  # a fraction of the exhaustive count
+    g = GlobalLocalization2DConfig(search="branch_and_bound")
+    found = global_localize(part, m, Odometry2DConfig(), g)
+    ref = res.odometry_poses[2000]
+    assert np.hypot(*(found.pose[:2] - ref[:2])) < 0.15 and abs(np.rad2deg(found.pose[2] - ref[2])) < 1.5
+    intel = read_carmen(_write_log(aces_one_pass_map.parent / "intel.clf",
+                                   _flaser_slice(data_dir, "intel", 0, 20)))
+    with pytest.raises(InputError, match="global localisation"):
+        global_localize(intel, m, Odometry2DConfig(), g)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from typing import Literal
 
 from mapfuse.errors import InputError
 from mapfuse.mapping.config3d import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig
@@ -110,6 +111,14 @@ class GlobalLocalization2DConfig:
     # the distance fields are this many times finer than the hypothesis steps (a score sharper than the step
     # it is sampled at); the candidate positions are every this many field cells
     field_subdivision: int = 2
+    # exhaustive: every field_subdivision-th free cell and every heading scored; branch_and_bound: every free
+    # cell, bounded by max-pyramids of this many levels (branch_bound2d; the same best as the exhaustive
+    # search over those cells; ACES one-pass map: 0.22 s, 177 k bounds, against 2.7 s, 2.98 M scores, same
+    # pose and scores); auto: branch and bound when the exhaustive search would score more than
+    # branch_bound_min_hypotheses
+    search: Literal["auto", "exhaustive", "branch_and_bound"] = "auto"
+    branch_bound_levels: int = 6
+    branch_bound_min_hypotheses: int = 1_000_000
     min_clearance_m: float = 0.2  # a candidate position this far from any map point (free space)
     refine_peaks: int = 20  # best coarse peaks refined ...
     peak_separation_m: float = 1.0  # ... at least this far apart

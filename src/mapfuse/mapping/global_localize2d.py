@@ -2,7 +2,8 @@
 
 The first scans (fused with the log's wheel odometry, which is accurate over a second or two) are scored
 against the map's match-score field for every free position on a coarse grid and every heading (a
-compiled exhaustive search, the first level of Cartographer's branch and bound); the best-separated peaks
+compiled exhaustive search, or on large maps Cartographer's branch and bound over every free cell, see
+branch_bound2d); the best-separated peaks
 are refined on a fine grid, and the best one must clearly beat the second (a corridor or a symmetric
 room gives two as good) and pass the loop verification (point-to-line ICP, inlier fraction, rmse).
 Otherwise the search refuses: a confidently wrong first pose would put the whole track in the wrong place.
@@ -28,10 +29,11 @@ class GlobalSearch:
     second_score: float  # best peak farther than the separation from it
     hypotheses: int  # coarse hypotheses scored
     verification: dict
+    search: str = "exhaustive"  # or branch_and_bound (then hypotheses counts the bounds scored)
 
     def to_dict(self) -> dict:
         return {"pose": [float(v) for v in self.pose], "score": self.score, "second_score": self.second_score,
-                "hypotheses": self.hypotheses, "verification": self.verification}
+                "hypotheses": self.hypotheses, "search": self.search, "verification": self.verification}
 
 
 def query_points(log: LaserLog, cfg: Odometry2DConfig, scans: int) -> np.ndarray:
@@ -69,8 +71,29 @@ def global_localize(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig
     free = coarse.dist[ii, jj] >= g.min_clearance_m
     xy = np.column_stack([ii[free], jj[free]]) * coarse.res + coarse.origin + coarse.res / 2
     yaws = np.deg2rad(np.arange(-180.0, 180.0, g.coarse_step_deg))
-    hyps = np.column_stack([np.repeat(xy, len(yaws), axis=0), np.tile(yaws, len(xy))])
-    scores = coarse.score(sub, hyps, g.coarse_step_m)
+    search = g.search
+    if search == "auto":
+        search = "branch_and_bound" if len(xy) * len(yaws) > g.branch_bound_min_hypotheses else "exhaustive"
+    if search == "branch_and_bound":
+        # every free cell of the coarse field (not every stride-th), bounded instead of scored one by one;
+        # the best and the best rival go on to the refinement, the rival far enough that refining both
+        # (each moves up to a coarse step) keeps them the peak separation apart for the ambiguity test
+        from mapfuse.mapping.branch_bound2d import branch_and_bound
+
+        grid = coarse.score_grid(g.coarse_step_m)
+        best, bs, rival, rs, n_scored = branch_and_bound(grid, coarse.origin, coarse.res,
+                                                         coarse.dist >= g.min_clearance_m, sub, yaws,
+                                                         g.branch_bound_levels,
+                                                         g.peak_separation_m + 2 * g.coarse_step_m)
+        if best is None:
+            raise InputError("global localisation: no free cell in the map to search")
+        hyps = np.array([best] + ([rival] if rival is not None else []))
+        scores = np.array([bs] + ([rs] if rival is not None else []))
+        n_hyps = n_scored
+    else:
+        hyps = np.column_stack([np.repeat(xy, len(yaws), axis=0), np.tile(yaws, len(xy))])
+        scores = coarse.score(sub, hyps, g.coarse_step_m)
+        n_hyps = len(hyps)
     # refine the best-separated coarse peaks on a fine grid
     fine = DistanceField(map_points, g.fine_step_m / stride, margin=g.coarse_step_m)
     fs = np.arange(-g.coarse_step_m, g.coarse_step_m + 1e-9, g.fine_step_m)
@@ -97,8 +120,8 @@ def global_localize(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig
     # the query's second drifts by a degree or more)
     first_scan = log.points(0, cfg.min_range, cfg.max_range)
     chk = verify_loop(first_scan, map_points, top, g.fine_step_m * 2, loop_cfg, cfg.icp, LoopCheck(0, -1, 0.0, 0.0))
-    result = GlobalSearch(np.array(chk.relative_pose) if chk.relative_pose else top, first, second, len(hyps),
-                          chk.to_dict())
+    result = GlobalSearch(np.array(chk.relative_pose) if chk.relative_pose else top, first, second, n_hyps,
+                          chk.to_dict(), search)
     if first < g.min_score:
         raise InputError(f"global localisation: the first scans match nowhere in the map (best score {first:.2f} "
                          f"< {g.min_score}); give --initial")

@@ -64,6 +64,12 @@ class DistanceField:
         self.shape = shape
         self._score_grids: dict[float, np.ndarray] = {}
 
+    def score_grid(self, sigma: float) -> np.ndarray:
+        """The per-cell Gaussian match score exp(-d^2 / 2 sigma^2), computed once per sigma."""
+        if sigma not in self._score_grids:
+            self._score_grids[sigma] = np.exp(-0.5 * (self.dist / sigma) ** 2)
+        return self._score_grids[sigma]
+
     def score(self, source: np.ndarray, hyps: np.ndarray, sigma: float) -> np.ndarray:
         """Mean Gaussian match score of ``source`` under each hypothesis (H, 3), compiled (grid2d)."""
         from mapfuse.mapping.grid2d import field_scores
