@@ -55,12 +55,13 @@ def _search(pyr, pad, offsets_i, offsets_j, free, top, excl_i, excl_j, excl_r2):
     ny_yaw = offsets_i.shape[0]
     best = -1.0
     bi, bj, by = -1, -1, -1
-    # the stack holds (bound, level, ti, tj, yaw); best-first at the top level, depth-first below
-    cap = 1 << 20
+    # the stack holds (bound, level, ti, tj, yaw); best-first at the top level, depth-first below: it never
+    # holds more than the top-level blocks plus 4 per level of the path being split
+    step = 1 << top
+    cap = ((nx + step - 1) // step) * ((ny + step - 1) // step) * ny_yaw + 4 * (top + 1) + 16
     st_b = np.empty(cap)
     st = np.empty((cap, 4), dtype=np.int64)
     n = 0
-    step = 1 << top
     cand_b = []
     cand = []
     for y in range(ny_yaw):
@@ -70,8 +71,6 @@ def _search(pyr, pad, offsets_i, offsets_j, free, top, excl_i, excl_j, excl_r2):
                 cand.append((top, ti, tj, y))
     order = np.argsort(np.array(cand_b))
     for k in order:  # ascending: the best ends on top of the stack
-        if n >= cap:
-            break
         st_b[n] = cand_b[k]
         st[n, 0], st[n, 1], st[n, 2], st[n, 3] = cand[k]
         n += 1
@@ -102,7 +101,7 @@ def _search(pyr, pad, offsets_i, offsets_j, free, top, excl_i, excl_j, excl_r2):
             else:
                 cb[q] = -1.0
         for q in np.argsort(cb):
-            if cb[q] > best and n < cap:
+            if cb[q] > best:
                 st_b[n] = cb[q]
                 st[n, 0], st[n, 1], st[n, 2], st[n, 3] = h - 1, ci[q], cj[q], y
                 n += 1
