@@ -120,7 +120,7 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
                                           [-np.sin(poses[i, 2]), np.cos(poses[i, 2])]]) + poses[i, :2],
                           k=1, distance_upper_bound=cfg.min_threshold)
         frac[i] = float(np.isfinite(d).mean()) if len(pts) else 0.0
-        times[i] = time.perf_counter() - t0
+        times[i] = time.perf_counter() - t0 + (odo.times_s[i] if odo is not None else 0.0)  # with its odometry
         if progress is not None:
             progress(1)
     return Localization2DResult(poses, frac, times, events, search)
