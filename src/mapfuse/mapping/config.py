@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from typing import Literal
 
 from mapfuse.errors import InputError
 from mapfuse.mapping.config3d import (Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig, RGBDConfig, Scans3DConfig,
@@ -30,13 +31,37 @@ class Odometry2DConfig:
     max_threshold: float = 1.0
     min_motion_for_threshold: float = 0.02  # m; standing still says nothing about prediction errors
     use_odometry_prior: bool = True  # predict with the log's wheel odometry when it has one
+    # the wheel odometry interpolated from the log's ODOM messages at each scan's stamp instead of the
+    # FLASER line's copy (the last message received, up to a period old); measured on ACES: increments
+    # correlate 0.92 instead of 0.83 with the scan matcher's, short relations 0.0361 -> 0.0335 m (fused chain)
+    scan_time_odometry: bool = True
+    odometry_max_gap_s: float = 0.5  # ODOM messages farther apart than this are a dropout: not interpolated
+    # the laser-to-odometry time offset, estimated from the agreement of the two yaw-rate signals
+    # (scan_time_odometry.estimate_time_offset) over a first odometry pass of the log's first scans, then
+    # applied to the prediction, the prior and the pose graph's wheel factors (ACES: -0.08 s; with loops
+    # 0.0350 m / 0.335 deg without it, 0.0346 / 0.325 with it; odometry only 0.121 -> 0.050 m)
+    estimate_time_offset: bool = True
+    time_offset_scans: int = 1000  # of the first pass (ACES: 2 min of driving with a dozen turns)
+    # the offset is adopted only when it lowers the yaw disagreement by this fraction (ACES: 0.68 -> 0.25 deg);
+    # a start without turns leaves a flat curve whose minimum means nothing
+    time_offset_min_gain: float = 0.1
+    time_offset_max_s: float = 0.25  # searched within +- this (a few message periods)
+    time_offset_step_s: float = 0.0125
     # the wheel odometry also enters each registration as a prior with these sigmas per scan increment
-    odometry_prior: bool = False  # measured on ACES: the log's yaw increments hurt more than its translation helps
+    # only on scans whose odometry is at their stamp (scan_time_odometry): measured on ACES, with loops
+    # 0.0344 m / 0.375 deg without it, 0.0346 / 0.345 with it (0.0342-0.0346 m / 0.335-0.345 deg for
+    # icp.point_sigma 0.015-0.03); with the lagging FLASER copies it hurt (yaw increments a message late)
+    odometry_prior: bool = True
     odometry_sigma_floor_m: float = 0.005
     odometry_sigma_per_m: float = 0.1
     odometry_sigma_floor_rad: float = 0.002
     odometry_sigma_rad_per_rad: float = 0.1
     odometry_sigma_rad_per_m: float = 0.05
+    # localisation on a prior map (localize2d): each scan predicted by this odometry's increment and held to
+    # it by a prior of these sigmas per scan (loose against the map's pull, firm along a corridor)
+    localize_with_odometry: bool = True
+    localize_prior_sigma_m: float = 0.02
+    localize_prior_sigma_rad: float = 0.005
     icp: PlanarICPConfig = field(default_factory=PlanarICPConfig)
 
 
@@ -65,6 +90,12 @@ class Loop2DConfig:
     ambiguity_distance_m: float = 0.5  # a second peak this far from the best ...
     max_ambiguity: float = 0.95  # ... scoring above this fraction of the best makes the match ambiguous
     icp_min_inlier_fraction: float = 0.1
+    # the submap's line normals for the verifying ICP (as the odometry's: k neighbours within a radius,
+    # flat enough to be a line) and the cell of its search grid (searches visit rings of cells)
+    normal_neighbours: int = 7
+    normal_radius: float = 0.5  # m
+    normal_max_flatness: float = 0.2
+    grid_cell: float = 0.25  # m
     robust_kernel: str = "cauchy"  # cauchy | huber | none
     # in sigmas (whitened residual); measured on ACES: 1 sigma ignores true loops that correct 0.85 m of
     # drift (their residual starts at ~85 sigma), 10 keeps them (long relations 0.15 -> 0.06 m), 30 lets bad ones pull
@@ -78,6 +109,17 @@ class GlobalLocalization2DConfig:
     query_points: int = 150  # of them scored per coarse hypothesis
     coarse_step_m: float = 0.4  # exhaustive grid over the map's free cells ...
     coarse_step_deg: float = 3.0  # ... and every heading
+    # the distance fields are this many times finer than the hypothesis steps (a score sharper than the step
+    # it is sampled at); the candidate positions are every this many field cells
+    field_subdivision: int = 2
+    # exhaustive: every field_subdivision-th free cell and every heading scored; branch_and_bound: every free
+    # cell, bounded by max-pyramids of this many levels (branch_bound2d; the same best as the exhaustive
+    # search over those cells; ACES one-pass map: 0.22 s, 177 k bounds, against 2.7 s, 2.98 M scores, same
+    # pose and scores); auto: branch and bound when the exhaustive search would score more than
+    # branch_bound_min_hypotheses
+    search: Literal["auto", "exhaustive", "branch_and_bound"] = "auto"
+    branch_bound_levels: int = 6
+    branch_bound_min_hypotheses: int = 1_000_000
     min_clearance_m: float = 0.2  # a candidate position this far from any map point (free space)
     refine_peaks: int = 20  # best coarse peaks refined ...
     peak_separation_m: float = 1.0  # ... at least this far apart

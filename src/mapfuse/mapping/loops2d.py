@@ -64,6 +64,12 @@ class DistanceField:
         self.shape = shape
         self._score_grids: dict[float, np.ndarray] = {}
 
+    def score_grid(self, sigma: float) -> np.ndarray:
+        """The per-cell Gaussian match score exp(-d^2 / 2 sigma^2), computed once per sigma."""
+        if sigma not in self._score_grids:
+            self._score_grids[sigma] = np.exp(-0.5 * (self.dist / sigma) ** 2)
+        return self._score_grids[sigma]
+
     def score(self, source: np.ndarray, hyps: np.ndarray, sigma: float) -> np.ndarray:
         """Mean Gaussian match score of ``source`` under each hypothesis (H, 3), compiled (grid2d)."""
         from mapfuse.mapping.grid2d import field_scores
@@ -86,7 +92,7 @@ class DistanceField:
         return np.where(inside, np.exp(-0.5 * (d / sigma) ** 2), 0.0).mean(axis=1)
 
 
-def line_points(points: np.ndarray, k: int, radius: float, max_flatness: float, cell: float = 0.25):
+def line_points(points: np.ndarray, k: int, radius: float, max_flatness: float, cell: float = Loop2DConfig.grid_cell):
     """(normals, points, search grid) of the points that lie on a line; ICP matches only those, so a point
     without a direction never hides a good neighbour."""
     grid = PointGrid2D(points, cell)
@@ -140,7 +146,8 @@ def verify_loop(query_pts: np.ndarray, target_pts: np.ndarray, initial: np.ndarr
     if check.second_score > cfg.max_ambiguity * check.coarse_score:
         check.reason = "ambiguous (a second match as good)"
         return check
-    normals, lines, tree = line_points(crop, 7, 0.5, 0.2)
+    normals, lines, tree = line_points(crop, cfg.normal_neighbours, cfg.normal_radius, cfg.normal_max_flatness,
+                                       cfg.grid_cell)
     pose = fh[fbest]
     # partial overlap is normal for a loop: the loop's own inlier test below decides, not ICP's
     icp = replace(icp, min_inlier_fraction=cfg.icp_min_inlier_fraction)
