@@ -289,9 +289,7 @@ class Odometry3D:
             r = register(src, self._target, init=pred, config=self._fine_config(thr))
             self.stage_s["registration"] += time.perf_counter() - t1
         except MapfuseError as exc:
-            log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
-            self.events["registration_failed"] += 1
-            return pred, _failed_covariance(cfg), False
+            return self._failed(exc, pred)
         return self._judge(r, pred)
 
     def _register_hashed(self, pts: np.ndarray, pred: np.ndarray, thr: float):
@@ -317,10 +315,13 @@ class Odometry3D:
                 num_threads=cfg.num_threads)
             self.stage_s["registration"] += time.perf_counter() - t1
         except MapfuseError as exc:
-            log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
-            self.events["registration_failed"] += 1
-            return pred, _failed_covariance(cfg), False
+            return self._failed(exc, pred)
         return self._judge(r, pred)
+
+    def _failed(self, exc: MapfuseError, pred: np.ndarray):
+        log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
+        self.events["registration_failed"] += 1
+        return pred, _failed_covariance(self.cfg), False
 
     def _judge(self, r, pred: np.ndarray):
         cfg = self.cfg
