@@ -40,7 +40,11 @@ import numpy as np  # noqa: E402
 import peers  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import PreparedCloud, register  # noqa: E402
-from run import pairs  # noqa: E402
+from run import DATA, pairs  # noqa: E402
+
+# the LiDAR pair's two references are both registration results (small_gicp's, which `pairs` uses, and
+# fast_gicp's), 0.23 deg / 19 mm apart: errors against both say how much an accuracy gap means
+SECOND_REFERENCE = {"lidar": DATA / "lidar_pair_koide_gicp/fast_gicp/relative.txt"}
 
 METHODS = ("p2p", "p2plane", "plane2plane", "gicp", "fgicp")
 
@@ -88,6 +92,9 @@ def fine_rows(repeats: int, threads: int) -> list[dict]:
                 T = v.T_target_source if hasattr(v, "T_target_source") else v
                 e = tf.transform_errors(T, T_gt)
                 row.update(err_r_deg=e["rotation_error_deg"], err_t=e["translation_error"])
+                if name in SECOND_REFERENCE:
+                    e2 = tf.transform_errors(T, np.loadtxt(SECOND_REFERENCE[name]))
+                    row.update(err2_r_deg=e2["rotation_error_deg"], err2_t=e2["translation_error"])
                 if hasattr(v, "iterations"):
                     row.update(iterations=v.iterations, converged=v.converged)
             for k, t in base.items():
@@ -130,6 +137,12 @@ def main() -> int:
                     if one else "")
         print(f"| {r['data']} | {r['method']} | {r['err_r_deg']:.3f} | {r['err_t']:.4f} | {r.get('iterations', '')} | "
               f"{r['time_ms']:.1f} | {r.get('x_small_gicp', nan):.2f}x | {r.get('x_open3d', nan):.2f}x |" + cpu_cols)
+    second = [r for r in rows if "err2_r_deg" in r]
+    if second:
+        print("\nagainst the second reference (fast_gicp's relative.txt):\n| data | method | err_r [deg] | err_t [m] |"
+              "\n|---|---|---|---|")
+        for r in second:
+            print(f"| {r['data']} | {r['method']} | {r['err2_r_deg']:.3f} | {r['err2_t']:.4f} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"load": [load_before, load_after], "threads": args.threads,
                                                "rows": rows}, indent=1))

@@ -58,3 +58,16 @@ def test_duplicates_and_bad_input():
         KdTree(pts[:100], 1).knn(pts[:1], 200)
     with pytest.raises(InputError, match="N x 3"):
         KdTree(np.zeros((0, 3)))
+
+
+def test_knn_covariances_equal_an_exact_neighbour_search(clouds):
+    """The covariance kernel bounds each k-NN query by the previous one's neighbours: the neighbourhoods
+    (and so the covariances) must stay those of an exact search."""
+    from mapfuse.geometry.compiled import covariance_kernel
+    from mapfuse.registration import compiled as ck
+
+    pts = np.ascontiguousarray(clouds[1] - clouds[1].mean(axis=0))
+    for k, threads in ((20, 1), (10, 2)):
+        _, nbrs = cKDTree(pts).query(pts, k)
+        ref = covariance_kernel(pts, np.ascontiguousarray(nbrs, dtype=np.int64))
+        np.testing.assert_allclose(ck.covariances(threads, pts, k, KdTree(pts, threads)), ref, rtol=1e-9, atol=1e-15)

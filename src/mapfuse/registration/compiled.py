@@ -344,12 +344,24 @@ def covariance_range(lo, hi, points, k, tree_pts, perm, start, end, tdim, split,
     stack_bound = np.empty(_STACK)
     nb = np.empty(k, np.int64)
     nd = np.empty(k)
+    prev_r = np.inf
     for s in range(lo, hi):
         # in the tree's order: consecutive queries are neighbours and walk the same branches (cache)
         i = perm[s]
         x0, x1, x2 = points[i, 0], points[i, 1], points[i, 2]
+        bound = np.inf
+        if s > lo:
+            # the previous query's k neighbours lie within its k-th distance + the step from it: a bound
+            # that prunes from the root on (exact: at least k points are that close)
+            j = perm[s - 1]
+            step = np.sqrt((x0 - points[j, 0]) ** 2 + (x1 - points[j, 1]) ** 2 + (x2 - points[j, 2]) ** 2)
+            bound = (prev_r + step) ** 2 * (1.0 + 1e-9) + 1e-300
         cnt = knn_one(x0, x1, x2, k, tree_pts, perm, start, end, tdim, split, left, right, stack_node, stack_bound,
-                      nb, nd)
+                      nb, nd, bound)
+        if cnt < k:  # rounding at the bound: search again without it
+            cnt = knn_one(x0, x1, x2, k, tree_pts, perm, start, end, tdim, split, left, right, stack_node,
+                          stack_bound, nb, nd)
+        prev_r = np.sqrt(nd[cnt - 1])
         neighbour_covariance_into(points, x0, x1, x2, nb, cnt, k, out, i)
 
 

@@ -114,7 +114,8 @@ class FineConfig:
     kernel_scale: Optional[Pos] = None  # None: voxel size
     voxel_size: Optional[NonNeg] = None  # None: derived (extent / 100 for large clouds); 0: no downsampling
     pyramid_levels: Optional[Int] = Field(None, ge=1)  # None: 1 alone, 3 in the pipeline (voxel x 2^k)
-    k_neighbors: Int = Field(20, ge=3)
+    # None: 10 for fgicp (small_gicp's neighbourhood for the same plane covariances), 20 for the others
+    k_neighbors: Optional[Int] = Field(None, ge=3)
     normal_radius: Optional[Pos] = None  # radius search for normals instead of k-NN
     source_viewpoint: Viewpoint = None
     target_viewpoint: Viewpoint = None

@@ -17,8 +17,11 @@ MAX_VOXEL_COORD = 1 << 20  # the 21-bit range of small_gicp's voxel coordinates,
 
 
 @njit(cache=True, nogil=True)
-def voxel_centroids(points, inv_voxel):
-    """Mean of the points in each occupied voxel (open-addressing hash on the integer voxel coordinate)."""
+def voxel_centroids(points, inv_voxel, offset):
+    """Mean of the points in each occupied voxel (open-addressing hash on the integer voxel coordinate)
+    of ``points - offset``, returned in the frame of ``points``; the centring happens on the fly (no
+    centred copy of a large raw cloud)."""
+    o0, o1, o2 = offset[0], offset[1], offset[2]
     n = points.shape[0]
     cap = 16
     while cap < 2 * n:
@@ -30,9 +33,10 @@ def voxel_centroids(points, inv_voxel):
     counts = np.zeros(n, np.int64)
     m = 0
     for i in range(n):
-        ix = np.int64(np.floor(points[i, 0] * inv_voxel)) + MAX_VOXEL_COORD
-        iy = np.int64(np.floor(points[i, 1] * inv_voxel)) + MAX_VOXEL_COORD
-        iz = np.int64(np.floor(points[i, 2] * inv_voxel)) + MAX_VOXEL_COORD
+        c0, c1, c2 = points[i, 0] - o0, points[i, 1] - o1, points[i, 2] - o2
+        ix = np.int64(np.floor(c0 * inv_voxel)) + MAX_VOXEL_COORD
+        iy = np.int64(np.floor(c1 * inv_voxel)) + MAX_VOXEL_COORD
+        iz = np.int64(np.floor(c2 * inv_voxel)) + MAX_VOXEL_COORD
         key = (ix << 42) | (iy << 21) | iz
         h = ((ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791)) & mask
         while keys[h] != -1 and keys[h] != key:
@@ -42,27 +46,35 @@ def voxel_centroids(points, inv_voxel):
             slot_id[h] = m
             m += 1
         v = slot_id[h]
-        sums[v, 0] += points[i, 0]
-        sums[v, 1] += points[i, 1]
-        sums[v, 2] += points[i, 2]
+        sums[v, 0] += c0
+        sums[v, 1] += c1
+        sums[v, 2] += c2
         counts[v] += 1
     out = np.empty((m, 3))
     for v in range(m):
-        for d in range(3):
-            out[v, d] = sums[v, d] / counts[v]
+        out[v, 0] = sums[v, 0] / counts[v] + o0
+        out[v, 1] = sums[v, 1] / counts[v] + o1
+        out[v, 2] = sums[v, 2] / counts[v] + o2
     return out
+
+
+@njit(cache=True, nogil=True)
+def centred_span(points, offset):
+    """max |points - offset| over every coordinate (one pass, no centred copy)."""
+    span = 0.0
+    for i in range(points.shape[0]):
+        for d in range(3):
+            span = max(span, abs(points[i, d] - offset[d]))
+    return span
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Voxel-grid centroids of ``points`` (computed on centred coordinates, returned in their frame)."""
-    points = np.asarray(points, dtype=np.float64)
+    points = np.ascontiguousarray(points, dtype=np.float64)
     if voxel <= 0:
         return points
     offset = points.mean(axis=0)
-    centred = points - offset
-    span = max(float(centred.max()), -float(centred.min()))
+    span = centred_span(points, offset)
     if span / voxel >= MAX_VOXEL_COORD - 1:
         raise InputError(f"voxel size {voxel} too small for a cloud spanning {span:.1f} units")
-    out = voxel_centroids(centred, 1.0 / voxel)
-    out += offset
-    return out
+    return voxel_centroids(points, 1.0 / voxel, offset)

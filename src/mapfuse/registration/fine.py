@@ -31,6 +31,17 @@ from mapfuse.registration.result import RegistrationResult, covariance_about
 log = logging.getLogger(__name__)
 
 METHODS = tuple(FACTORS)
+# FGICP's plane covariances are small_gicp's; k = 10 is its neighbourhood for them (on the same voxels
+# mapfuse FGICP then gives small_gicp's GICP pose); the others keep 20 (BENCHMARKS.md, issue 10)
+DEFAULT_NEIGHBOURS = {"fgicp": 10}
+DEFAULT_NEIGHBOURS_OTHER = 20
+
+
+def neighbours_for(cfg: FineConfig) -> int:
+    """k of the normals / covariances: the configured one, else the method's default."""
+    if cfg.k_neighbors is not None:
+        return cfg.k_neighbors
+    return DEFAULT_NEIGHBOURS.get(cfg.method, DEFAULT_NEIGHBOURS_OTHER)
 
 
 def _delta(T_new, T_old) -> tuple[float, float]:
@@ -87,10 +98,24 @@ def _check_cloud(name: str, pts: np.ndarray) -> None:
         raise InputError(f"{name} cloud has {len(pts)} points; registration needs at least 3")
 
 
+def _settled(prev, drot: float, dtrans: float, rot_tol: float, trans_tol: float) -> bool:
+    """True when the steps contract so fast that all the steps still to come add up to less than the
+    tolerance: with a contraction ratio r = step / previous step below 1/2 they sum to at most
+    step r / (1 - r) (a geometric series), in rotation and in translation."""
+    if prev is None:
+        return False
+    for step, last, tol in ((drot, prev[0], rot_tol), (dtrans, prev[1], trans_tol)):
+        r = step / last if last > 0 else 1.0
+        if r >= 0.5 or step * r / (1.0 - r) >= tol:
+            return False
+    return True
+
+
 def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, trans_tol: float, scale0: float, lvl_dist: float):
     """Steps from T until the increment is below tolerance; returns (T, iterations, converged)."""
     need = max(cfg.min_correspondences, factor.dof)
     accel = AndersonAccelerator(cfg.anderson_memory) if factor.name == "p2p" and cfg.anderson_memory > 0 else None
+    prev = None
     for it in range(1, cfg.max_iterations + 1):
         T_new = factor.step(T)
         m = int(factor.valid.sum())
@@ -105,6 +130,9 @@ def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, trans_tol: float, s
         drot, dtrans = _delta(T_new, T)
         if drot < cfg.rotation_tolerance_rad and dtrans < trans_tol:
             return T_new, it, True
+        if accel is None and _settled(prev, drot, dtrans, cfg.rotation_tolerance_rad, trans_tol):
+            return T_new, it, True
+        prev = (drot, dtrans)
         if accel is not None:
             # the truncated cost at T (from the search the step just made) accepts or rejects the last jump
             energy = float(np.minimum(factor.d2, lvl_dist ** 2).mean())
@@ -125,6 +153,8 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     cfg = replace(config or FineConfig(), **overrides)
     if method is not None:
         cfg = replace(cfg, method=method)
+    if cfg.k_neighbors is None:
+        cfg = replace(cfg, k_neighbors=neighbours_for(cfg))
     kernel = cfg.kernel or "none"
     pyramid_levels = cfg.pyramid_levels or 1
     t0 = time.perf_counter()
@@ -197,8 +227,9 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         T_w = tf.translation_matrix(tgt_l.offset) @ T_c @ tf.translation_matrix(-src_l.offset)
     reason = "increment below tolerance" if converged else "max iterations reached"
 
-    # final statistics on the finest level, in its centred frame
-    H, chi2, nres = factor.information(T_c)  # searches the correspondences at the final pose
+    # final statistics on the finest level, in its centred frame; once converged the last search's
+    # correspondences (one step below tolerance away) are kept instead of searching again
+    H, chi2, nres = factor.information(T_c, search=not converged)
     m = int(factor.valid.sum())
     if m < max(cfg.min_correspondences, factor.dof):
         raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")

@@ -98,6 +98,72 @@ def build_tree(points, leaf_size):
             split[:count].copy(), left[:count].copy(), right[:count].copy())
 
 
+def _make_descent(single: bool):
+    """The one descent behind the nearest and the k-nearest queries, compiled twice: ``single`` (a
+    constant numba folds) keeps the nearest match in registers; otherwise the k nearest are kept sorted
+    in out_p / out_d (the register-only version measured 25-35 % faster than k = 1 through the arrays).
+
+    Finds the points nearest (q0, q1, q2) closer than sqrt(bound) (a finite bound, a match known to be
+    that close, prunes from the root on); positions are in the tree's sorted order. Returns (count,
+    nearest position, its squared distance)."""
+
+    @njit(nogil=True, inline="always")
+    def descent(q0, q1, q2, k, bound, pts, start, end, dim, split, left, right, stack_node, stack_bound,
+                out_p, out_d):
+        cnt = 0
+        best_p = -1
+        worst = bound
+        stack_node[0] = 0
+        stack_bound[0] = 0.0
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            if stack_bound[sp] >= worst:
+                continue
+            node = stack_node[sp]
+            while dim[node] >= 0:
+                dd = dim[node]
+                diff = (q0 if dd == 0 else (q1 if dd == 1 else q2)) - split[node]
+                if diff < 0.0:
+                    near, far = left[node], right[node]
+                else:
+                    near, far = right[node], left[node]
+                if diff * diff < worst:
+                    stack_node[sp] = far
+                    stack_bound[sp] = diff * diff
+                    sp += 1
+                node = near
+            for p in range(start[node], end[node]):
+                d0 = pts[p, 0] - q0
+                d1 = pts[p, 1] - q1
+                d2 = pts[p, 2] - q2
+                d = d0 * d0 + d1 * d1 + d2 * d2
+                if d < worst:
+                    if single:
+                        best_p = p
+                        worst = d
+                        cnt = 1
+                        continue
+                    pos = cnt if cnt < k else k - 1
+                    while pos > 0 and out_d[pos - 1] > d:
+                        out_d[pos] = out_d[pos - 1]
+                        out_p[pos] = out_p[pos - 1]
+                        pos -= 1
+                    out_d[pos] = d
+                    out_p[pos] = p
+                    if cnt < k:
+                        cnt += 1
+                    if cnt == k:
+                        worst = out_d[k - 1]
+        return cnt, best_p, worst
+
+    return descent
+
+
+_nearest_descent = _make_descent(True)
+descend_k = _make_descent(False)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def nearest_one(q0, q1, q2, max_d2, pts, perm, start, end, dim, split, left, right, stack_node, stack_bound,
                 hint=-1, hint_d2=np.inf):
@@ -105,89 +171,26 @@ def nearest_one(q0, q1, q2, max_d2, pts, perm, start, end, dim, split, left, rig
 
     ``hint`` (an original index, e.g. last iteration's match, at squared distance ``hint_d2``) starts
     the search with a tight bound, so fewer branches are visited; the answer is the same."""
-    best_i = -1
-    best_d = max_d2
-    found = -1
-    if hint >= 0 and hint_d2 < best_d:
-        found = hint
-        best_d = hint_d2
-    stack_node[0] = 0
-    stack_bound[0] = 0.0
-    sp = 1
-    while sp > 0:
-        sp -= 1
-        if stack_bound[sp] >= best_d:
-            continue
-        node = stack_node[sp]
-        while dim[node] >= 0:
-            dd = dim[node]
-            diff = (q0 if dd == 0 else (q1 if dd == 1 else q2)) - split[node]
-            if diff < 0.0:
-                near, far = left[node], right[node]
-            else:
-                near, far = right[node], left[node]
-            if diff * diff < best_d:
-                stack_node[sp] = far
-                stack_bound[sp] = diff * diff
-                sp += 1
-            node = near
-        for p in range(start[node], end[node]):
-            d0 = pts[p, 0] - q0
-            d1 = pts[p, 1] - q1
-            d2 = pts[p, 2] - q2
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if d < best_d:
-                best_d = d
-                best_i = p
-    if best_i >= 0:
-        return perm[best_i], best_d
-    if found >= 0:
-        return found, best_d
+    bound = max_d2
+    if hint >= 0 and hint_d2 < bound:
+        bound = hint_d2
+    # the single-match descent never writes its output arrays: the stacks stand in for them
+    cnt, p, d = _nearest_descent(q0, q1, q2, 1, bound, pts, start, end, dim, split, left, right, stack_node,
+                                 stack_bound, stack_node, stack_bound)
+    if cnt > 0:
+        return perm[p], d
+    if bound < max_d2:  # the hint itself is the nearest
+        return hint, hint_d2
     return -1, np.inf
 
 
 @njit(cache=True, nogil=True, inline="always")
-def knn_one(q0, q1, q2, k, pts, perm, start, end, dim, split, left, right, stack_node, stack_bound, out_i, out_d):
-    """The k nearest points, nearest first, into out_i / out_d (original indices); returns how many."""
-    cnt = 0
-    worst = np.inf
-    stack_node[0] = 0
-    stack_bound[0] = 0.0
-    sp = 1
-    while sp > 0:
-        sp -= 1
-        if stack_bound[sp] >= worst:
-            continue
-        node = stack_node[sp]
-        while dim[node] >= 0:
-            dd = dim[node]
-            diff = (q0 if dd == 0 else (q1 if dd == 1 else q2)) - split[node]
-            if diff < 0.0:
-                near, far = left[node], right[node]
-            else:
-                near, far = right[node], left[node]
-            if diff * diff < worst:
-                stack_node[sp] = far
-                stack_bound[sp] = diff * diff
-                sp += 1
-            node = near
-        for p in range(start[node], end[node]):
-            d0 = pts[p, 0] - q0
-            d1 = pts[p, 1] - q1
-            d2 = pts[p, 2] - q2
-            d = d0 * d0 + d1 * d1 + d2 * d2
-            if cnt < k or d < worst:
-                pos = cnt if cnt < k else k - 1
-                while pos > 0 and out_d[pos - 1] > d:
-                    out_d[pos] = out_d[pos - 1]
-                    out_i[pos] = out_i[pos - 1]
-                    pos -= 1
-                out_d[pos] = d
-                out_i[pos] = p
-                if cnt < k:
-                    cnt += 1
-                if cnt == k:
-                    worst = out_d[k - 1]
+def knn_one(q0, q1, q2, k, pts, perm, start, end, dim, split, left, right, stack_node, stack_bound, out_i, out_d,
+            bound=np.inf):
+    """The k nearest points, nearest first, into out_i / out_d (original indices); returns how many.
+    ``bound``: a squared distance within which at least k points are known to lie (prunes earlier)."""
+    cnt = descend_k(q0, q1, q2, k, bound, pts, start, end, dim, split, left, right, stack_node, stack_bound,
+                    out_i, out_d)[0]
     for a in range(cnt):
         out_i[a] = perm[out_i[a]]
     return cnt

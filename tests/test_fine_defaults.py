@@ -1,0 +1,65 @@
+"""Fine registration's derived defaults and final statistics on the real LiDAR pair: FGICP's neighbourhood
+is small_gicp's (on the same voxels it lands on small_gicp's GICP pose), and the statistics reported
+without a last search agree with a fresh search at the returned pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import small_gicp
+
+from mapfuse import transforms as tf
+from mapfuse.registration import FineConfig, PreparedCloud, register
+from mapfuse.registration.factors import FactorSettings, make_factor
+from mapfuse.registration.fine import neighbours_for
+
+VOXEL, MAX_DIST = 0.25, 1.0
+
+
+@pytest.fixture(scope="module")
+def pair(lidar_pair):
+    src, tgt, T_gt = lidar_pair
+    init = tf.make_transform(tf.so3_exp(np.radians(5.0) * np.array([0.6, 0.8, 0.0])),
+                             [3 * VOXEL, -2 * VOXEL, 2 * VOXEL]) @ T_gt
+    return src.points, tgt.points, init
+
+
+def test_neighbourhood_follows_the_method_unless_set():
+    assert neighbours_for(FineConfig(method="fgicp")) == 10
+    assert neighbours_for(FineConfig(method="gicp")) == 20
+    assert neighbours_for(FineConfig(method="plane2plane")) == 20
+    assert neighbours_for(FineConfig(method="fgicp", k_neighbors=20)) == 20
+
+
+def test_fgicp_on_small_gicps_voxels_gives_small_gicps_gicp_pose(pair):
+    src, tgt, init = pair
+    ref = small_gicp.align(tgt, src, init, registration_type="GICP", downsampling_resolution=VOXEL,
+                           max_correspondence_distance=MAX_DIST, num_threads=2)
+    sd = np.asarray(small_gicp.voxelgrid_sampling(src, VOXEL, 2).points())[:, :3]
+    td = np.asarray(small_gicp.voxelgrid_sampling(tgt, VOXEL, 2).points())[:, :3]
+    res = register(sd, td, "fgicp", init=init, voxel_size=0.0, max_correspondence_distance=MAX_DIST)
+    e = tf.transform_errors(res.T_target_source, ref.T_target_source)
+    assert res.converged
+    assert e["rotation_error_deg"] < 0.01 and e["translation_error"] < 1e-3
+    # with k = 20 (the old default) the same voxels give another pose: the neighbourhood is what differed
+    other = register(sd, td, "fgicp", init=init, voxel_size=0.0, max_correspondence_distance=MAX_DIST, k_neighbors=20)
+    assert tf.transform_errors(other.T_target_source, ref.T_target_source)["rotation_error_deg"] > 0.1
+
+
+@pytest.mark.parametrize("method", ["gicp", "fgicp"])
+def test_statistics_without_a_last_search_match_a_fresh_search(pair, method):
+    src, tgt, init = pair
+    res = register(src, tgt, method, init=init, voxel_size=VOXEL, max_correspondence_distance=MAX_DIST)
+    assert res.converged
+    k = neighbours_for(FineConfig(method=method))
+    ps = PreparedCloud.prepare(src, VOXEL, k_neighbors=k)
+    pt = PreparedCloud.prepare(tgt, VOXEL, k_neighbors=k)
+    factor = make_factor(method, ps, pt, FactorSettings(max_distance=MAX_DIST))
+    T_c = tf.translation_matrix(-pt.offset) @ res.T_target_source @ tf.translation_matrix(ps.offset)
+    H, chi2, rows = factor.information(T_c)  # a fresh search at the returned pose
+    m = int(factor.valid.sum())
+    assert abs(res.num_correspondences - m) <= 0.002 * m
+    # the last search was one step (below tolerance) before the returned pose
+    assert res.inlier_rmse == pytest.approx(float(np.sqrt(factor.d2[factor.valid].mean())), rel=5e-3)
+    cov = np.linalg.inv(H) * chi2 / (rows - 6)
+    np.testing.assert_allclose(np.sqrt(np.diag(res.covariance[:3, :3])), np.sqrt(np.diag(cov[:3, :3])), rtol=0.01)
