@@ -12,6 +12,7 @@ import numpy as np
 from numba import njit
 
 from mapfuse.errors import InputError
+from mapfuse.geometry.compiled import point_mean
 
 MAX_VOXEL_COORD = 1 << 20  # the 21-bit range of small_gicp's voxel coordinates, kept for the same limit
 
@@ -73,7 +74,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     points = np.ascontiguousarray(points, dtype=np.float64)
     if voxel <= 0:
         return points
-    offset = points.mean(axis=0)
+    offset = point_mean(points)
     span = centred_span(points, offset)
     if span / voxel >= MAX_VOXEL_COORD - 1:
         raise InputError(f"voxel size {voxel} too small for a cloud spanning {span:.1f} units")

@@ -19,6 +19,7 @@ import numpy as np
 from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import DegenerateGeometryError, InputError, RegistrationError
+from mapfuse.geometry.compiled import point_bounds
 from mapfuse.geometry.neighbors import mean_spacing
 from mapfuse.geometry.voxel import AUTO_VOXEL_MAX_POINTS, auto_voxel, voxel_downsample  # noqa: F401 (public here since v1)
 from mapfuse.registration.anderson import AndersonAccelerator
@@ -244,7 +245,8 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     centroid = tf.apply(T_w, src_l.offset[None])[0]
     cov = covariance_about(cov_c, tgt_l.offset, centroid)
     q = tf.apply(T_c, src_l.points)
-    length = max(np.linalg.norm(tgt_l.points.max(0) - tgt_l.points.min(0)) / 2.0, 1e-12)
+    lo, hi = point_bounds(tgt_l.points)
+    length = max(np.linalg.norm(hi - lo) / 2.0, 1e-12)
     eigvals, free = _constraint_analysis(q[ok], tgt_l.normals[factor.idx[ok]], length, cfg.degeneracy_ratio,
                                          with_scale=factor.dof == 7)
     if free:

@@ -12,6 +12,7 @@ import numpy as np
 
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import InputError
+from mapfuse.geometry.compiled import point_mean
 from mapfuse.geometry.neighbors import local_covariances, orient_normals
 from mapfuse.registration.downsample import voxel_downsample
 from mapfuse.registration import compiled as ck
@@ -32,7 +33,7 @@ class PreparedCloud:
             raise InputError(f"a prepared cloud needs N x 3 points, got shape {pts.shape}")
         if not np.all(np.isfinite(pts)):
             raise InputError("cloud contains NaN/inf points; drop them first")
-        self.offset = pts.mean(axis=0)
+        self.offset = point_mean(pts)
         self.points = np.ascontiguousarray(pts - self.offset)
         self.k_neighbors = int(k_neighbors)
         self.normal_radius = normal_radius
