@@ -99,24 +99,10 @@ def _check_cloud(name: str, pts: np.ndarray) -> None:
         raise InputError(f"{name} cloud has {len(pts)} points; registration needs at least 3")
 
 
-def _settled(prev, drot: float, dtrans: float, rot_tol: float, trans_tol: float) -> bool:
-    """True when the steps contract so fast that all the steps still to come add up to less than the
-    tolerance: with a contraction ratio r = step / previous step below 1/2 they sum to at most
-    step r / (1 - r) (a geometric series), in rotation and in translation."""
-    if prev is None:
-        return False
-    for step, last, tol in ((drot, prev[0], rot_tol), (dtrans, prev[1], trans_tol)):
-        r = step / last if last > 0 else 1.0
-        if r >= 0.5 or step * r / (1.0 - r) >= tol:
-            return False
-    return True
-
-
 def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, trans_tol: float, scale0: float, lvl_dist: float):
     """Steps from T until the increment is below tolerance; returns (T, iterations, converged)."""
     need = max(cfg.min_correspondences, factor.dof)
     accel = AndersonAccelerator(cfg.anderson_memory) if factor.name == "p2p" and cfg.anderson_memory > 0 else None
-    prev = None
     for it in range(1, cfg.max_iterations + 1):
         T_new = factor.step(T)
         m = int(factor.valid.sum())
@@ -131,9 +117,6 @@ def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, trans_tol: float, s
         drot, dtrans = _delta(T_new, T)
         if drot < cfg.rotation_tolerance_rad and dtrans < trans_tol:
             return T_new, it, True
-        if accel is None and _settled(prev, drot, dtrans, cfg.rotation_tolerance_rad, trans_tol):
-            return T_new, it, True
-        prev = (drot, dtrans)
         if accel is not None:
             # the truncated cost at T (from the search the step just made) accepts or rejects the last jump
             energy = float(np.minimum(factor.d2, lvl_dist ** 2).mean())
