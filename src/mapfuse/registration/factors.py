@@ -38,6 +38,15 @@ def rotation_of(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + A * K + B * (K @ K)
 
 
+def euler_zyx_of(R: np.ndarray) -> np.ndarray:
+    """(ax, ay, az) with R = Rz Ry Rx in closed form (atan2 of R's entries: scipy's Rotation conversion
+    took 116 us, twice per FGICP step); near gimbal lock, where the split of ax / az is arbitrary, scipy's."""
+    cy = np.hypot(R[2, 1], R[2, 2])
+    if cy < 1e-9:
+        return tf.matrix_to_euler_zyx(R)
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], cy), np.arctan2(R[1, 0], R[0, 0])])
+
+
 @dataclass(frozen=True)
 class FactorSettings:
     """What every factor needs beyond the clouds (distances in the target's units)."""
@@ -183,11 +192,11 @@ class FGICPFactor(Factor):
         return _EMPTY2, _EMPTY2, self.source.fgicp_covariances(eps), self.target.fgicp_covariances(eps)
 
     def _dR(self, T):
-        Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*tf.matrix_to_euler_zyx(T[:3, :3]))
+        Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*euler_zyx_of(T[:3, :3]))
         return np.ascontiguousarray(np.stack([Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx]))
 
     def retract(self, T: np.ndarray, dx: np.ndarray) -> np.ndarray:
-        x = np.concatenate([T[:3, 3], tf.matrix_to_euler_zyx(T[:3, :3])]) + dx
+        x = np.concatenate([T[:3, 3], euler_zyx_of(T[:3, :3])]) + dx
         return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
 
     def information(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, float, int]:
