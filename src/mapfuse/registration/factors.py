@@ -24,6 +24,29 @@ _EMPTY3 = np.zeros((0, 3, 3))
 _NO_DR = np.zeros((3, 3, 3))
 
 
+def rotation_of(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' rotation matrix of a rotation vector: I + A [w]x + B [w]x^2 with A = sin t / t and
+    B = (1 - cos t) / t^2 (series below 1e-4 rad); scipy's Rotation took ~20x longer per step."""
+    w0, w1, w2 = float(w[0]), float(w[1]), float(w[2])
+    t2 = w0 * w0 + w1 * w1 + w2 * w2
+    if t2 < 1e-8:
+        A, B = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        t = np.sqrt(t2)
+        A, B = np.sin(t) / t, (1.0 - np.cos(t)) / t2
+    K = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    return np.eye(3) + A * K + B * (K @ K)
+
+
+def euler_zyx_of(R: np.ndarray) -> np.ndarray:
+    """(ax, ay, az) with R = Rz Ry Rx in closed form (atan2 of R's entries: scipy's Rotation conversion
+    took 116 us, twice per FGICP step); near gimbal lock, where the split of ax / az is arbitrary, scipy's."""
+    cy = np.hypot(R[2, 1], R[2, 2])
+    if cy < 1e-9:
+        return tf.matrix_to_euler_zyx(R)
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], cy), np.arctan2(R[1, 0], R[0, 0])])
+
+
 @dataclass(frozen=True)
 class FactorSettings:
     """What every factor needs beyond the clouds (distances in the target's units)."""
@@ -104,7 +127,7 @@ class Factor:
 
     def retract(self, T: np.ndarray, dx: np.ndarray) -> np.ndarray:
         s = np.exp(dx[6]) if len(dx) > 6 else 1.0
-        return tf.make_transform(tf.so3_exp(dx[:3]), dx[3:6], scale=s) @ T
+        return tf.make_transform(rotation_of(dx[:3]), dx[3:6], scale=s) @ T
 
     def step(self, T: np.ndarray) -> np.ndarray:
         """One Gauss-Newton step from T (correspondences searched at T)."""
@@ -169,11 +192,11 @@ class FGICPFactor(Factor):
         return _EMPTY2, _EMPTY2, self.source.fgicp_covariances(eps), self.target.fgicp_covariances(eps)
 
     def _dR(self, T):
-        Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*tf.matrix_to_euler_zyx(T[:3, :3]))
+        Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*euler_zyx_of(T[:3, :3]))
         return np.ascontiguousarray(np.stack([Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx]))
 
     def retract(self, T: np.ndarray, dx: np.ndarray) -> np.ndarray:
-        x = np.concatenate([T[:3, 3], tf.matrix_to_euler_zyx(T[:3, :3])]) + dx
+        x = np.concatenate([T[:3, 3], euler_zyx_of(T[:3, :3])]) + dx
         return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
 
     def information(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, float, int]:

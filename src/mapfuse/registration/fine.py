@@ -19,6 +19,7 @@ import numpy as np
 from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import DegenerateGeometryError, InputError, RegistrationError
+from mapfuse.geometry.compiled import point_bounds
 from mapfuse.geometry.neighbors import mean_spacing
 from mapfuse.geometry.voxel import AUTO_VOXEL_MAX_POINTS, auto_voxel, voxel_downsample  # noqa: F401 (public here since v1)
 from mapfuse.registration.anderson import AndersonAccelerator
@@ -31,6 +32,17 @@ from mapfuse.registration.result import RegistrationResult, covariance_about
 log = logging.getLogger(__name__)
 
 METHODS = tuple(FACTORS)
+# FGICP's plane covariances are small_gicp's; k = 10 is its neighbourhood for them (on the same voxels
+# mapfuse FGICP then gives small_gicp's GICP pose); the others keep 20 (BENCHMARKS.md, issue 10)
+DEFAULT_NEIGHBOURS = {"fgicp": 10}
+DEFAULT_NEIGHBOURS_OTHER = 20
+
+
+def neighbours_for(cfg: FineConfig) -> int:
+    """k of the normals / covariances: the configured one, else the method's default."""
+    if cfg.k_neighbors is not None:
+        return cfg.k_neighbors
+    return DEFAULT_NEIGHBOURS.get(cfg.method, DEFAULT_NEIGHBOURS_OTHER)
 
 
 def _delta(T_new, T_old) -> tuple[float, float]:
@@ -125,6 +137,8 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     cfg = replace(config or FineConfig(), **overrides)
     if method is not None:
         cfg = replace(cfg, method=method)
+    if cfg.k_neighbors is None:
+        cfg = replace(cfg, k_neighbors=neighbours_for(cfg))
     kernel = cfg.kernel or "none"
     pyramid_levels = cfg.pyramid_levels or 1
     t0 = time.perf_counter()
@@ -197,8 +211,9 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         T_w = tf.translation_matrix(tgt_l.offset) @ T_c @ tf.translation_matrix(-src_l.offset)
     reason = "increment below tolerance" if converged else "max iterations reached"
 
-    # final statistics on the finest level, in its centred frame
-    H, chi2, nres = factor.information(T_c)  # searches the correspondences at the final pose
+    # final statistics on the finest level, in its centred frame; once converged the last search's
+    # correspondences (one step below tolerance away) are kept instead of searching again
+    H, chi2, nres = factor.information(T_c, search=not converged)
     m = int(factor.valid.sum())
     if m < max(cfg.min_correspondences, factor.dof):
         raise RegistrationError(f"only {m} correspondences remain after convergence; the result is not supported by data")
@@ -213,7 +228,8 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     centroid = tf.apply(T_w, src_l.offset[None])[0]
     cov = covariance_about(cov_c, tgt_l.offset, centroid)
     q = tf.apply(T_c, src_l.points)
-    length = max(np.linalg.norm(tgt_l.points.max(0) - tgt_l.points.min(0)) / 2.0, 1e-12)
+    lo, hi = point_bounds(tgt_l.points)
+    length = max(np.linalg.norm(hi - lo) / 2.0, 1e-12)
     eigvals, free = _constraint_analysis(q[ok], tgt_l.normals[factor.idx[ok]], length, cfg.degeneracy_ratio,
                                          with_scale=factor.dof == 7)
     if free:
