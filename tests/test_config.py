@@ -86,6 +86,9 @@ def test_pipeline_keeps_what_the_user_set_and_reports_what_it_derived(bunny_pair
     left = register_coarse_to_fine(src.points, tgt.points, with_scale=False, fine_config=FineConfig(method="p2plane"))
     assert left.derived["fine.pyramid_levels"] == 3 and left.derived["fine.kernel"] == "cauchy"
     assert left.derived["fine.voxel_size"] == pytest.approx(left.global_result.voxel_size_target / 2)
+    assert left.derived["fine.k_neighbors"] == 20  # the method's own k (FGICP takes 10), not the user's
+    assert "fine.k_neighbors" not in register_coarse_to_fine(
+        src.points, tgt.points, with_scale=False, fine_config=FineConfig(method="p2plane", k_neighbors=15)).derived
     assert "derived" in json.loads(json.dumps(left.to_dict()))
 
 
