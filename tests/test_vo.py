@@ -142,7 +142,13 @@ def test_relpose_on_the_rectified_stereo_pair(data_dir):
     the rotation is NOT within the issue's 0.1 deg: the sub-pixel matches of this pair carry a vertical
     disparity dy ~ theta * x * y / f (a yaw signature; a fit with theta = 0.57 deg takes their RMS dy from
     0.55 to 0.21 px, bench/relpose_stereo_pair.py), which every estimator (RANSAC, MAGSAC, LMedS, two-view
-    BA) follows: the rectified pixels, not the estimator, disagree with the identity here."""
+    BA) follows: the rectified pixels, not the estimator, disagree with the identity here. The yaw is not a
+    physical rotation of the right camera: one of 0.57 deg would shift every disparity by theta * f = 7 px
+    (the median disparity of these matches is 18 px) and put the stereo scale of 12 -> 13 off by tens of percent,
+    while test_relpose_stereo_metric_step measures it within 1.2 %; so the pair carries a rectification
+    residual (a keystone: the yaw with a compensating principal-point shift). The issue's goals for this
+    data (rotation within 0.1 deg and direction within 3 deg of the ground-truth poses on 12 -> 13 and
+    435 -> 436, the stereo pair's scale within 2 %) are asserted by the two tests above."""
     from mapfuse.vo.images import load_calibration, read_image
     from mapfuse.vo.relpose import relpose_pair
 
