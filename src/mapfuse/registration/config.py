@@ -108,8 +108,8 @@ class FineConfig:
     with_scale: Bool = False
     max_correspondence_distance: Optional[Pos] = None  # None: 4 x voxel (or resolution)
     max_iterations: Int = Field(50, ge=1)
-    rotation_tolerance_rad: Pos = 1e-4
-    translation_tolerance: Optional[Pos] = None  # None: 1e-3 x voxel (or resolution)
+    rotation_tolerance_rad: Optional[Pos] = None  # None: 1e-3 (p2p 1e-4: its fixed-point steps crawl)
+    translation_tolerance: Optional[Pos] = None  # None: 1e-2 x voxel (or resolution); p2p 1e-3 x
     kernel: Optional[Kernel] = None  # None: "none" alone, "cauchy" in the coarse-to-fine pipeline
     kernel_scale: Optional[Pos] = None  # None: voxel size
     voxel_size: Optional[NonNeg] = None  # None: derived (extent / 100 for large clouds); 0: no downsampling

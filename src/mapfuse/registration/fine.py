@@ -36,6 +36,18 @@ METHODS = tuple(FACTORS)
 # mapfuse FGICP then gives small_gicp's GICP pose); the others keep 20 (BENCHMARKS.md, issue 10)
 DEFAULT_NEIGHBOURS = {"fgicp": 10}
 DEFAULT_NEIGHBOURS_OTHER = 20
+# the derived stops (rad, voxels): 0.057 deg / a hundredth of a voxel move the Gauss-Newton methods'
+# poses <= 0.02 deg from the tighter stop's, below what any reference resolves (small_gicp stops at
+# 0.1 deg / 1 mm, half a bunny voxel), one linearisation fewer (BENCHMARKS.md, issue 10); p2p's
+# fixed-point steps shrink slowly, so a loose stop ends it short of the minimum: it keeps 1e-4 / 1e-3
+STOP_TOLERANCES = {"p2p": (1e-4, 1e-3)}
+STOP_TOLERANCES_OTHER = (1e-3, 1e-2)
+
+
+def stop_tolerances(cfg: FineConfig, resolution: float) -> tuple[float, float]:
+    """(rotation [rad], translation) increments below which the iteration stops: configured, else derived."""
+    rot, trans = STOP_TOLERANCES.get(cfg.method, STOP_TOLERANCES_OTHER)
+    return (cfg.rotation_tolerance_rad or rot), (cfg.translation_tolerance or trans * resolution)
 
 
 def neighbours_for(cfg: FineConfig) -> int:
@@ -99,7 +111,8 @@ def _check_cloud(name: str, pts: np.ndarray) -> None:
         raise InputError(f"{name} cloud has {len(pts)} points; registration needs at least 3")
 
 
-def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, trans_tol: float, scale0: float, lvl_dist: float):
+def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, rot_tol: float, trans_tol: float, scale0: float,
+             lvl_dist: float):
     """Steps from T until the increment is below tolerance; returns (T, iterations, converged)."""
     need = max(cfg.min_correspondences, factor.dof)
     accel = AndersonAccelerator(cfg.anderson_memory) if factor.name == "p2p" and cfg.anderson_memory > 0 else None
@@ -115,7 +128,7 @@ def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, trans_tol: float, s
         if factor.dof == 7 and not 1e-6 < tf.sim3_decompose(T_new)[0] / scale0 < 1e6:
             raise RegistrationError("the scale estimate diverged (the clouds barely overlap?)")
         drot, dtrans = _delta(T_new, T)
-        if drot < cfg.rotation_tolerance_rad and dtrans < trans_tol:
+        if drot < rot_tol and dtrans < trans_tol:
             return T_new, it, True
         if accel is not None:
             # the truncated cost at T (from the search the step just made) accepts or rejects the last jump
@@ -185,7 +198,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     src_base, tgt_base = run_pair(make_source, make_target, cfg.num_threads if both_raw else 1)
     # centred frames: T_c = Tr(-o_t) T Tr(o_s), the same offsets at every level (levels are re-centred)
     T_w = init.copy()
-    trans_tol = cfg.translation_tolerance or 1e-3 * resolution
+    rot_tol, trans_tol = stop_tolerances(cfg, resolution)
     scale0 = tf.sim3_decompose(init)[0]
     total_iters = 0
     converged = False
@@ -206,7 +219,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
                                   num_threads=cfg.num_threads)
         factor = make_factor(cfg.method, src_l, tgt_l, settings)
         T_c = tf.translation_matrix(-tgt_l.offset) @ T_w @ tf.translation_matrix(src_l.offset)
-        T_c, iters, converged = _iterate(factor, T_c, cfg, trans_tol, scale0, lvl_dist)
+        T_c, iters, converged = _iterate(factor, T_c, cfg, rot_tol, trans_tol, scale0, lvl_dist)
         total_iters += iters
         T_w = tf.translation_matrix(tgt_l.offset) @ T_c @ tf.translation_matrix(-src_l.offset)
     reason = "increment below tolerance" if converged else "max iterations reached"
