@@ -11,7 +11,7 @@ import small_gicp
 from mapfuse import transforms as tf
 from mapfuse.registration import FineConfig, PreparedCloud, register
 from mapfuse.registration.factors import FactorSettings, make_factor
-from mapfuse.registration.fine import neighbours_for
+from mapfuse.registration.fine import neighbours_for, stop_tolerances
 
 VOXEL, MAX_DIST = 0.25, 1.0
 
@@ -63,3 +63,27 @@ def test_statistics_without_a_last_search_match_a_fresh_search(pair, method):
     assert res.inlier_rmse == pytest.approx(float(np.sqrt(factor.d2[factor.valid].mean())), rel=5e-3)
     cov = np.linalg.inv(H) * chi2 / (rows - 6)
     np.testing.assert_allclose(np.sqrt(np.diag(res.covariance[:3, :3])), np.sqrt(np.diag(cov[:3, :3])), rtol=0.01)
+
+
+def test_derived_stop_follows_the_method_unless_set():
+    assert stop_tolerances(FineConfig(method="gicp"), 0.25) == pytest.approx((1e-3, 2.5e-3))
+    assert stop_tolerances(FineConfig(method="p2p"), 0.25) == pytest.approx((1e-4, 2.5e-4))
+    cfg = FineConfig(method="gicp", rotation_tolerance_rad=1e-5, translation_tolerance=1e-4)
+    assert stop_tolerances(cfg, 0.25) == (1e-5, 1e-4)
+
+
+@pytest.mark.parametrize("method", ["gicp", "plane2plane"])
+def test_derived_stop_lands_where_a_tight_stop_does(pair, lidar_pair, method):
+    # the looser derived stop saves a linearisation; the pose it returns must stay where a 100x tighter
+    # stop ends, far inside the LiDAR pair's two references' 0.23 deg / 19 mm disagreement
+    src, tgt, init = pair
+    loose = register(src, tgt, method, init=init, voxel_size=VOXEL, max_correspondence_distance=MAX_DIST)
+    tight = register(src, tgt, method, init=init, voxel_size=VOXEL, max_correspondence_distance=MAX_DIST,
+                     rotation_tolerance_rad=1e-5, translation_tolerance=1e-4 * VOXEL)
+    assert loose.converged and tight.converged
+    assert loose.iterations < tight.iterations
+    gap = tf.transform_errors(loose.T_target_source, tight.T_target_source)
+    assert gap["rotation_error_deg"] < 0.03 and gap["translation_error"] < 0.01 * VOXEL, gap
+    e_loose = tf.transform_errors(loose.T_target_source, lidar_pair[2])
+    e_tight = tf.transform_errors(tight.T_target_source, lidar_pair[2])
+    assert e_loose["rotation_error_deg"] < e_tight["rotation_error_deg"] + 0.02
