@@ -2,6 +2,7 @@
 
     PYTHONPATH=src python bench/global_modes.py [--repeats 3]      # this version
     PYTHONPATH=/path/to/other/src python bench/global_modes.py    # the same for another checkout
+    ... --rigid [--no-peer]     # only the rigid pairs without viewpoints (the KISS-Matcher comparison)
 
 top2 -> bun000 with both scanner positions (rigid, then unknown scale), bun045 -> bun000 and the LiDAR pair
 without them (rigid, unknown scale), and KISS-Matcher on the rigid pairs. One warm-up call first (numba
@@ -47,6 +48,8 @@ def timed(fn, repeats):
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--rigid", action="store_true", help="only the rigid pairs without viewpoints, and KISS-Matcher")
+    ap.add_argument("--no-peer", action="store_true", help="skip KISS-Matcher (A/B runs of two checkouts)")
     args = ap.parse_args()
     d = DATA / "stanford_bunny_scans/data"
     top2, bun045, bun000 = (read_cloud(d / n).points for n in ("top2.ply", "bun045.ply", "bun000.ply"))
@@ -61,14 +64,19 @@ def main() -> int:
               {"source_viewpoint": vp, "target_viewpoint": SCANNER}),
              ("bun045->bun000", tf.apply(P, bun045), bun000, {}),
              ("lidar", tf.apply(P_lidar, l_src), l_tgt, {})]
+    if args.rigid:
+        cases = cases[1:]
     for name, src, tgt, kw in cases:
         rigid = None
-        for with_scale in (False, True):
+        for with_scale in ((False,) if args.rigid else (False, True)):
             wall, cpu, g = timed(lambda: register_global(src, tgt, with_scale=with_scale, **kw), args.repeats)
             rigid = rigid or wall
             print(f"{name}, {'unknown scale' if with_scale else 'rigid'}: {wall:.2f} s (cpu {cpu:.2f} s), "
                   f"trusted {g.trustworthy}" + (f", {wall / rigid:.2f}x rigid" if with_scale else ""))
-        if not kw:
+            if args.rigid:
+                # the found pose itself, to compare two checkouts' answers
+                print("  T_target_source rows " + " ".join(f"{v:.5f}" for v in g.T_target_source[:3].ravel()))
+        if not kw and not args.no_peer:
             gvoxel = float(np.sqrt(np.mean(np.sum((tgt - tgt.mean(0)) ** 2, axis=1)))) / 30.0
             km = peers.kiss_matcher_global(gvoxel)
             km(src, tgt)  # warm-up

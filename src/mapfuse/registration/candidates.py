@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -42,41 +43,52 @@ def greedy_cliques(adjacency: np.ndarray, seeds: int = 5) -> list[np.ndarray]:
     """Greedy cliques grown from the ``seeds`` highest-degree nodes, largest first.
 
     Each step adds the candidate with the highest degree and intersects the candidate set with its
-    neighbours: O(K) per step, O(K x clique size) per seed.
+    neighbours: O(K) per step, O(K x clique size) per seed (compiled: the numpy version spent ~40 ms
+    per bunny call in a few thousand small array operations).
     """
     if len(adjacency) == 0:
         return []
+    adjacency = np.ascontiguousarray(adjacency, dtype=np.bool_)
     degree = adjacency.sum(axis=1).astype(np.int64)
-    out = []
-    for seed in np.argsort(-degree)[:seeds]:
-        cand = adjacency[seed].copy()
-        clique = [int(seed)]
-        score = np.where(cand, degree, -1)
-        while True:
-            nxt = int(np.argmax(score))
-            if score[nxt] < 0:
-                break
-            clique.append(nxt)
-            cand &= adjacency[nxt]
-            score = np.where(cand, degree, -1)
-        out.append(np.array(clique, dtype=np.int64))
+    out = [_grow_greedy(adjacency, degree, int(seed)) for seed in np.argsort(-degree)[:seeds]]
     out.sort(key=len, reverse=True)
     return out
 
 
-def _pairwise_distances(p: np.ndarray) -> np.ndarray:
-    """All pairwise distances through one matrix product (|a|^2 + |b|^2 - 2 a.b), on centred points."""
-    c = p - p.mean(axis=0)
-    sq = np.einsum("ij,ij->i", c, c)
-    d2 = sq[:, None] + sq[None, :] - 2.0 * (c @ c.T)
-    return np.sqrt(np.maximum(d2, 0.0))
+@numba.njit(cache=True, nogil=True)
+def _grow_greedy(adjacency: np.ndarray, degree: np.ndarray, seed: int) -> np.ndarray:
+    n = len(adjacency)
+    cand = adjacency[seed].copy()
+    clique = np.empty(n, np.int64)
+    clique[0] = seed
+    size = 1
+    while True:
+        nxt, best = -1, -1
+        for i in range(n):  # the first candidate of highest degree, as numpy's argmax picks it
+            if cand[i] and degree[i] > best:
+                nxt, best = i, degree[i]
+        if nxt < 0:
+            break
+        clique[size] = nxt
+        size += 1
+        for i in range(n):
+            cand[i] = cand[i] and adjacency[nxt, i]
+    return clique[:size].copy()
 
 
-def _consistency(ls: np.ndarray, lt: np.ndarray, scale_lo: float, scale_hi: float, eps: float) -> np.ndarray:
-    """Pairwise scale-consistency from the source and target distance matrices: |p_i - p_j| in the
-    target within [lo, hi] x the source distance (+- eps)."""
-    ok = (lt >= scale_lo * ls - eps) & (lt <= scale_hi * ls + eps)
-    np.fill_diagonal(ok, False)
+@numba.njit(cache=True, nogil=True)
+def _consistency(src: np.ndarray, tgt: np.ndarray, scale_lo: float, scale_hi: float, eps: float) -> np.ndarray:
+    """Pairwise scale-consistency of matches: |t_i - t_j| within [lo, hi] x |s_i - s_j| (+- eps). One
+    compiled pass instead of two distance matrices and their temporaries (~50 ms per bunny call)."""
+    n = len(src)
+    ok = np.zeros((n, n), np.bool_)
+    for i in range(n):
+        for j in range(i + 1, n):
+            ds = np.sqrt((src[i, 0] - src[j, 0]) ** 2 + (src[i, 1] - src[j, 1]) ** 2 + (src[i, 2] - src[j, 2]) ** 2)
+            dt = np.sqrt((tgt[i, 0] - tgt[j, 0]) ** 2 + (tgt[i, 1] - tgt[j, 1]) ** 2 + (tgt[i, 2] - tgt[j, 2]) ** 2)
+            if scale_lo * ds - eps <= dt <= scale_hi * ds + eps:
+                ok[i, j] = True
+                ok[j, i] = True
     return ok
 
 
@@ -99,14 +111,15 @@ def robust_similarity(src: np.ndarray, tgt: np.ndarray, scale_guess: float, scal
     if len(src) < 3:
         return []
     lo, hi = (scale_guess / scale_band, scale_guess * scale_band) if with_scale else (1.0, 1.0)
-    ls, lt = _pairwise_distances(src), _pairwise_distances(tgt)  # shared by every pass below
+    src_c = np.ascontiguousarray(src - src.mean(axis=0), float)
+    tgt_c = np.ascontiguousarray(tgt - tgt.mean(axis=0), float)
     out = []
-    for clique in greedy_cliques(_consistency(ls, lt, lo, hi, 2 * eps), seeds):
+    for clique in greedy_cliques(_consistency(src_c, tgt_c, lo, hi, 2 * eps), seeds):
         if len(clique) < 3:
             continue
         if with_scale:  # tighter second pass with the clique's own scale
             sc = tf.sim3_decompose(umeyama(src[clique], tgt[clique], with_scale=True))[0]
-            tight = greedy_cliques(_consistency(ls, lt, sc, sc, 2 * eps), 1)
+            tight = greedy_cliques(_consistency(src_c, tgt_c, sc, sc, 2 * eps), 1)
             if tight and len(tight[0]) >= max(3, 0.8 * len(clique)):
                 clique = tight[0]
         out.append(_fit_clique(src, tgt, clique, eps, with_scale))
