@@ -118,7 +118,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         raise InputError("a cloud has all its points at one location")
     prior = rt / rs if cfg.with_scale else 1.0
 
-    vt = cfg.voxel_size or default_voxel(tgt_c)
+    vt = cfg.voxel_size or rt / 30.0  # default_voxel(tgt_c), its RMS radius already at hand
     tgt_d, vt = _downsample_to(tgt_c, vt, cfg.max_points, cfg.seed)
     if len(tgt_d) < 20:
         raise InputError(f"target has {len(tgt_d)} points after voxel {vt:g}; too few for features")
