@@ -210,15 +210,25 @@ class FeatureNeighbours:
 
 
 def feature_neighbours(f_source: np.ndarray, f_target: np.ndarray, tree_target: cKDTree | None = None,
-                       num_threads: int = 2) -> FeatureNeighbours:
-    """Both queries (``num_threads``: query threads, 0: every core)."""
+                       num_threads: int = 2, back_for_nearest_only: bool = False) -> FeatureNeighbours:
+    """Both queries (``num_threads``: query threads, 0: every core).
+
+    ``back_for_nearest_only``: the back query only for the target features that are some source
+    feature's nearest (all the mutual filter reads; in 33 dimensions each query costs about as much as
+    a scan), the others' ``back`` is -1."""
     tree_t = tree_target if tree_target is not None else cKDTree(f_target)
     workers = resolve_threads(num_threads)
     d, idx = tree_t.query(f_source, k=min(2, len(f_target)), workers=workers)
     d, idx = np.reshape(d, (len(f_source), -1)), np.reshape(idx, (len(f_source), -1))
     if d.shape[1] == 1:
         d, idx = np.c_[d, np.full(len(d), np.inf)], np.c_[idx, idx]
-    _, back = cKDTree(f_source).query(f_target, k=1, workers=workers)
+    tree_s = cKDTree(f_source)
+    if back_for_nearest_only:
+        wanted = np.unique(idx[:, 0])
+        back = np.full(len(f_target), -1, np.int64)
+        back[wanted] = tree_s.query(f_target[wanted], k=1, workers=workers)[1]
+    else:
+        _, back = tree_s.query(f_target, k=1, workers=workers)
     return FeatureNeighbours(d, idx, back)
 
 

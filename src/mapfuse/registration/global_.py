@@ -178,7 +178,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
         else:
             # one pair of feature queries for every matcher of this hypothesis
-            nb = feature_neighbours(f_s, f_t, tree_t, cfg.num_threads)
+            nb = feature_neighbours(f_s, f_t, tree_t, cfg.num_threads, back_for_nearest_only=not oriented)
             si, ti = match_features(f_s, f_t, cfg.mutual_filter, cfg.ratio_test, cfg.max_correspondences,
                                     neighbours=nb)
             if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
