@@ -34,9 +34,9 @@ def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
         raise InputError(f"features need at least 5 points, got {n}")
     centred = points - points.mean(axis=0)
     normal_radius = normal_radius or radius / 2.0
-    tree = cKDTree(centred)
-    pairs = tree.query_pairs(max(radius, normal_radius), output_type="ndarray").astype(np.int64)
-    # one neighbour search for both jobs: the normals' neighbourhood lies inside the feature radius
+    # one neighbour search for both jobs: the normals' neighbourhood is usually inside the feature radius
+    search = max(radius, normal_radius) if normals is None else radius
+    pairs = cKDTree(centred).query_pairs(search, output_type="ndarray").astype(np.int64)
     start, nbr = _both_ways(n, pairs)
     threads = _threads(num_threads, len(pairs))
     if normals is None:
@@ -44,16 +44,15 @@ def fpfh(points: np.ndarray, radius: float, normal_radius: float | None = None,
         _split(threads, n, _covariance_rows, centred, start, nbr, normal_radius, covs)
         normals, _ = normals_from_covariances(covs)
     normals = np.ascontiguousarray(normals, float)
-    if radius < normal_radius:
-        pairs = tree.query_pairs(radius, output_type="ndarray").astype(np.int64)
-        start, nbr = _both_ways(n, pairs)
-    if len(pairs) == 0:
+    if len(pairs) == 0 or (search > radius and not np.any(
+            np.sum((centred[pairs[:, 0]] - centred[pairs[:, 1]]) ** 2, axis=1) <= radius * radius)):
         raise InputError(f"no neighbours within feature radius {radius:g}; the cloud is too sparse for it")
-    # the pairs now hold the feature neighbourhood exactly: no distance cut in the passes below
+    # pairs searched at the feature radius hold its neighbourhood exactly: no distance cut below then
+    cut = np.inf if search == radius else radius
     spfh = np.empty((n, 3 * BINS))
-    _split(threads, n, _spfh_rows, centred, normals, start, nbr, np.inf, bool(signed), spfh)
+    _split(threads, n, _spfh_rows, centred, normals, start, nbr, cut, bool(signed), spfh)
     feat = np.empty((n, 3 * BINS))
-    _split(threads, n, _fpfh_rows, centred, start, nbr, np.inf, spfh, feat)
+    _split(threads, n, _fpfh_rows, centred, start, nbr, cut, spfh, feat)
     return feat
 
 
