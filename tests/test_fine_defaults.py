@@ -68,6 +68,8 @@ def test_statistics_without_a_last_search_match_a_fresh_search(pair, method):
 def test_derived_stop_follows_the_method_unless_set():
     assert stop_tolerances(FineConfig(method="gicp"), 0.25) == pytest.approx((1e-3, 2.5e-3))
     assert stop_tolerances(FineConfig(method="p2p"), 0.25) == pytest.approx((1e-4, 2.5e-4))
+    # a similarity keeps the tight stop whatever the method (its scale creeps after the pose has settled)
+    assert stop_tolerances(FineConfig(method="gicp", with_scale=True), 0.25) == pytest.approx((1e-4, 2.5e-4))
     cfg = FineConfig(method="gicp", rotation_tolerance_rad=1e-5, translation_tolerance=1e-4)
     assert stop_tolerances(cfg, 0.25) == (1e-5, 1e-4)
 

@@ -42,11 +42,15 @@ DEFAULT_NEIGHBOURS_OTHER = 20
 # fixed-point steps shrink slowly, so a loose stop ends it short of the minimum: it keeps 1e-4 / 1e-3
 STOP_TOLERANCES = {"p2p": (1e-4, 1e-3)}
 STOP_TOLERANCES_OTHER = (1e-3, 1e-2)
+# with scale, the pose steps get small while the scale still creeps, so the pipeline's scale probe
+# (refinements from 3 % above and below must agree within 1 %) needs the tight stop: the looser one left a
+# real urban tile's probes 2.1 % apart (tests/test_output_sets.py)
+STOP_TOLERANCES_SIM3 = (1e-4, 1e-3)
 
 
 def stop_tolerances(cfg: FineConfig, resolution: float) -> tuple[float, float]:
     """(rotation [rad], translation) increments below which the iteration stops: configured, else derived."""
-    rot, trans = STOP_TOLERANCES.get(cfg.method, STOP_TOLERANCES_OTHER)
+    rot, trans = STOP_TOLERANCES_SIM3 if cfg.with_scale else STOP_TOLERANCES.get(cfg.method, STOP_TOLERANCES_OTHER)
     return (cfg.rotation_tolerance_rad or rot), (cfg.translation_tolerance or trans * resolution)
 
 
