@@ -350,7 +350,7 @@ def test_point_hash_nearest_and_knn_match_a_kd_tree_within_one_cell(lidar_pair):
     h = PointHash(pts, cell, num_threads=2)
     tree = cKDTree(pts)
     rng = np.random.default_rng(0)
-    # more queries and points than one thread takes (chunk_pool.MIN_POINTS_PER_THREAD): both threads search
+    # more queries and points than one thread takes (registration.pool.MIN_POINTS_PER_THREAD): both threads search
     q = pts[rng.choice(len(pts), 6000, replace=False)] + rng.normal(0, 0.2, (6000, 3))
     idx, d2 = h.nearest(q, cell)
     d, i = tree.query(q, distance_upper_bound=cell)

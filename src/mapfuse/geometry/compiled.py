@@ -80,3 +80,20 @@ def point_bounds(points):
             if v > hi[d]:
                 hi[d] = v
     return lo, hi
+
+
+@njit(cache=True, inline="always")
+def inv3_symmetric(C, out):
+    """``out`` = C^-1 for a symmetric 3 x 3 C (closed form from the upper triangle)."""
+    a, b, c = C[0, 0], C[0, 1], C[0, 2]
+    d, e, f = C[1, 1], C[1, 2], C[2, 2]
+    A = d * f - e * e
+    B = c * e - b * f
+    Cc = b * e - c * d
+    det = a * A + b * B + c * Cc
+    out[0, 0] = A / det
+    out[0, 1] = out[1, 0] = B / det
+    out[0, 2] = out[2, 0] = Cc / det
+    out[1, 1] = (a * f - c * c) / det
+    out[1, 2] = out[2, 1] = (b * c - a * e) / det
+    out[2, 2] = (a * d - b * b) / det

@@ -19,23 +19,14 @@ from numba import njit
 
 from mapfuse import transforms as tf
 from mapfuse.errors import RegistrationError
-from mapfuse.mapping.chunk_pool import MIN_POINTS_PER_THREAD_FGICP, chunk_count, run_chunks
+from mapfuse.registration.pool import MIN_POINTS_PER_THREAD_FGICP, chunk_count, run_chunks
 from mapfuse.mapping.point_hash import PointHash, nearest_one
+from mapfuse.geometry.compiled import inv3_symmetric, point_bounds, point_mean
+from mapfuse.registration.factors import euler_jacobians, euler_retract
+from mapfuse.registration.fine import pose_step
 from mapfuse.registration.result import RegistrationResult
 
 LINEARIZE, INFORMATION, BOTH = 0, 1, 2
-
-
-@njit(cache=True, inline="always")
-def _inv3(C, M):
-    a, b, c, d, e, f = C[0, 0], C[0, 1], C[0, 2], C[1, 1], C[1, 2], C[2, 2]
-    A, B, Cc = d * f - e * e, c * e - b * f, b * e - c * d
-    det = a * A + b * B + c * Cc
-    inv = 1.0 / det
-    M[0, 0], M[0, 1], M[0, 2] = A * inv, B * inv, Cc * inv
-    M[1, 1], M[1, 2] = (a * f - c * c) * inv, (b * c - a * e) * inv
-    M[2, 2] = (a * d - b * b) * inv
-    M[1, 0], M[2, 0], M[2, 1] = M[0, 1], M[0, 2], M[1, 2]
 
 
 @njit(cache=True, nogil=True)
@@ -76,7 +67,7 @@ def _search_accumulate(c, chunks, mode, T, src, src_n, max_d2, eps, dR, pts, tn,
             for k in range(a, 3):
                 C[a, k] = (2.0 if a == k else 0.0) - w * (tn[j, a] * tn[j, k] + m[a] * m[k])
                 C[k, a] = C[a, k]
-        _inv3(C, M)
+        inv3_symmetric(C, M)
         for a in range(3):
             r[a] = pts[j, a] - q[a]
         e = 0.0
@@ -124,21 +115,6 @@ def _accumulate(J, M, r, MJ, H, b):
         for l in range(k, 6):
             H[k, l] += J[0, k] * MJ[0, l] + J[1, k] * MJ[1, l] + J[2, k] * MJ[2, l]
 
-@njit(cache=True, nogil=True)
-def _mean_and_bounds(pts):
-    """(mean, min, max) of (n, 3) points in one pass (numpy's axis-0 min / max stride slowly)."""
-    mean, lo, hi = np.zeros(3), np.full(3, np.inf), np.full(3, -np.inf)
-    for i in range(pts.shape[0]):
-        for a in range(3):
-            v = pts[i, a]
-            mean[a] += v
-            lo[a] = min(lo[a], v)
-            hi[a] = max(hi[a], v)
-    if pts.shape[0] == 0:
-        return mean, np.zeros(3), np.zeros(3)
-    return mean / pts.shape[0], lo, hi
-
-
 class HashedTarget:
     """The local map as FGICP reads it: a point hash, the unit normal of each sorted point, and the
     centre / half extent the constraint analysis measures rotation with."""
@@ -146,28 +122,12 @@ class HashedTarget:
     def __init__(self, hashed: PointHash, normals: np.ndarray):
         self.hash = hashed
         self.normals_sorted = np.ascontiguousarray(normals[hashed.order])
-        self.center, lo, hi = _mean_and_bounds(hashed.sorted_points)
+        self.center = point_mean(hashed.sorted_points) if len(hashed) else np.zeros(3)
+        lo, hi = point_bounds(hashed.sorted_points) if len(hashed) else (np.zeros(3), np.zeros(3))
         self.length = max(float(np.linalg.norm(hi - lo)) / 2.0, 1e-12)
 
     def __len__(self) -> int:
         return len(self.hash)
-
-
-def _euler_jacobians(R: np.ndarray) -> np.ndarray:
-    Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*tf.matrix_to_euler_zyx(R))
-    return np.ascontiguousarray(np.stack([Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx]))
-
-
-def _retract(T: np.ndarray, dx: np.ndarray) -> np.ndarray:
-    x = np.concatenate([T[:3, 3], tf.matrix_to_euler_zyx(T[:3, :3])]) + dx
-    return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
-
-
-def _delta(T_new: np.ndarray, T_old: np.ndarray) -> tuple[float, float]:
-    D = T_new @ tf.invert(T_old)
-    R = D[:3, :3]
-    sin2 = np.sqrt((R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2)
-    return float(np.arctan2(0.5 * sin2, 0.5 * (np.trace(R) - 1.0))), float(np.linalg.norm(D[:3, 3]))
 
 
 def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: HashedTarget, init: np.ndarray, *,
@@ -195,7 +155,7 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
         Hs, Hi, Hd = np.zeros((chunks, 6, 6)), np.zeros((chunks, 6, 6)), np.zeros((chunks, 6, 6))
         bs, es, ms = np.zeros((chunks, 6)), np.zeros(chunks), np.zeros(chunks, np.int64)
         run_chunks(chunks, _search_accumulate, mode, np.ascontiguousarray(T), P, N, max_d2, float(epsilon),
-                   _euler_jacobians(T[:3, :3]) if mode != INFORMATION else np.zeros((3, 3, 3)), arrays[0],
+                   euler_jacobians(T[:3, :3]) if mode != INFORMATION else np.zeros((3, 3, 3)), arrays[0],
                    target.normals_sorted, *arrays[1:], target.center, target.length, idx, d2, Hs, Hi, Hd, bs, es, ms)
         return (sym(Hs.sum(axis=0)), bs.sum(axis=0), float(es.sum()), int(ms.sum()), sym(Hi.sum(axis=0)),
                 sym(Hd.sum(axis=0)))
@@ -214,10 +174,10 @@ def register_hashed_fgicp(src: np.ndarray, src_normals: np.ndarray, target: Hash
             dx = -np.linalg.solve(H, b)
         except np.linalg.LinAlgError:
             dx = -np.linalg.lstsq(H, b, rcond=None)[0]
-        T_new = _retract(T, dx)
+        T_new = euler_retract(T, dx)
         if not np.all(np.isfinite(T_new)):
             raise RegistrationError("the solve produced a non-finite transform")
-        drot, dtrans = _delta(T_new, T)
+        drot, dtrans = pose_step(T_new, T)
         T = T_new
         if drot < rotation_tolerance_rad and dtrans < translation_tolerance:
             converged = True

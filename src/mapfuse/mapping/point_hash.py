@@ -15,7 +15,7 @@ from numba import njit
 
 from mapfuse.errors import InputError
 from mapfuse.geometry.compiled import neighbour_covariance_into
-from mapfuse.mapping.chunk_pool import MIN_POINTS_PER_THREAD_NORMALS, chunk_count, run_chunks
+from mapfuse.registration.pool import MIN_POINTS_PER_THREAD_NORMALS, chunk_count, run_chunks
 
 _OFF = 1 << 20  # cell indices within +-1e6 cells fit 21 bits per axis
 _EMPTY = -1

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mapfuse.geometry.compiled import neighbour_covariance_into
+from mapfuse.geometry.compiled import inv3_symmetric, neighbour_covariance_into
 from mapfuse.registration.kdtree import _STACK, knn_one, nearest_one
 from mapfuse.registration.pool import MIN_POINTS_PER_THREAD, resolve_threads, run_ranges  # noqa: F401
 
@@ -53,22 +53,6 @@ def _point_jacobian(q, J, dof):
             J[a, 3 + k] = 1.0 if a == k else 0.0
         if dof == 7:
             J[a, 6] = q[a]
-
-
-@njit(cache=True, inline="always")
-def _inv3(C, out):
-    a, b, c = C[0, 0], C[0, 1], C[0, 2]
-    d, e, f = C[1, 1], C[1, 2], C[2, 2]
-    A = d * f - e * e
-    B = c * e - b * f
-    Cc = b * e - c * d
-    det = a * A + b * B + c * Cc
-    out[0, 0] = A / det
-    out[0, 1] = out[1, 0] = B / det
-    out[0, 2] = out[2, 0] = Cc / det
-    out[1, 1] = (a * f - c * c) / det
-    out[1, 2] = out[2, 1] = (b * c - a * e) / det
-    out[2, 2] = (a * d - b * b) / det
 
 
 @njit(cache=True, inline="always")
@@ -250,7 +234,7 @@ def linearize_range(lo, hi, method, T, src, idx, valid, tgt, src_normals, tgt_no
                     for k in range(a, 3):
                         C[a, k] = Ct[a, k] + s2 * (RC[a, 0] * R[k, 0] + RC[a, 1] * R[k, 1] + RC[a, 2] * R[k, 2])
                         C[k, a] = C[a, k]
-                _inv3(C, M)
+                inv3_symmetric(C, M)
                 for a in range(3):
                     for k in range(3):
                         infos[i, a, k] = M[a, k]

@@ -47,6 +47,18 @@ def euler_zyx_of(R: np.ndarray) -> np.ndarray:
     return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arctan2(-R[2, 0], cy), np.arctan2(R[1, 0], R[0, 0])])
 
 
+def euler_jacobians(R: np.ndarray) -> np.ndarray:
+    """(3, 3, 3): dR / d(ax, ay, az) of R = Rz Ry Rx (FGICP's parameterisation x = [t, Euler zyx])."""
+    Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*euler_zyx_of(R))
+    return np.ascontiguousarray(np.stack([Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx]))
+
+
+def euler_retract(T: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """T moved by the step dx = [dt, d(ax, ay, az)] of FGICP's parameterisation."""
+    x = np.concatenate([T[:3, 3], euler_zyx_of(T[:3, :3])]) + dx
+    return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
+
+
 @dataclass(frozen=True)
 class FactorSettings:
     """What every factor needs beyond the clouds (distances in the target's units)."""
@@ -192,12 +204,10 @@ class FGICPFactor(Factor):
         return _EMPTY2, _EMPTY2, self.source.fgicp_covariances(eps), self.target.fgicp_covariances(eps)
 
     def _dR(self, T):
-        Rx, Ry, Rz, dRx, dRy, dRz = tf.axis_rotations(*euler_zyx_of(T[:3, :3]))
-        return np.ascontiguousarray(np.stack([Rz @ Ry @ dRx, Rz @ dRy @ Rx, dRz @ Ry @ Rx]))
+        return euler_jacobians(T[:3, :3])
 
     def retract(self, T: np.ndarray, dx: np.ndarray) -> np.ndarray:
-        x = np.concatenate([T[:3, 3], euler_zyx_of(T[:3, :3])]) + dx
-        return tf.make_transform(tf.euler_zyx_to_matrix(*x[3:]), x[:3])
+        return euler_retract(T, dx)
 
     def information(self, T: np.ndarray, search: bool = True) -> tuple[np.ndarray, float, int]:
         # the covariance is reported for the left perturbation, as for every other method

@@ -61,7 +61,7 @@ def neighbours_for(cfg: FineConfig) -> int:
     return DEFAULT_NEIGHBOURS.get(cfg.method, DEFAULT_NEIGHBOURS_OTHER)
 
 
-def _delta(T_new, T_old) -> tuple[float, float]:
+def pose_step(T_new, T_old) -> tuple[float, float]:
     """(rotation angle, translation length) of T_new T_old^-1; the angle from atan2 of the rotation's
     skew part and trace (precise for small angles, and cheaper than a rotation-vector conversion)."""
     D = T_new @ tf.invert(T_old)
@@ -131,7 +131,7 @@ def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, rot_tol: float, tra
             raise RegistrationError("the solve produced a non-finite transform")
         if factor.dof == 7 and not 1e-6 < tf.sim3_decompose(T_new)[0] / scale0 < 1e6:
             raise RegistrationError("the scale estimate diverged (the clouds barely overlap?)")
-        drot, dtrans = _delta(T_new, T)
+        drot, dtrans = pose_step(T_new, T)
         if drot < rot_tol and dtrans < trans_tol:
             return T_new, it, True
         if accel is not None:

@@ -1,17 +1,25 @@
-"""The thread pool the compiled kernels run on: one range of points per thread, GIL released.
+"""The thread pool the compiled kernels run on, GIL released: one range of points per thread
+(``run_ranges``), or chunks pulled from one counter (``run_chunks``).
 
 Why Python threads and not numba's ``prange``: its OpenMP pool spin-waits beside small_gicp's own
-OpenMP pool, which made a 2-thread run 3-4x slower than one thread on a busy 2-core machine; its
+OpenMP pool, which made a 2-thread run 3-4x slower than one thread on a busy 2-core machine (and a
+2-thread odometry 5x slower than one thread at load 6: 112 vs 22 ms per scan, bench/mapping3d.py); its
 workqueue pool aborts on concurrent calls. Idle pool threads sleep on a queue instead of spinning.
 """
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
 MIN_POINTS_PER_THREAD = 2048  # below this a thread costs more than it saves
+# run_chunks: below this many points per thread a thread costs more than it saves (a hand-over is ~50 us):
+# the nearest-point search takes ~0.1 us per point, the FGICP pass ~0.5, a k-NN normal ~1
+MIN_POINTS_PER_THREAD_FGICP = 1024
+MIN_POINTS_PER_THREAD_NORMALS = 512
+CHUNKS_PER_THREAD = 4
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _POOL_LOCK = threading.Lock()
@@ -60,3 +68,32 @@ def run_pair(first, second, num_threads: int) -> tuple:
     a = _PAIR.submit(first)
     b = second()
     return a.result(), b
+
+
+def chunk_count(num_threads: int, n: int, min_per_thread: int = MIN_POINTS_PER_THREAD) -> int:
+    """How many chunks ``n`` points split into for ``num_threads`` (0: all cores)."""
+    threads = max(1, min(resolve_threads(num_threads), n // min_per_thread))
+    return 1 if threads == 1 else threads * CHUNKS_PER_THREAD
+
+
+def run_chunks(chunks: int, fn, *args) -> None:
+    """``fn(c, chunks, *args)`` for every chunk c, on min(chunks, threads) threads, the caller one of them:
+    the threads pull the next chunk from one counter, so a worker the scheduler parks costs at most its
+    current chunk (the caller takes the rest)."""
+    threads = chunks // CHUNKS_PER_THREAD if chunks > 1 else 1
+    if threads <= 1:
+        for c in range(chunks):
+            fn(c, chunks, *args)
+        return
+    counter = itertools.count()  # next() on it is atomic under the GIL
+
+    def work():
+        for c in counter:
+            if c >= chunks:
+                return
+            fn(c, chunks, *args)
+
+    futures = [_pool(threads - 1).submit(work) for _ in range(threads - 1)]
+    work()
+    for f in futures:
+        f.result()
