@@ -68,6 +68,12 @@ def time_stats(times_s: np.ndarray) -> dict:
     return {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max())}
 
 
+def loop_counts(loops) -> dict:
+    """Loop candidates, accepted and rejected (metrics.json's "loops", 2D and 3D)."""
+    accepted = int(sum(c.accepted for c in loops))
+    return {"candidates": len(loops), "accepted": accepted, "rejected": len(loops) - accepted}
+
+
 def metrics_2d(result, log_) -> dict:
     odo = result.odometry
     loops = result.loops
@@ -77,8 +83,7 @@ def metrics_2d(result, log_) -> dict:
         "keyframes": int(len(odo.keyframes)),
         "time_per_scan": time_stats(odo.times_s),
         "time_s": result.timings_s,
-        "loops": {"candidates": len(loops), "accepted": int(sum(c.accepted for c in loops)),
-                  "rejected": int(sum(not c.accepted for c in loops))},
+        "loops": loop_counts(loops),
         "optimisation": opt.summary() if opt is not None else None,
         "events": {**odo.events, "corrupt_log_lines": len(log_.skipped_lines),
                    "stamp_backsteps": log_.stamp_backsteps},

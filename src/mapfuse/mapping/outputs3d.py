@@ -9,7 +9,7 @@ import numpy as np
 from mapfuse.io.clouds import write_cloud
 from mapfuse.io.trajectories import write_trajectory
 from mapfuse.mapping.mapper3d import Mapping3DResult, map_cloud_3d
-from mapfuse.mapping.outputs import _json, time_stats
+from mapfuse.mapping.outputs import _json, loop_counts, time_stats
 from mapfuse.mapping.posegraph import write_g2o
 from mapfuse.trajectory import Trajectory
 
@@ -21,8 +21,7 @@ def metrics_3d(result: Mapping3DResult) -> dict:
         "keyframes": int(len(odo.keyframes)),
         "time_per_scan": time_stats(odo.times_s),
         "time_s": result.timings_s,
-        "loops": {"candidates": len(loops), "accepted": int(sum(c.accepted for c in loops)),
-                  "rejected": int(sum(not c.accepted for c in loops)),
+        "loops": {**loop_counts(loops),
                   "by_scan_context": int(sum(c.source == "scan_context" for c in loops)),
                   "by_proximity": int(sum(c.source == "proximity" for c in loops))},
         "optimisation": opt.summary() if opt is not None else None,
