@@ -128,3 +128,17 @@ positive_float = ranged(float, 0.0, lo_open=True)
 nonnegative_float = ranged(float, 0.0)
 positive_int = ranged(int, 1)
 nonnegative_int = ranged(int, 0)
+
+
+def add_camera_inputs(rgbd, stereo) -> None:
+    """The RGB-D and stereo-pair options of the commands that read 3D frame sequences (`mapfuse map`,
+    `mapfuse localize`), on their argument groups ``rgbd`` and ``stereo`` (they may be the same)."""
+    rgbd.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
+    rgbd.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
+    stereo.add_argument("--left", help="stereo pairs: glob or folder of left images, in name order (then SCANS is "
+                        "not given)")
+    stereo.add_argument("--right", help="stereo pairs: glob or folder of right images (the same count)")
+    stereo.add_argument("--calib", help="stereo calibration: EuRoC cam0 sensor.yaml, KITTI/ORB-SLAM yaml or mapfuse "
+                        "calibration (a EuRoC folder: its cam0/sensor.yaml)")
+    stereo.add_argument("--calib-right", help="right camera sensor.yaml (EuRoC) when not beside the left one")
+

@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapfuse.cli.common import load_yaml, status, write_json
+from mapfuse.cli.common import add_camera_inputs, load_yaml, status, write_json
 from mapfuse.errors import InputError
 
 LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
@@ -43,12 +43,7 @@ def add_parser(sub) -> None:
     p.add_argument("--config", help="YAML: 2D, Odometry2DConfig keys; 3D, sections " + ", ".join(LOCALIZE_3D_SECTIONS))
     g = p.add_argument_group("3D scans and RGB-D frames")
     g.add_argument("--times", help="one stamp per scan (default as `mapfuse map`: times.txt, numeric names, index)")
-    g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
-    g.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
-    g.add_argument("--left", help="stereo pairs: glob or folder of left images (then SCANS is not given)")
-    g.add_argument("--right", help="stereo pairs: glob or folder of right images")
-    g.add_argument("--calib", help="stereo calibration (EuRoC cam0 sensor.yaml, KITTI/ORB-SLAM yaml, mapfuse's)")
-    g.add_argument("--calib-right", help="right camera sensor.yaml (EuRoC) when not beside the left one")
+    add_camera_inputs(g, g)
     g.add_argument("--ground-truth", help="reference trajectory in the map frame (TUM/KITTI/EuRoC): report ATE "
                    "without alignment, the localisation's own error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapfuse.cli.common import load_yaml, status
+from mapfuse.cli.common import add_camera_inputs, load_yaml, status
 from mapfuse.errors import InputError
 
 LOG_SUFFIXES = (".clf", ".log", ".carmen")
@@ -47,14 +47,8 @@ def add_parser(sub) -> None:
     g.add_argument("--method", choices=("fgicp", "gicp", "p2plane"), help="odometry registration (config: fgicp)")
     g.add_argument("--odometry-prior", help="a trajectory (TUM/KITTI/EuRoC) with one pose per scan whose increments "
                    "replace the constant-velocity prediction")
-    g.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="RGB-D camera")
-    g.add_argument("--depth-scale", type=float, help="depth units per metre (TUM 5000, millimetre PGM 1000)")
-    s = p.add_argument_group("stereo pairs (each through the `mapfuse stereo` front end; config section stereo3d)")
-    s.add_argument("--left", help="glob or folder of left images (name order)")
-    s.add_argument("--right", help="glob or folder of right images (the same count)")
-    s.add_argument("--calib", help="EuRoC cam0 sensor.yaml, KITTI/ORB-SLAM yaml or mapfuse calibration "
-                   "(a EuRoC folder: its cam0/sensor.yaml)")
-    s.add_argument("--calib-right", help="right camera sensor.yaml (EuRoC) when not beside the left one")
+    add_camera_inputs(g, p.add_argument_group("stereo pairs (each through the `mapfuse stereo` front end; config "
+                                              "section stereo3d)"))
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
     p.add_argument("--lod", action="store_true", help="also write OUTPUT/viewer: the map's octree and web page with "
                    "the optimised and odometry trajectories (`mapfuse view OUTPUT/viewer/lod`)")
