@@ -2,12 +2,19 @@
 
     python bench/engine.py [--repeats 7] [--threads 2] [--json bench/engine.json]
     python bench/engine.py --threads 1     # less sensitive to a busy machine; adds CPU-time medians
+    python bench/engine.py --grid-phases 16 [--seed 0]   # accuracy over voxel-grid phases, no timing
 
 Fine registration from 5 deg + 3 voxels off the reference on the real pairs: every mapfuse method vs
 small_gicp GICP (the GICP/FGICP goal: <= 1.0x) and Open3D's symmetric ICP (plane-to-plane: <= 1.0x),
 median of interleaved repeats after a warm-up, all libraries on the same thread count; the machine's
 load average is printed with the numbers (a shared machine inflates and scatters them).
 Also: one prepared target reused by many calls (what odometry and loop checks do) vs raw input.
+
+``--grid-phases N``: a single pose on a single voxel-grid phase is a noisy accuracy measure (which points
+share a voxel moves the pose by tenths of a degree on the LiDAR pair). Each pair is repeated N times with
+both clouds shifted by the same random vector uniform in [0, voxel)^3 (seeded), for every method and peer
+alike, the reference and the start pose conjugated by the shift (T' = Tr(d) T Tr(-d)); median and mean
+rotation / translation errors per method over the phases are what "equal accuracy" rests on.
 """
 
 from __future__ import annotations
@@ -112,12 +119,77 @@ def fine_rows(repeats: int, threads: int) -> list[dict]:
     return rows
 
 
+PHASE_METHODS = {
+    "mapfuse gicp": {"method": "gicp"},
+    "mapfuse gicp k=10": {"method": "gicp", "k_neighbors": 10},
+    "mapfuse gicp k=20": {"method": "gicp", "k_neighbors": 20},
+    "mapfuse fgicp": {"method": "fgicp"},
+    "mapfuse plane2plane": {"method": "plane2plane"},
+}
+
+
+def shifted(T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Tr(d) T Tr(-d): the same relative pose between clouds that both moved by d."""
+    return tf.make_transform(np.eye(3), d) @ T @ tf.make_transform(np.eye(3), -d)
+
+
+def phase_rows(phases: int, threads: int, seed: int) -> list[dict]:
+    """Errors of every method over ``phases`` common shifts of both clouds (one call each, no timing)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for name, (src, tgt, T_gt, voxel, max_dist) in pairs().items():
+        if name not in ("lidar", "bunny bun045->bun000", "bunny top3->bun000"):
+            continue
+        perturb = tf.make_transform(tf.so3_exp(np.radians(5.0) * np.array([0.6, 0.8, 0.0])),
+                                    [3 * voxel, -2 * voxel, 2 * voxel])
+        init = perturb @ T_gt
+        cands = {label: (lambda s, t, i, kw=kw: register(s, t, init=i, voxel_size=voxel,
+                                                         max_correspondence_distance=max_dist,
+                                                         num_threads=threads, **kw).T_target_source)
+                 for label, kw in PHASE_METHODS.items()}
+        cands["small_gicp GICP"] = peers.small_gicp_align("GICP", voxel, max_dist, threads)
+        if peers.available("open3d"):
+            cands["open3d symmetric"] = peers.open3d_icp("symmetric", voxel, max_dist)
+        errs = {k: [] for k in cands}
+        for _ in range(phases):
+            d = rng.uniform(0.0, voxel, 3)
+            s, t = src + d, tgt + d
+            for label, fn in cands.items():
+                e = tf.transform_errors(fn(s, t, shifted(init, d)), shifted(T_gt, d))
+                errs[label].append((e["rotation_error_deg"], e["translation_error"]))
+        for label, es in errs.items():
+            a = np.array(es)
+            rows.append({"data": name, "method": label, "phases": phases,
+                         "median_r_deg": float(np.median(a[:, 0])), "mean_r_deg": float(a[:, 0].mean()),
+                         "max_r_deg": float(a[:, 0].max()), "median_t": float(np.median(a[:, 1])),
+                         "mean_t": float(a[:, 1].mean()), "max_t": float(a[:, 1].max())})
+        print(f"phases {name}: done", file=sys.stderr)
+    return rows
+
+
+def print_phase_rows(rows: list[dict]) -> None:
+    print("| data | method | phases | median err_r [deg] | mean err_r | max err_r | median err_t [m] | mean err_t | max err_t |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['data']} | {r['method']} | {r['phases']} | {r['median_r_deg']:.3f} | {r['mean_r_deg']:.3f} | "
+              f"{r['max_r_deg']:.3f} | {r['median_t']:.4f} | {r['mean_t']:.4f} | {r['max_t']:.4f} |")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--threads", type=int, default=THREADS)
     ap.add_argument("--json")
+    ap.add_argument("--grid-phases", type=int, default=0,
+                    help="accuracy over N common random shifts of both clouds instead of the timing run")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    if args.grid_phases > 0:
+        rows = phase_rows(args.grid_phases, args.threads, args.seed)
+        print_phase_rows(rows)
+        if args.json:
+            Path(args.json).write_text(json.dumps({"threads": args.threads, "seed": args.seed, "rows": rows}, indent=1))
+        return 0
     load_before = os.getloadavg()
     rows = fine_rows(args.repeats, args.threads)
     load_after = os.getloadavg()
