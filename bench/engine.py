@@ -46,7 +46,8 @@ import numpy as np  # noqa: E402
 
 import peers  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
-from mapfuse.registration import PreparedCloud, register  # noqa: E402
+from mapfuse.registration import FineConfig, PreparedCloud, register  # noqa: E402
+from mapfuse.registration.fine import neighbours_for  # noqa: E402
 from run import DATA, pairs  # noqa: E402
 
 # the LiDAR pair's two references are both registration results (small_gicp's, which `pairs` uses, and
@@ -68,7 +69,8 @@ def fine_rows(repeats: int, threads: int) -> list[dict]:
         for m in METHODS:
             cands[f"mapfuse {m}"] = (lambda m=m: register(src, tgt, m, init=init, voxel_size=voxel,
                                                           max_correspondence_distance=max_dist, num_threads=threads))
-        t_prep = PreparedCloud.prepare(tgt, voxel, num_threads=threads)
+        t_prep = PreparedCloud.prepare(tgt, voxel, num_threads=threads,
+                                       k_neighbors=neighbours_for(FineConfig(method="gicp")))
         cands["mapfuse gicp, prepared target"] = (lambda: register(src, t_prep, "gicp", init=init,
                                                                    max_correspondence_distance=max_dist,
                                                                    num_threads=threads))
@@ -121,9 +123,12 @@ def fine_rows(repeats: int, threads: int) -> list[dict]:
 
 PHASE_METHODS = {
     "mapfuse gicp": {"method": "gicp"},
-    "mapfuse gicp k=10": {"method": "gicp", "k_neighbors": 10},
-    "mapfuse gicp k=20": {"method": "gicp", "k_neighbors": 20},
+    "mapfuse gicp normalised k=20": {"method": "gicp", "gicp_covariance": "normalised"},
     "mapfuse fgicp": {"method": "fgicp"},
+    "mapfuse gicp, lattice": {"method": "gicp", "voxel_anchor": "lattice"},
+    "mapfuse gicp normalised k=20, lattice": {"method": "gicp", "gicp_covariance": "normalised",
+                                              "voxel_anchor": "lattice"},
+    "mapfuse fgicp, lattice": {"method": "fgicp", "voxel_anchor": "lattice"},
     "mapfuse plane2plane": {"method": "plane2plane"},
 }
 

@@ -26,23 +26,25 @@ def pair(lidar_pair):
 
 def test_neighbourhood_follows_the_method_unless_set():
     assert neighbours_for(FineConfig(method="fgicp")) == 10
-    assert neighbours_for(FineConfig(method="gicp")) == 20
+    assert neighbours_for(FineConfig(method="gicp")) == 10  # plane covariances: small_gicp's neighbourhood
+    assert neighbours_for(FineConfig(method="gicp", gicp_covariance="normalised")) == 20
     assert neighbours_for(FineConfig(method="plane2plane")) == 20
     assert neighbours_for(FineConfig(method="fgicp", k_neighbors=20)) == 20
 
 
-def test_fgicp_on_small_gicps_voxels_gives_small_gicps_gicp_pose(pair):
+@pytest.mark.parametrize("method", ["gicp", "fgicp"])
+def test_on_small_gicps_voxels_gives_small_gicps_gicp_pose(pair, method):
     src, tgt, init = pair
     ref = small_gicp.align(tgt, src, init, registration_type="GICP", downsampling_resolution=VOXEL,
                            max_correspondence_distance=MAX_DIST, num_threads=2)
     sd = np.asarray(small_gicp.voxelgrid_sampling(src, VOXEL, 2).points())[:, :3]
     td = np.asarray(small_gicp.voxelgrid_sampling(tgt, VOXEL, 2).points())[:, :3]
-    res = register(sd, td, "fgicp", init=init, voxel_size=0.0, max_correspondence_distance=MAX_DIST)
+    res = register(sd, td, method, init=init, voxel_size=0.0, max_correspondence_distance=MAX_DIST)
     e = tf.transform_errors(res.T_target_source, ref.T_target_source)
     assert res.converged
     assert e["rotation_error_deg"] < 0.01 and e["translation_error"] < 1e-3
     # with k = 20 (the old default) the same voxels give another pose: the neighbourhood is what differed
-    other = register(sd, td, "fgicp", init=init, voxel_size=0.0, max_correspondence_distance=MAX_DIST, k_neighbors=20)
+    other = register(sd, td, method, init=init, voxel_size=0.0, max_correspondence_distance=MAX_DIST, k_neighbors=20)
     assert tf.transform_errors(other.T_target_source, ref.T_target_source)["rotation_error_deg"] > 0.1
 
 

@@ -74,7 +74,8 @@ def test_with_scale_recovers_known_scale(bunny_pair, method):
     # point-to-point with scale shrinks slightly on a partial overlap (unmatched rims pull inward)
     assert r.scale == pytest.approx(s_true, rel=0.03 if method == "p2p" else 0.01)
     err = tf.transform_errors(r.T_target_source, T_true)
-    assert err["rotation_error_deg"] < (2.5 if method == "p2p" else 0.5)
+    # p2p's rotation error over random voxel-grid phases of both clouds: 2.44-2.61 deg (8 phases, world lattice)
+    assert err["rotation_error_deg"] < (2.75 if method == "p2p" else 0.5)
     assert r.covariance.shape == (7, 7)
 
 
@@ -129,8 +130,10 @@ def test_bad_inputs_raise(bunny_pair):
     src, tgt, _ = bunny_pair
     with pytest.raises(InputError, match="at least 3"):
         register(src.points[:2], tgt, "p2p")
+    with pytest.raises(InputError, match="needs at least 10"):  # GICP's plane covariances: k = 10
+        register(src.points[:8], tgt, "gicp", voxel_size=0)
     with pytest.raises(InputError, match="needs at least 20"):
-        register(src.points[:10], tgt, "gicp", voxel_size=0)
+        register(src.points[:10], tgt, "plane2plane", voxel_size=0)
     with pytest.raises(InputError, match="NaN"):
         bad = src.points.copy()
         bad[0] = np.nan

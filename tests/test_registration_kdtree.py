@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import small_gicp
 from scipy.spatial import cKDTree
 
 from mapfuse.errors import InputError
@@ -19,9 +20,10 @@ def clouds(lidar_pair):
     return voxel_downsample(src.points, 0.25), voxel_downsample(tgt.points, 0.25)
 
 
-def test_voxel_centroids_match_small_gicp(lidar_pair):
+@pytest.mark.parametrize("anchor", ["mean", "lattice"])
+def test_voxel_centroids_match_small_gicp(lidar_pair, anchor):
     src, _, _ = lidar_pair
-    ours, ref = voxel_downsample(src.points, 0.25), small_gicp_voxels(src.points, 0.25)
+    ours, ref = voxel_downsample(src.points, 0.25, anchor), small_gicp_voxels(src.points, 0.25, anchor=anchor)
     assert len(ours) == len(ref) > 1000
     d, _ = cKDTree(ref).query(ours)  # same centroids, another order
     assert d.max() < 1e-9
@@ -71,3 +73,25 @@ def test_knn_covariances_equal_an_exact_neighbour_search(clouds):
         _, nbrs = cKDTree(pts).query(pts, k)
         ref = covariance_kernel(pts, np.ascontiguousarray(nbrs, dtype=np.int64))
         np.testing.assert_allclose(ck.covariances(threads, pts, k, KdTree(pts, threads)), ref, rtol=1e-9, atol=1e-15)
+
+
+def test_lattice_voxels_are_the_worlds_in_any_crop_or_frame(lidar_pair):
+    # anchor="lattice": the grid is anchored at the origin (small_gicp's / Open3D's floor(p / voxel)): a crop keeps the voxels
+    # it shares with the whole scan, and projected coordinates (a lattice multiple away) keep them too
+    src, _, _ = lidar_pair
+    pts = src.points
+    whole = voxel_downsample(pts, 0.25, "lattice")
+    raw_small_gicp = np.asarray(small_gicp.voxelgrid_sampling(pts, 0.25, 1).points())[:, :3]
+    assert len(whole) == len(raw_small_gicp)
+    assert cKDTree(raw_small_gicp).query(whole)[0].max() < 1e-9
+    cell = np.floor(pts / 0.25)
+    crop = pts[(cell[:, 0] >= 4) & (cell[:, 0] < 40)]  # whole voxels of x in [1, 10) m, off-centre
+    cut = voxel_downsample(crop, 0.25, "lattice")
+    inside = whole[(whole[:, 0] >= 1.0) & (whole[:, 0] < 10.0)]
+    assert len(cut) == len(inside) > 100
+    assert cKDTree(inside).query(cut)[0].max() < 1e-9
+    far = np.array([500_000.0, 4_000_000.0, 100.0])  # UTM-like, a multiple of the voxel
+    moved = voxel_downsample(pts + far, 0.25, "lattice") - far
+    assert len(moved) == len(whole)
+    assert cKDTree(whole).query(moved)[0].max() < 1e-6
+    assert cKDTree(small_gicp_voxels(pts + far, 0.25, anchor="lattice") - far).query(moved)[0].max() < 1e-6

@@ -20,12 +20,21 @@ def lattice_offset(mean: np.ndarray, voxel: float) -> np.ndarray:
     return np.round(np.asarray(mean, np.float64) / voxel) * voxel
 
 
-def voxel_downsample(points: np.ndarray, voxel: float, num_threads: int = 1) -> np.ndarray:
-    """Voxel-grid centroids (small_gicp) on the world lattice, computed on coordinates centred by a
-    lattice point near the mean."""
+def grid_offset(mean: np.ndarray, voxel: float, anchor: str = "mean") -> np.ndarray:
+    """The point the voxel grid is anchored at: the cloud's mean, or ("lattice") the nearest world lattice point."""
+    if anchor == "lattice":
+        return lattice_offset(mean, voxel)
+    if anchor != "mean":
+        raise InputError(f"voxel anchor must be 'mean' or 'lattice', got {anchor!r}")
+    return np.asarray(mean, np.float64)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, num_threads: int = 1, anchor: str = "mean") -> np.ndarray:
+    """Voxel-grid centroids (small_gicp), computed on coordinates centred by the grid's anchor (the mean,
+    or a world lattice point near it: ``grid_offset``)."""
     if voxel <= 0:
         return points
-    offset = lattice_offset(points.mean(axis=0), voxel)
+    offset = grid_offset(points.mean(axis=0), voxel, anchor)
     span = np.abs(points - offset).max()
     if span / voxel > 1_000_000:  # small_gicp's 21-bit voxel coordinates
         raise InputError(f"voxel size {voxel} too small for a cloud spanning {span:.1f} units")

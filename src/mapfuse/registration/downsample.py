@@ -1,7 +1,7 @@
 """Voxel-grid centroids compiled (numba, ``nogil``), for the clouds registration prepares.
 
 The same voxels and centroids as ``geometry.voxel.voxel_downsample`` (floor of the coordinate centred by
-a lattice point near the mean over the voxel, i.e. the world-anchored grid; mean of the points in each), in the order the voxels are first met instead of
+the grid's anchor over the voxel: the mean, or a world lattice point; mean of the points in each), in the order the voxels are first met instead of
 small_gicp's sorted order. Why not small_gicp's: it holds the GIL, so the source and the target
 could not be prepared at the same time on two threads; one pass over a hash table is also faster.
 """
@@ -13,7 +13,7 @@ from numba import njit
 
 from mapfuse.errors import InputError
 from mapfuse.geometry.compiled import point_mean
-from mapfuse.geometry.voxel import lattice_offset
+from mapfuse.geometry.voxel import grid_offset
 
 MAX_VOXEL_COORD = 1 << 20  # the 21-bit range of small_gicp's voxel coordinates, kept for the same limit
 
@@ -70,13 +70,13 @@ def centred_span(points, offset):
     return span
 
 
-def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Voxel-grid centroids of ``points`` on the world lattice (computed on coordinates centred by a
-    lattice point near the mean, returned in their frame)."""
+def voxel_downsample(points: np.ndarray, voxel: float, anchor: str = "mean") -> np.ndarray:
+    """Voxel-grid centroids of ``points`` (computed on coordinates centred by the grid's anchor, the mean
+    or a world lattice point near it, ``geometry.voxel.grid_offset``; returned in their frame)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     if voxel <= 0:
         return points
-    offset = lattice_offset(point_mean(points), voxel)
+    offset = grid_offset(point_mean(points), voxel, anchor)
     span = centred_span(points, offset)
     if span / voxel >= MAX_VOXEL_COORD - 1:
         raise InputError(f"voxel size {voxel} too small for a cloud spanning {span:.1f} units")

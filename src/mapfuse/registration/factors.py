@@ -69,6 +69,7 @@ class FactorSettings:
     kernel_scale: float = 1.0
     gicp_min_eigen_ratio: float = 1e-3
     fgicp_epsilon: float = 1e-3
+    gicp_covariance: str = "plane"
     num_threads: int = 2  # 0: every core
 
 
@@ -184,12 +185,16 @@ class PlaneToPlaneFactor(Factor):
 
 
 class GICPFactor(Factor):
-    """(T p - y)^T (C_t + s^2 R C_s R^T)^-1 (T p - y) with regularised PCA covariances."""
+    """(T p - y)^T (C_t + s^2 R C_s R^T)^-1 (T p - y) with regularised PCA covariances: "plane" (Segal's
+    GICP, small_gicp's and fast_gicp's default: I - (1 - e) n n^T, e = ``gicp_min_eigen_ratio``) or
+    "normalised" (C / l_max, the smallest eigenvalue floored at e)."""
 
     name, method_id = "gicp", ck.GICP
 
     def _arrays(self):
         eps = self.settings.gicp_min_eigen_ratio
+        if self.settings.gicp_covariance == "plane":
+            return _EMPTY2, _EMPTY2, self.source.fgicp_covariances(eps), self.target.fgicp_covariances(eps)
         return _EMPTY2, _EMPTY2, self.source.gicp_covariances(eps), self.target.gicp_covariances(eps)
 
 

@@ -32,9 +32,11 @@ from mapfuse.registration.result import RegistrationResult, covariance_about
 log = logging.getLogger(__name__)
 
 METHODS = tuple(FACTORS)
-# FGICP's plane covariances are small_gicp's; k = 10 is its neighbourhood for them (on the same voxels
-# mapfuse FGICP then gives small_gicp's GICP pose); the others keep 20 (BENCHMARKS.md, issue 10)
-DEFAULT_NEIGHBOURS = {"fgicp": 10}
+# the plane covariances (FGICP's, GICP's "plane") are small_gicp's; k = 10 is its neighbourhood for them:
+# over random voxel-grid phases their errors are small_gicp's on every bench pair, at k = 15-20 the LiDAR
+# rotation error triples; GICP's "normalised" covariances and the normal-based methods keep 20
+# (BENCHMARKS.md, issue 10, fourth round)
+PLANE_COVARIANCE_NEIGHBOURS = 10
 DEFAULT_NEIGHBOURS_OTHER = 20
 # the derived stops (rad, voxels): 0.057 deg / a hundredth of a voxel move the Gauss-Newton methods'
 # poses <= 0.02 deg from the tighter stop's, below what any reference resolves (small_gicp stops at
@@ -46,6 +48,9 @@ STOP_TOLERANCES_OTHER = (1e-3, 1e-2)
 # (refinements from 3 % above and below must agree within 1 %) needs the tight stop: the looser one left a
 # real urban tile's probes 2.1 % apart (tests/test_output_sets.py)
 STOP_TOLERANCES_SIM3 = (1e-4, 1e-3)
+# a pose scale this close to 1 sizes the source's voxels as 1 does (a 1e-6 change of a voxel moves no sample
+# that matters, while an incommensurate lattice reassigns every voxel face's points)
+RIGID_SCALE_TOLERANCE = 1e-6
 
 
 def stop_tolerances(cfg: FineConfig, resolution: float) -> tuple[float, float]:
@@ -58,7 +63,9 @@ def neighbours_for(cfg: FineConfig) -> int:
     """k of the normals / covariances: the configured one, else the method's default."""
     if cfg.k_neighbors is not None:
         return cfg.k_neighbors
-    return DEFAULT_NEIGHBOURS.get(cfg.method, DEFAULT_NEIGHBOURS_OTHER)
+    if cfg.method == "fgicp" or (cfg.method == "gicp" and cfg.gicp_covariance == "plane"):
+        return PLANE_COVARIANCE_NEIGHBOURS
+    return DEFAULT_NEIGHBOURS_OTHER
 
 
 def pose_step(T_new, T_old) -> tuple[float, float]:
@@ -91,6 +98,15 @@ def _constraint_analysis(src_q: np.ndarray, tgt_normals: np.ndarray, length: flo
     return w, [v[:, i].tolist() for i in np.nonzero(free)[0]]
 
 
+def _voxel_scale(T: np.ndarray) -> float:
+    """The scale that sizes the source's voxels. A rigid pose read from text is orthonormal only to its
+    digits (the LiDAR pair's reference: scale 1 - 3e-7); that must not reach the voxel, or the source's
+    world lattice (``voxel_anchor: lattice``) becomes incommensurate with the target's and with a projected
+    frame's offset (another answer in UTM coordinates), and the source is downsampled again at every level."""
+    s = tf.sim3_decompose(T)[0]
+    return 1.0 if abs(s - 1.0) <= RIGID_SCALE_TOLERANCE else s
+
+
 def _warm(pc: PreparedCloud, cfg: FineConfig, is_target: bool) -> PreparedCloud:
     """Compute now what the method will read (tree, normals, covariances), so that preparing the source
     and the target on two threads does all of their work in parallel."""
@@ -99,8 +115,10 @@ def _warm(pc: PreparedCloud, cfg: FineConfig, is_target: bool) -> PreparedCloud:
     if is_target:
         pc.tree
         pc.normals  # the constraint analysis reads the target's normals
-    if cfg.method == "gicp":
+    if cfg.method == "gicp" and cfg.gicp_covariance == "normalised":
         pc.gicp_covariances(cfg.gicp_min_eigen_ratio)
+    elif cfg.method == "gicp":
+        pc.fgicp_covariances(cfg.gicp_min_eigen_ratio)
     elif cfg.method == "fgicp":
         pc.fgicp_covariances(cfg.fgicp_epsilon)
     elif cfg.method == "plane2plane":
@@ -162,7 +180,8 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     init = np.eye(4) if init is None else np.asarray(init, float)
     if not tf.is_valid_transform(init):
         raise InputError("initial guess is not a valid 4x4 SE(3)/Sim(3) transform")
-    if not cfg.with_scale and abs(tf.sim3_decompose(init)[0] - 1.0) > 1e-9:
+    init_scale = tf.sim3_decompose(init)[0]
+    if not cfg.with_scale and abs(init_scale - 1.0) > 1e-9:
         log.info("initial guess carries a scale; it is kept fixed (with_scale is off)")
     if not isinstance(source, PreparedCloud):
         _check_cloud("source", as_points(source))
@@ -187,7 +206,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         if isinstance(source, PreparedCloud):
             return source
         return _warm(PreparedCloud.prepare(
-            as_points(source), levels[-1] / tf.sim3_decompose(init)[0], k_neighbors=cfg.k_neighbors,
+            as_points(source), levels[-1] / _voxel_scale(init), anchor=cfg.voxel_anchor, k_neighbors=cfg.k_neighbors,
             normal_radius=cfg.normal_radius, viewpoint=cfg.source_viewpoint, num_threads=cfg.num_threads),
             cfg, is_target=False)
 
@@ -195,7 +214,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         if isinstance(target, PreparedCloud):
             return target
         return _warm(PreparedCloud.prepare(
-            as_points(target), levels[-1], k_neighbors=cfg.k_neighbors, normal_radius=cfg.normal_radius,
+            as_points(target), levels[-1], anchor=cfg.voxel_anchor, k_neighbors=cfg.k_neighbors, normal_radius=cfg.normal_radius,
             viewpoint=cfg.target_viewpoint, num_threads=cfg.num_threads), cfg, is_target=True)
 
     both_raw = not isinstance(source, PreparedCloud) and not isinstance(target, PreparedCloud)
@@ -209,7 +228,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
     for lvl, v in enumerate(levels):
         factor_l = (v / levels[-1]) if levels[-1] > 0 else 2 ** (len(levels) - 1 - lvl)
         # the voxel is in target units; the source may be in other units (a monocular map)
-        src_l = src_base.level(v / tf.sim3_decompose(T_w)[0]) if v > 0 else src_base
+        src_l = src_base.level(v / _voxel_scale(T_w)) if v > 0 else src_base
         tgt_l = tgt_base.level(v) if v > 0 else tgt_base
         need = cfg.k_neighbors if cfg.method != "p2p" else 1
         for name, pc in (("source", src_l), ("target", tgt_l)):
@@ -220,7 +239,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         settings = FactorSettings(max_distance=lvl_dist, with_scale=cfg.with_scale, kernel=kernel,
                                   kernel_scale=(cfg.kernel_scale or resolution) * factor_l,
                                   gicp_min_eigen_ratio=cfg.gicp_min_eigen_ratio, fgicp_epsilon=cfg.fgicp_epsilon,
-                                  num_threads=cfg.num_threads)
+                                  gicp_covariance=cfg.gicp_covariance, num_threads=cfg.num_threads)
         factor = make_factor(cfg.method, src_l, tgt_l, settings)
         T_c = tf.translation_matrix(-tgt_l.offset) @ T_w @ tf.translation_matrix(src_l.offset)
         T_c, iters, converged = _iterate(factor, T_c, cfg, rot_tol, trans_tol, scale0, lvl_dist)

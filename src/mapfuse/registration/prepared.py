@@ -24,10 +24,12 @@ class PreparedCloud:
     """Points (centred: ``points + offset`` is the original frame), their tree and cached surface.
 
     ``viewpoint`` is the sensor position in the original frame (orients normals); ``k_neighbors`` /
-    ``normal_radius`` define the neighbourhood of normals and covariances."""
+    ``normal_radius`` define the neighbourhood of normals and covariances (k = 10 by default: the
+    default method's, GICP with plane covariances; the normal-based methods derive 20 in ``register``)."""
 
-    def __init__(self, points: PointCloud | np.ndarray, k_neighbors: int = 20, normal_radius: float | None = None,
-                 viewpoint=None, num_threads: int = 2, voxel_size: float = 0.0, raw: np.ndarray | None = None):
+    def __init__(self, points: PointCloud | np.ndarray, k_neighbors: int = 10, normal_radius: float | None = None,
+                 viewpoint=None, num_threads: int = 2, voxel_size: float = 0.0, raw: np.ndarray | None = None,
+                 anchor: str = "mean"):
         pts = np.asarray(as_points(points), dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
             raise InputError(f"a prepared cloud needs N x 3 points, got shape {pts.shape}")
@@ -41,6 +43,7 @@ class PreparedCloud:
         self.num_threads = resolve_threads(num_threads)
         self.voxel_size = float(voxel_size)
         self._raw = raw  # the points before downsampling, from which coarser levels are made
+        self.anchor = anchor  # of the voxel grids of its levels (geometry.voxel.grid_offset)
         self._tree: KdTree | None = None
         self._spacing: float | None = None
         self._covs: np.ndarray | None = None
@@ -51,12 +54,14 @@ class PreparedCloud:
         self._levels: dict[float, PreparedCloud] = {}
 
     @classmethod
-    def prepare(cls, points: PointCloud | np.ndarray, voxel_size: float = 0.0, **kwargs) -> PreparedCloud:
-        """Downsample to ``voxel_size`` (0: keep every point), then prepare."""
+    def prepare(cls, points: PointCloud | np.ndarray, voxel_size: float = 0.0, anchor: str = "mean",
+                **kwargs) -> PreparedCloud:
+        """Downsample to ``voxel_size`` (0: keep every point) on a grid anchored at ``anchor`` ("mean" or
+        "lattice", ``geometry.voxel.grid_offset``), then prepare."""
         pts = as_points(points)
         if voxel_size <= 0:
-            return cls(pts, voxel_size=0.0, **kwargs)
-        return cls(voxel_downsample(pts, voxel_size), voxel_size=voxel_size, raw=pts, **kwargs)
+            return cls(pts, voxel_size=0.0, anchor=anchor, **kwargs)
+        return cls(voxel_downsample(pts, voxel_size, anchor), voxel_size=voxel_size, raw=pts, anchor=anchor, **kwargs)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -164,8 +169,9 @@ class PreparedCloud:
         if key not in self._levels:
             vp = None if self.viewpoint is None else self.viewpoint + self.offset
             base = self.original_points if self._raw is None else self._raw
-            self._levels[key] = PreparedCloud(voxel_downsample(base, voxel), self.k_neighbors, self.normal_radius, vp,
-                                              self.num_threads, voxel_size=voxel, raw=self._raw)
+            self._levels[key] = PreparedCloud(voxel_downsample(base, voxel, self.anchor), self.k_neighbors,
+                                              self.normal_radius, vp, self.num_threads, voxel_size=voxel,
+                                              raw=self._raw, anchor=self.anchor)
         return self._levels[key]
 
 
