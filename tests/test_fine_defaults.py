@@ -11,7 +11,7 @@ import small_gicp
 from mapfuse import transforms as tf
 from mapfuse.registration import FineConfig, PreparedCloud, register
 from mapfuse.registration.factors import FactorSettings, make_factor
-from mapfuse.registration.fine import neighbours_for, stop_tolerances
+from mapfuse.registration.fine import gicp_covariance_for, neighbours_for, stop_tolerances
 
 VOXEL, MAX_DIST = 0.25, 1.0
 
@@ -28,6 +28,10 @@ def test_neighbourhood_follows_the_method_unless_set():
     assert neighbours_for(FineConfig(method="fgicp")) == 10
     assert neighbours_for(FineConfig(method="gicp")) == 10  # plane covariances: small_gicp's neighbourhood
     assert neighbours_for(FineConfig(method="gicp", gicp_covariance="normalised")) == 20
+    # with a scale GICP keeps the normalised covariances (planes let a flat tile's scale drift) and k = 20
+    assert gicp_covariance_for(FineConfig(method="gicp", with_scale=True)) == "normalised"
+    assert neighbours_for(FineConfig(method="gicp", with_scale=True)) == 20
+    assert gicp_covariance_for(FineConfig(method="gicp", with_scale=True, gicp_covariance="plane")) == "plane"
     assert neighbours_for(FineConfig(method="plane2plane")) == 20
     assert neighbours_for(FineConfig(method="fgicp", k_neighbors=20)) == 20
 

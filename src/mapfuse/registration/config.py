@@ -114,15 +114,16 @@ class FineConfig:
     kernel_scale: Optional[Pos] = None  # None: voxel size
     voxel_size: Optional[NonNeg] = None  # None: derived (extent / 100 for large clouds); 0: no downsampling
     pyramid_levels: Optional[Int] = Field(None, ge=1)  # None: 1 alone, 3 in the pipeline (voxel x 2^k)
-    # None: 10 for fgicp and "plane" gicp (small_gicp's neighbourhood for the same covariances), 20 for the others
+    # None: 10 for fgicp and plane gicp (small_gicp's neighbourhood for the same covariances), 20 for the others
     k_neighbors: Optional[Int] = Field(None, ge=3)
     normal_radius: Optional[Pos] = None  # radius search for normals instead of k-NN
     source_viewpoint: Viewpoint = None
     target_viewpoint: Viewpoint = None
     fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness relative to its extent
     gicp_min_eigen_ratio: Pos = Field(1e-3, le=1)  # GICP covariance thickness / floor relative to its extent
-    # "plane": I - (1 - e) n n^T (Segal's, small_gicp's); "normalised": C / l_max floored at e (BENCHMARKS.md)
-    gicp_covariance: Literal["plane", "normalised"] = "plane"
+    # "plane": I - (1 - e) n n^T (Segal's, small_gicp's); "normalised": C / l_max floored at e. None: plane when
+    # rigid (small_gicp's accuracy), normalised with a scale (planes let a flat tile's scale collapse; BENCHMARKS.md)
+    gicp_covariance: Optional[Literal["plane", "normalised"]] = None
     # voxel grid anchored at each cloud's mean, or "lattice": the world's (small_gicp's / Open3D's floor(p / v)),
     # the same voxels in any crop; not the default: on a 5 km urban tile georef's scale then depends on the
     # grid phase at 80-330 m voxels (tests/test_output_sets.py, BENCHMARKS.md issue 10, fourth round)

@@ -187,7 +187,7 @@ class PlaneToPlaneFactor(Factor):
 class GICPFactor(Factor):
     """(T p - y)^T (C_t + s^2 R C_s R^T)^-1 (T p - y) with regularised PCA covariances: "plane" (Segal's
     GICP, small_gicp's and fast_gicp's default: I - (1 - e) n n^T, e = ``gicp_min_eigen_ratio``) or
-    "normalised" (C / l_max, the smallest eigenvalue floored at e)."""
+    "normalised" (C / l_max, the smallest eigenvalue floored at e; fine.gicp_covariance_for chooses)."""
 
     name, method_id = "gicp", ck.GICP
 

@@ -59,11 +59,18 @@ def stop_tolerances(cfg: FineConfig, resolution: float) -> tuple[float, float]:
     return (cfg.rotation_tolerance_rad or rot), (cfg.translation_tolerance or trans * resolution)
 
 
+def gicp_covariance_for(cfg: FineConfig) -> str:
+    """GICP's covariance model: the configured one, else plane when rigid and normalised with a scale: in
+    Sim(3) the planes' free in-plane motion leaves a flat scene's scale to drift (georef of the mvk-thin
+    tile: scale 0.12 instead of 0.9995)."""
+    return cfg.gicp_covariance or ("normalised" if cfg.with_scale else "plane")
+
+
 def neighbours_for(cfg: FineConfig) -> int:
     """k of the normals / covariances: the configured one, else the method's default."""
     if cfg.k_neighbors is not None:
         return cfg.k_neighbors
-    if cfg.method == "fgicp" or (cfg.method == "gicp" and cfg.gicp_covariance == "plane"):
+    if cfg.method == "fgicp" or (cfg.method == "gicp" and gicp_covariance_for(cfg) == "plane"):
         return PLANE_COVARIANCE_NEIGHBOURS
     return DEFAULT_NEIGHBOURS_OTHER
 
@@ -174,6 +181,8 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         cfg = replace(cfg, method=method)
     if cfg.k_neighbors is None:
         cfg = replace(cfg, k_neighbors=neighbours_for(cfg))
+    if cfg.gicp_covariance is None:
+        cfg = replace(cfg, gicp_covariance=gicp_covariance_for(cfg))
     kernel = cfg.kernel or "none"
     pyramid_levels = cfg.pyramid_levels or 1
     t0 = time.perf_counter()
