@@ -74,8 +74,7 @@ def test_with_scale_recovers_known_scale(bunny_pair, method):
     # point-to-point with scale shrinks slightly on a partial overlap (unmatched rims pull inward)
     assert r.scale == pytest.approx(s_true, rel=0.03 if method == "p2p" else 0.01)
     err = tf.transform_errors(r.T_target_source, T_true)
-    # p2p's rotation error over random voxel-grid phases of both clouds: 2.44-2.61 deg (8 phases, world lattice)
-    assert err["rotation_error_deg"] < (2.75 if method == "p2p" else 0.5)
+    assert err["rotation_error_deg"] < (2.5 if method == "p2p" else 0.5)
     assert r.covariance.shape == (7, 7)
 
 
