@@ -95,3 +95,25 @@ def test_derived_stop_lands_where_a_tight_stop_does(pair, lidar_pair, method):
     e_loose = tf.transform_errors(loose.T_target_source, lidar_pair[2])
     e_tight = tf.transform_errors(tight.T_target_source, lidar_pair[2])
     assert e_loose["rotation_error_deg"] < e_tight["rotation_error_deg"] + 0.02
+
+
+def test_on_the_world_lattice_gicp_is_as_accurate_as_small_gicp_over_grid_phases(pair, lidar_pair):
+    # one pose on one grid phase is a noisy accuracy measure (0.13-0.58 deg over phases for small_gicp here);
+    # both clouds shifted by the same seeded vectors in [0, voxel)^3: with voxel_anchor "lattice" mapfuse's
+    # voxels are small_gicp's, and rigid GICP's plane covariances (k = 10) must match its errors
+    src, tgt, init = pair
+    T_gt = lidar_pair[2]
+    rng = np.random.default_rng(0)
+    ours, theirs = [], []
+    for _ in range(4):
+        d = rng.uniform(0.0, VOXEL, 3)
+        S = tf.translation_matrix(d)
+        s_init, s_gt = S @ init @ tf.invert(S), S @ T_gt @ tf.invert(S)
+        r = register(src + d, tgt + d, "gicp", init=s_init, voxel_size=VOXEL, max_correspondence_distance=MAX_DIST,
+                     voxel_anchor="lattice")
+        ref = small_gicp.align(tgt + d, src + d, s_init, registration_type="GICP", downsampling_resolution=VOXEL,
+                               max_correspondence_distance=MAX_DIST, num_threads=2)
+        ours.append(tf.transform_errors(r.T_target_source, s_gt)["rotation_error_deg"])
+        theirs.append(tf.transform_errors(ref.T_target_source, s_gt)["rotation_error_deg"])
+    assert np.mean(ours) < np.mean(theirs) + 0.02, (ours, theirs)
+    assert np.median(ours) < np.median(theirs) + 0.02, (ours, theirs)
