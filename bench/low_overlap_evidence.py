@@ -44,6 +44,15 @@ def _recorded(*args, **kwargs):
 
 
 global_.overlap_constraint = _recorded  # the constraint is evidence, not a result field: read it on its way
+_first_failure = global_.first_failure
+
+
+def _judged(checks, evidence, cfg):
+    _last["evidence"] = evidence
+    return _first_failure(checks, evidence, cfg)
+
+
+global_.first_failure = _judged  # so is the stability (trust.GlobalEvidence)
 
 
 def cases(distances):
@@ -59,6 +68,10 @@ def cases(distances):
     for n in ("top2.ply", "bun090.ply", "bun270.ply", "bun180.ply", "top3.ply"):
         out[n[:-4]] = (read_cloud(b / n).points, read_cloud(b / "bun000.ply").points, T0 @ bunny_pose(n), 0.2)
     return out
+
+
+def _rounded(x, digits):
+    return None if x is None else round(float(x), digits)
 
 
 def main() -> int:
@@ -85,6 +98,7 @@ def main() -> int:
                 cons=g.consensus, fit=round(g.fitness, 3), cov=round(g.coverage, 3),
                 ov=round(float(np.sqrt(g.fitness * g.coverage)), 3), amb=round(g.ambiguity, 3),
                 rmse_v=round(g.inlier_rmse / g.voxel_size_target, 3), con=round(_last.get("c", -1.0), 4),
+                st_deg=_rounded(_last["evidence"].stability_deg, 2), st_vox=_rounded(_last["evidence"].stability_voxels, 2),
                 trusted=g.trustworthy)), flush=True)
     return 0
 

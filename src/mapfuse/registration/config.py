@@ -162,6 +162,18 @@ class GlobalConfig:
     min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 13-117 matches)
     # that path's verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
     min_low_overlap_constraint: Fraction = 0.03
+    # the low-overlap path's re-initialisation test (stability.py): starts this far off the answer
+    stability_angle_deg: Pos = 3.0
+    stability_shift_voxels: Pos = 1.5
+    # ... and must come back this close (right answers: 0.00-0.02 deg / 0.00-0.01 voxel; wrong ones that pass the
+    # inlier RMSE: >= 0.96 deg or >= 2.3 voxels; BENCHMARKS.md "fourth round")
+    max_stability_deg: Pos = 0.25
+    max_stability_voxels: Pos = 0.25
+    # a stable answer's sqrt(fitness x coverage): right 0.083-0.146 on scanner crops 21-22 m apart
+    min_stable_overlap: Fraction = 0.07
+    # the full-graph search's refinements, rigid, windows in inlier thresholds narrowing (verify.refine_narrowing):
+    # both, since each keeps a true pose where the other drifts 2-5 deg (scanner crops 21 m apart; BENCHMARKS.md)
+    low_overlap_refine_windows: tuple[tuple[Pos, ...], ...] = ((2.0, 1.0, 0.5), (1.0, 0.5))
     max_points: Int = Field(4000, ge=20)  # per cloud after downsampling (features are O(n k))
     clique_seeds: Int = Field(5, ge=1)  # greedy cliques grown per scale hypothesis
     # "full": top-k matches and cliques of the whole compatibility graph (TEASER++ / KISS-Matcher style);

@@ -46,6 +46,7 @@ from mapfuse.registration.config import GlobalConfig, both_viewpoints
 from mapfuse.registration.features import feature_neighbours, fpfh, match_features
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
+from mapfuse.registration.stability import Stability, pose_stability
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
 from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, verify
 from mapfuse.registration.visibility import as_viewpoint
@@ -80,6 +81,16 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
     """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus."""
     return any(len(c.inliers) >= cfg.decisive_consensus and np.sqrt(c.fitness * c.coverage) >= cfg.decisive_overlap
                for c in pool)
+
+
+def low_overlap_stability(T, src_d, index_t, tgt_prep, eps, voxel, cfg: GlobalConfig, windows=None) -> Stability:
+    """stability.pose_stability of an answer, perturbed about the centroid of its overlapping points."""
+    moved = tf.apply(T, src_d)
+    _, d2 = index_t.nearest(moved)
+    near = d2 <= eps * eps
+    centre = moved[near].mean(axis=0) if near.any() else moved.mean(axis=0)
+    return pose_stability(T, src_d, tgt_prep, eps, voxel, centre, cfg.stability_angle_deg,
+                          cfg.stability_shift_voxels, windows)
 
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
@@ -222,15 +233,28 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                 break
         chosen += taken
     tgt_prep = PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads)
-    best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep)
+    # the full-graph search's (small-overlap) candidates get narrowing refinements: one wide window drags them off
+    narrowing = cfg.clique_search == "full" and not oriented and not cfg.with_scale
+    best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep,
+                  schedules=cfg.low_overlap_refine_windows if narrowing else None)
     constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
+    stability = None
+    if not oriented and not cfg.with_scale and (cfg.clique_search == "full" or
+                                                np.sqrt(best.fitness * best.coverage) < cfg.min_overlap):
+        # only where the low-overlap evidence decides: the common, wide-overlap path pays nothing
+        # tested with a narrowing refinement also for the greedy search's answers (refined in one wide window):
+        # a wide window lets right answers drift 0.1-1.5 deg from perturbed starts (BENCHMARKS.md)
+        stability = low_overlap_stability(best.T, best.candidate.src_d, index_t, tgt_prep, eps, vt, cfg,
+                                          best.windows or cfg.low_overlap_refine_windows[0])
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ best.T @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
     evidence = GlobalEvidence(consensus=len(best.candidate.inliers), fitness=best.fitness, coverage=best.coverage,
                               free_space_violation=best.free_space_violation, score=best.score, scale=scale,
                               ambiguity=best.ambiguity, oriented=oriented, rmse_voxels=best.rmse / vt,
-                              constraint=constraint, full_graph=cfg.clique_search == "full")
+                              constraint=constraint, full_graph=cfg.clique_search == "full",
+                              stability_deg=None if stability is None else stability.rotation_deg,
+                              stability_voxels=None if stability is None else stability.translation_voxels)
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),

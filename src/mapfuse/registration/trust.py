@@ -31,25 +31,48 @@ class GlobalEvidence:
     rmse_voxels: float | None = None  # RMS distance of the overlapping points / the target voxel
     constraint: float | None = None  # verify.overlap_constraint: ~0 when the overlap lets the pose slide
     full_graph: bool = False  # from the full-graph clique search: its larger graphs hold larger wrong cliques too
+    # stability.pose_stability (None: not measured, the wide-overlap path): how far refinements from perturbed
+    # starts end from the answer
+    stability_deg: float | None = None
+    stability_voxels: float | None = None
+
+
+def stable(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
+    """Refinements from perturbed starts came back to the answer (stability.py): a trough along which a
+    wrong pose slides, or a pose that the refinement drifts away from, does not."""
+    return (e.stability_deg is not None and e.stability_voxels is not None
+            and e.stability_deg <= cfg.max_stability_deg and e.stability_voxels <= cfg.max_stability_voxels)
 
 
 def low_overlap_admitted(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
     """Below ``min_overlap`` (no sensor positions) an answer may still be trusted when its overlapping
     points coincide as only a true alignment makes them (a wrong pose brings surfaces near each other,
-    not onto each other) and a consensus larger than chance backs it."""
+    not onto each other), a consensus larger than chance backs it, and the pose is pinned down: it is
+    stable under re-initialisation (then a smaller overlap suffices: the overlap's own geometry may be a
+    floor and two walls whose constraint is small but real) or, where stability was not measured, the
+    overlap's constraint is large enough."""
     ov = float(np.sqrt(e.fitness * e.coverage))
-    return (not e.oriented and e.rmse_voxels is not None and e.rmse_voxels <= cfg.max_low_overlap_rmse
-            and ov >= cfg.min_low_overlap and e.consensus >= cfg.min_low_overlap_consensus
-            and e.constraint is not None and e.constraint >= cfg.min_low_overlap_constraint)
+    if e.oriented or e.rmse_voxels is None or e.rmse_voxels > cfg.max_low_overlap_rmse:
+        return False
+    if e.consensus < cfg.min_low_overlap_consensus:
+        return False
+    if e.stability_deg is not None:
+        return stable(e, cfg) and ov >= cfg.min_stable_overlap
+    return ov >= cfg.min_low_overlap and e.constraint is not None and e.constraint >= cfg.min_low_overlap_constraint
 
 
 def _low_overlap_hint(e: GlobalEvidence, cfg: GlobalConfig) -> str:
     if e.oriented or e.rmse_voxels is None:
         return ""
-    return (f"; a smaller overlap needs inlier RMSE <= {cfg.max_low_overlap_rmse} voxel "
-            f"(got {e.rmse_voxels:.2f}), consensus >= {cfg.min_low_overlap_consensus} (got {e.consensus}) and an "
-            f"overlap that pins the pose down, constraint >= {cfg.min_low_overlap_constraint} "
-            f"(got {-1.0 if e.constraint is None else e.constraint:.3f})")
+    hint = (f"; a smaller overlap needs inlier RMSE <= {cfg.max_low_overlap_rmse} voxel "
+            f"(got {e.rmse_voxels:.2f}), consensus >= {cfg.min_low_overlap_consensus} (got {e.consensus})")
+    if e.stability_deg is not None:
+        return hint + (f" and a pose that refinements from {cfg.stability_angle_deg:g} deg / "
+                       f"{cfg.stability_shift_voxels:g} voxels off return to within {cfg.max_stability_deg:g} deg / "
+                       f"{cfg.max_stability_voxels:g} voxel (got {e.stability_deg:.2f} / {e.stability_voxels:.2f}), "
+                       f"overlap >= {cfg.min_stable_overlap}")
+    return hint + (f" and an overlap that pins the pose down, constraint >= {cfg.min_low_overlap_constraint} "
+                   f"(got {-1.0 if e.constraint is None else e.constraint:.3f})")
 
 
 Check = Callable[[GlobalEvidence, GlobalConfig], "str | None"]
@@ -103,8 +126,7 @@ def _coincidence(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     its answers must show the low-overlap evidence whatever their overlap."""
     if not e.full_graph or e.oriented:
         return None
-    if e.rmse_voxels is not None and e.rmse_voxels <= cfg.max_low_overlap_rmse and (
-            e.constraint is not None and e.constraint >= cfg.min_low_overlap_constraint):
+    if low_overlap_admitted(e, cfg):
         return None
     return ("full-graph search: the overlapping points do not coincide closely enough" + _low_overlap_hint(e, cfg))
 

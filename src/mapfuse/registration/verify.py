@@ -32,6 +32,7 @@ class Verdict:
     T: np.ndarray  # refined
     candidate: Candidate
     violation: float | None
+    windows: tuple | None = None  # the narrowing refinement's windows that made T (None: the default one)
 
     def rank(self) -> tuple:
         return (self.plausible, self.score, self.key)
@@ -49,6 +50,7 @@ class Verified:
     ambiguity: float  # best distinct plausible rival's score / the winner's
     free_space_violation: float | None
     score: float | None  # None: no candidate could be refined
+    windows: tuple | None = None  # the winner's narrowing refinement windows (None: the default refinement)
 
 
 def refine_wide(src_d, tgt_d, T0, eps, with_scale):
@@ -60,6 +62,19 @@ def refine_wide(src_d, tgt_d, T0, eps, with_scale):
         # a scale that runs away during refinement lets the source shrink into whatever it overlaps
         # (near-flat terrain does this); score such a candidate rigidly at its own scale instead
         r = register(src_d, tgt_d, "p2plane", init=T0, with_scale=False, **kw)
+    return r
+
+
+def refine_narrowing(src_d, tgt_d, T0, eps, windows):
+    """Rigid point-to-plane ICP in windows narrowing over ``windows`` (multiples of eps). A small overlap
+    without sensor positions: in one wide window the points beside the overlap drag the pose off (scanner
+    crops 21 m apart: a clique 1 deg from the truth refined to 8 deg at 2 eps, kept within 1 deg narrowing
+    to eps / 2); a window narrow from the start cannot pull a start a few voxels off back in."""
+    kw = {"voxel_size": 0.0, "max_iterations": 15, "k_neighbors": REFINE_NEIGHBOURS}
+    r = None
+    for w in windows:
+        r = register(src_d, tgt_d, "p2plane", init=T0 if r is None else r.T_target_source, with_scale=False,
+                     max_correspondence_distance=w * eps, **kw)
     return r
 
 
@@ -82,14 +97,15 @@ def refine_tight(src_d, tgt_d, T0, eps, with_scale):
 
 
 def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented: bool = False,
-           tgt_prep: PreparedCloud | None = None) -> Verified:
+           tgt_prep: PreparedCloud | None = None, schedules: tuple | None = None) -> Verified:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
     at a tight threshold: coarse consensus alone cannot separate look-alike poses. When a clearly
     different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1).
     With viewpoints, candidates that contradict what a sensor saw as empty space rank last and are no
     rivals: a pose that the observations rule out is not an alternative. With both viewpoints
     (``oriented``) the refinement closes its window and the score subtracts the contradictions, since
-    the overlaps compared there can be small."""
+    the overlaps compared there can be small. ``schedules``: rigid narrowing refinements (refine_narrowing's
+    windows), each candidate judged once per schedule, instead of the default refinement."""
     # one prepared target (tree, normals) for every refinement below instead of one per call
     tgt_fit = tgt_prep if tgt_prep is not None else PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS)
     # what stays the same across candidates is made once: the target's range image, and per source
@@ -103,8 +119,11 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
                                      observed(src_d, viewpoints[0]) if viewpoints[0] is not None else None)
         return per_source[id(src_d)][1:]
 
-    def judge(cand, T0, src_fit):
-        r = (refine_tight if oriented else refine_wide)(src_fit, tgt_fit, T0, eps, cfg.with_scale)
+    def judge(cand, T0, src_fit, windows=None):
+        if windows is not None:
+            r = refine_narrowing(src_fit, tgt_fit, T0, eps, windows)
+        else:
+            r = (refine_tight if oriented else refine_wide)(src_fit, tgt_fit, T0, eps, cfg.with_scale)
         index_s, source_image = source_aids(cand.src_d)
         fitness, coverage, _ = overlap(r.T_target_source, cand.src_d, tgt_d, index_t, eps / 3.0, index_s)
         viol = alignment_violation(r.T_target_source, cand.src_d, tgt_d, *viewpoints, tolerance=eps,
@@ -115,7 +134,7 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
             score = min(fitness, coverage) - cfg.free_space_weight * viol
         else:
             score = np.sqrt(fitness * coverage)
-        return Verdict(plausible, float(score), cand.key, r.T_target_source, cand, viol)
+        return Verdict(plausible, float(score), cand.key, r.T_target_source, cand, viol, windows)
 
     refined = []
     rng = np.random.default_rng(cfg.seed)
@@ -124,10 +143,11 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
         if oriented and len(src_fit) > cfg.screen_points:
             # many candidates with viewpoints: screened on a subsample, the best few refined in full below
             src_fit = src_fit[rng.choice(len(src_fit), cfg.screen_points, replace=False)]
-        try:
-            refined.append(judge(cand, cand.T, src_fit))
-        except MapfuseError:  # a candidate that cannot be refined is simply not chosen
-            continue
+        for windows in schedules or (None,):
+            try:
+                refined.append(judge(cand, cand.T, src_fit, windows))
+            except MapfuseError:  # a candidate that cannot be refined is simply not chosen
+                continue
     if oriented:
         refined.sort(key=Verdict.rank, reverse=True)
         # refined in full: the best few distinct poses (candidates often converge to one pose while
@@ -156,7 +176,7 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     rivals = [max(x.score, 0.0) for x in refined[1:] if x.plausible and distinct_poses(x.T, top.T, eps)]
     ambiguity = float(rivals[0] / top.score) if rivals and top.score > 0 else 0.0
     fitness, coverage, rmse = overlap(top.T, top.candidate.src_d, tgt_d, index_t, eps, source_aids(top.candidate.src_d)[0])
-    return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score)
+    return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score, top.windows)
 
 
 def overlap_constraint(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex, target_normals: np.ndarray,
