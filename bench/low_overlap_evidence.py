@@ -6,9 +6,10 @@ trust checks read.
                                                         [--only disc] [--scale] [--set clique_search=full]
 
 Cases: scanner crops of the LiDAR pair (bench/low_overlap.py, 12 m reach, three lines), its half-space crops
-("slab"), and top2 / bun090 / bun270 / bun180 / top3 -> bun000. Right: < 2 deg (bunny 3 deg) and < 2 voxels
-(and < 2 % scale). ``rmse_v``: inlier RMSE / target voxel; ``con``: verify.overlap_constraint of the answer
-(of the last search that ran: the full-graph one when the greedy answer escalated).
+("slab"), top2 / bun090 / bun270 / bun180 / top3 -> bun000, and indoor Kinect frame pairs 1->3, 1->5, 2->5 of
+rgbd_5frames_slambook2, whole and cropped (left / right 45 % of the image). Right: < 2 deg (bunny 3 deg) and < 2 voxels
+(and < 2 % scale); the RGB-D pairs: < 5 deg and < 0.5 m (their reference's scatter). ``rmse_v``: inlier RMSE / target voxel; ``con``: verify.overlap_constraint of the answer
+and the stability of the answer returned (the full-graph search's when the escalation was trusted).
 """
 
 from __future__ import annotations
@@ -48,11 +49,60 @@ _first_failure = global_.first_failure
 
 
 def _judged(checks, evidence, cfg):
-    _last["evidence"] = evidence
-    return _first_failure(checks, evidence, cfg)
+    failure = _first_failure(checks, evidence, cfg)
+    _last.setdefault("judged", []).append((evidence, failure, _last.get("c", -1.0)))
+    return failure
+
+
+def _answer_evidence():
+    """The evidence of the answer register_global returned: the full-graph search's when the escalation was
+    trusted, else the first search's (the trust checks run once per search)."""
+    judged = _last.pop("judged")
+    evidence, _, constraint = judged[1] if len(judged) == 2 and judged[1][1] is None else judged[0]
+    _last["evidence"], _last["c"] = evidence, constraint
 
 
 global_.first_failure = _judged  # so is the stability (trust.GlobalEvidence)
+
+
+RGBD_EXTENT = 3.0  # the random poses' translations (m) for the RGB-D cases
+RIGHT_RGBD = (5.0, 0.5)  # deg, m: the RGB-D reference's own scatter
+
+
+def rgbd_cases(pairs=((1, 3), (1, 5), (2, 5))):
+    """Indoor room-scale pairs from the real slambook2 Kinect frames: whole frames and crops (the source keeps
+    the image's left 45 %, the target its right 45 %), reference = pose.txt refined by plane-to-plane ICP on the
+    whole frames. That reference is loose: refinements from pose.txt with other voxels / windows end 1.4-3.9 deg
+    and 0.05-0.49 m apart (measured), so an answer counts as right within 5 deg and 0.5 m here (RIGHT_RGBD)."""
+    import cv2
+
+    from mapfuse.registration import register
+    from mapfuse.sensors.depth import depth_to_cloud
+
+    d = DATA / "rgbd_5frames_slambook2"
+    K = np.array([[518.0, 0, 325.5], [0, 519.0, 253.5], [0, 0, 1]])
+    poses = np.loadtxt(d / "pose.txt")
+    T_wc = [tf.make_transform(tf.quat_to_matrix(p[3:7], "xyzw"), p[:3]) for p in poses]
+    depth = [cv2.imread(str(d / f"depth/{i}.pgm"), cv2.IMREAD_UNCHANGED) for i in range(1, 6)]
+
+    def cloud(i, cols=None):
+        dp = depth[i - 1].copy()
+        if cols is not None:
+            keep = np.zeros(dp.shape[1], bool)
+            keep[cols] = True
+            dp[:, ~keep] = 0
+        return depth_to_cloud(dp, K, 1000.0, max_depth=7.0).points
+
+    out = {}
+    for a, b in pairs:
+        T_conf = tf.invert(T_wc[b - 1]) @ T_wc[a - 1]
+        T_ref = register(cloud(a), cloud(b), "plane2plane", init=T_conf, voxel_size=0.02,
+                         max_correspondence_distance=0.08).T_target_source
+        for name, (s, t) in {"frames": (cloud(a), cloud(b)),
+                             "crops": (cloud(a, slice(0, 288)), cloud(b, slice(352, 640)))}.items():
+            ov = lo.area_overlap(s, t, T_ref, 0.05)
+            out[f"rgbd {a}->{b} {name} ({ov:.0%} by area)"] = (s, t, T_ref, RGBD_EXTENT)
+    return out
 
 
 def cases(distances):
@@ -67,6 +117,7 @@ def cases(distances):
     T0 = tf.invert(bunny_pose("bun000.ply"))
     for n in ("top2.ply", "bun090.ply", "bun270.ply", "bun180.ply", "top3.ply"):
         out[n[:-4]] = (read_cloud(b / n).points, read_cloud(b / "bun000.ply").points, T0 @ bunny_pose(n), 0.2)
+    out.update(rgbd_cases())
     return out
 
 
@@ -90,9 +141,13 @@ def main() -> int:
         for k in range(args.poses):
             P = random_similarity(rng, np.pi, extent, (0.3, 3.0) if args.scale else (1.0, 1.0))
             g = register_global(tf.apply(P, s), t, with_scale=args.scale, **overrides)
+            _answer_evidence()
             e = tf.transform_errors(g.T_target_source @ P, T_gt)
-            ok = (e["scale_error"] < 0.02 and e["rotation_error_deg"] < (3.0 if extent < 1 else 2.0)
-                  and e["translation_error"] < 2 * g.voxel_size_target)
+            if extent == RGBD_EXTENT:
+                ok = e["rotation_error_deg"] < RIGHT_RGBD[0] and e["translation_error"] < RIGHT_RGBD[1]
+            else:
+                ok = (e["scale_error"] < 0.02 and e["rotation_error_deg"] < (3.0 if extent < 1 else 2.0)
+                      and e["translation_error"] < 2 * g.voxel_size_target)
             print(json.dumps(dict(
                 case=name, k=k, ok=bool(ok), rot=round(e["rotation_error_deg"], 1), tr=round(e["translation_error"], 3),
                 cons=g.consensus, fit=round(g.fitness, 3), cov=round(g.coverage, 3),

@@ -136,9 +136,36 @@ def test_scans_from_scanners_21_m_apart_are_solved_by_the_full_graph_search(lida
     assert g.trustworthy, g.reason
 
 
+def test_scans_from_scanners_21_m_apart_on_the_hardest_line_are_solved(lidar_pair):
+    """12 % overlap by area on the line where a clique 1 deg from the truth used to be refined 8 deg off in one
+    wide window and refused: narrowing windows keep it, and refinements from 3 deg / 1.5 voxels off come back
+    to it, which trusts it although its overlap's constraint is small (0.007); at half the voxel the answer is
+    polished (bench/low_overlap.py: 4 of 5 poses solved and trusted, the fifth refused)."""
+    src, tgt, T = _scanner_crops(lidar_pair, 21.0, 1.6)
+    assert 0.10 <= _area_overlap(src, tgt, T) <= 0.14
+    P = random_similarity(np.random.default_rng(0), np.pi, 20.0, (1.0, 1.0))
+    g = register_global(tf.apply(P, src), tgt, with_scale=False)
+    e = tf.transform_errors(g.T_target_source @ P, T)
+    assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 2 * g.voxel_size_target, (e, g.reason)
+    assert g.trustworthy and g.low_overlap, g.reason
+
+
+def test_a_stable_wrong_pose_is_refused(lidar_pair):
+    """Scanners 24 m apart share nothing; from this pose the full-graph search's answer is 180 deg off yet a
+    stable minimum (refinements from 3 deg / 1.5 voxels off return within 0.03 deg / 0.01 voxel): its
+    overlapping points do not coincide closely enough (inlier RMSE 0.75 voxel) and a rival fits 76 % as well,
+    so it is refused; stability alone would not have been enough (bench/low_overlap_evidence.py)."""
+    src, tgt, T = _scanner_crops(lidar_pair, 24.0, 0.0)
+    P = random_similarity(np.random.default_rng(0), np.pi, 20.0, (1.0, 1.0))
+    g = register_global(tf.apply(P, src), tgt, with_scale=False)
+    e = tf.transform_errors(g.T_target_source @ P, T)
+    assert e["rotation_error_deg"] > 10.0  # wrong, as measured
+    assert not g.trustworthy, g.reason
+
+
 @pytest.mark.parametrize("distance, angle", [(21.0, 1.6), (22.0, 0.0), (24.0, 1.6)])
 def test_scanner_crops_with_less_overlap_are_never_trusted_wrong(lidar_pair, distance, angle):
-    """12-18 % on the line the search does not solve (answers 37-143 deg off), 5-10 % (22 m: near misses 4-5 deg
+    """12 % on the hardest line (the second pose: 37 deg off, refused), 5-10 % (22 m: near misses 4-5 deg
     off whose overlap lets the pose turn) and no overlap at all (24 m): found or refused, never trusted when
     wrong (each refusal also runs the full-graph search)."""
     src, tgt, T = _scanner_crops(lidar_pair, distance, angle)

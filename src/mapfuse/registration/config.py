@@ -155,25 +155,37 @@ class GlobalConfig:
     min_fitness: Fraction = 0.25  # fraction of source points near the target after alignment
     min_coverage: Fraction = 0.05  # fraction of target points near the aligned source
     min_overlap: Fraction = 0.45  # sqrt(fitness x coverage): true poses >= 0.69, wrong ones <= 0.37 (BENCHMARKS.md)
-    # below min_overlap (no sensor positions), trusted only if the overlapping points coincide: inlier RMSE / voxel,
-    # true 0.47-0.72, wrong 0.78-1.03 (LiDAR scanner crops, bunny pairs; BENCHMARKS.md)
-    max_low_overlap_rmse: Pos = 0.74
+    # below min_overlap (no sensor positions), trusted only if the overlapping points coincide: inlier RMSE / voxel
+    # after the narrowing refinement, right 0.47-0.68, wrong and stable 0.68-0.80 (the 0.68 one: a rival at 98 %)
+    max_low_overlap_rmse: Pos = 0.72
+    # where stability is not measured (never on the global stage's own path, kept for callers' evidence):
     min_low_overlap: Fraction = 0.13  # that path's sqrt(fitness x coverage): true >= 0.144, near misses 4-13 deg off <= 0.125
-    min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 13-117 matches)
-    # that path's verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
+    min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 11-222 matches)
+    # verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
     min_low_overlap_constraint: Fraction = 0.03
-    # the low-overlap path's re-initialisation test (stability.py): starts this far off the answer
+    # the low-overlap path's re-initialisation test (stability.py): starts this far off the answer ...
     stability_angle_deg: Pos = 3.0
     stability_shift_voxels: Pos = 1.5
-    # ... and must come back this close (right answers: 0.00-0.02 deg / 0.00-0.01 voxel; wrong ones that pass the
-    # inlier RMSE: >= 0.96 deg or >= 2.3 voxels; BENCHMARKS.md "fourth round")
+    # ... must come back this close (right answers: 0.00-0.02 deg / 0.00 voxel; wrong ones within the RMSE:
+    # >= 0.96 deg or >= 2.3 voxels; BENCHMARKS.md "fourth round")
     max_stability_deg: Pos = 0.25
     max_stability_voxels: Pos = 0.25
     # a stable answer's sqrt(fitness x coverage): right 0.083-0.146 on scanner crops 21-22 m apart
     min_stable_overlap: Fraction = 0.07
+    # a stable low-overlap answer's rival (verify's ambiguity): right 0-0.36, stable wrong ones 0.31-0.98
+    max_low_overlap_ambiguity: Fraction = 0.5
     # the full-graph search's refinements, rigid, windows in inlier thresholds narrowing (verify.refine_narrowing):
-    # both, since each keeps a true pose where the other drifts 2-5 deg (scanner crops 21 m apart; BENCHMARKS.md)
+    # both, since each keeps a true pose where the other drifts 2-5 deg (scanner crops 21 m apart; BENCHMARKS.md);
+    # the first also refines every low-overlap answer before its evidence is read
     low_overlap_refine_windows: tuple[tuple[Pos, ...], ...] = ((2.0, 1.0, 0.5), (1.0, 0.5))
+    # a trusted low-overlap answer's last refinement (global_.polish_low_overlap): at the global voxel / this factor,
+    # windows in inlier thresholds narrowing (a 12 % overlap settles 4 deg off at the global voxel, 0.6 deg at half)
+    low_overlap_polish_factor: Num = Field(2.0, ge=1)
+    low_overlap_polish_windows: tuple[Pos, ...] = (1.0, 0.5)
+    polish_max_points: Int = Field(16_000, ge=20)  # per cloud at that finer voxel (~0.1 s per refinement)
+    # a polish moving the answer farther than this is not kept (the evidence vouched for the answer's basin)
+    polish_max_move_deg: Pos = 6.0
+    polish_max_move_voxels: Pos = 3.0
     max_points: Int = Field(4000, ge=20)  # per cloud after downsampling (features are O(n k))
     clique_seeds: Int = Field(5, ge=1)  # greedy cliques grown per scale hypothesis
     # "full": top-k matches and cliques of the whole compatibility graph (TEASER++ / KISS-Matcher style);

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
-from mapfuse.errors import InputError, RegistrationError
+from mapfuse.errors import InputError, MapfuseError, RegistrationError
 from mapfuse.geometry.neighbors import (
     NeighborIndex,
     local_covariances,
@@ -48,7 +48,7 @@ from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.stability import Stability, pose_stability
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
-from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, verify
+from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, refine_narrowing, verify
 from mapfuse.registration.visibility import as_viewpoint
 
 log = logging.getLogger(__name__)
@@ -83,14 +83,48 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
                for c in pool)
 
 
-def low_overlap_stability(T, src_d, index_t, tgt_prep, eps, voxel, cfg: GlobalConfig, windows=None) -> Stability:
-    """stability.pose_stability of an answer, perturbed about the centroid of its overlapping points."""
+def _overlap_centre(T, src_d, index_t, eps) -> np.ndarray:
     moved = tf.apply(T, src_d)
     _, d2 = index_t.nearest(moved)
     near = d2 <= eps * eps
-    centre = moved[near].mean(axis=0) if near.any() else moved.mean(axis=0)
-    return pose_stability(T, src_d, tgt_prep, eps, voxel, centre, cfg.stability_angle_deg,
-                          cfg.stability_shift_voxels, windows)
+    return moved[near].mean(axis=0) if near.any() else moved.mean(axis=0)
+
+
+def low_overlap_evidence(T, src_d, tgt_prep, index_t, eps, vt, cfg: GlobalConfig) -> tuple[np.ndarray, Stability]:
+    """A low-overlap answer (centred frames) refined rigidly in narrowing windows at the global voxel
+    (verify.refine_narrowing; one wide window drags a small overlap off), and how stable that refinement is
+    under re-initialisation (stability.py). An answer that cannot be refined is infinitely unstable."""
+    windows = cfg.low_overlap_refine_windows[0]
+
+    def refine(start):
+        return refine_narrowing(src_d, tgt_prep, start, eps, windows).T_target_source
+
+    try:
+        home = refine(T)
+    except MapfuseError:
+        return T, Stability(float("inf"), float("inf"))
+    centre = _overlap_centre(home, src_d, index_t, eps)
+    return home, pose_stability(home, refine, centre, cfg.stability_angle_deg, cfg.stability_shift_voxels * vt, vt)
+
+
+def polish_low_overlap(T, src_c, tgt_c, eps, vt, cfg: GlobalConfig) -> np.ndarray:
+    """A trusted low-overlap answer refined at ``vt / low_overlap_polish_factor`` in narrowing windows: at the
+    global voxel the cost's minimum can lie a few degrees off when little overlaps (scanner crops 21 m apart:
+    a clique 0.7 deg from the truth settles 4.1 deg off, stable; at half the voxel 0.6 deg). Kept only if it
+    stays within ``polish_max_move`` of the answer the evidence vouched for."""
+    fine = vt / cfg.low_overlap_polish_factor
+    src_f, _ = _downsample_to(src_c, fine, cfg.polish_max_points, cfg.seed)
+    tgt_f, _ = _downsample_to(tgt_c, fine, cfg.polish_max_points, cfg.seed)
+    try:
+        polished = refine_narrowing(src_f, PreparedCloud(tgt_f, k_neighbors=REFINE_NEIGHBOURS,
+                                                         num_threads=cfg.num_threads),
+                                    T, eps, cfg.low_overlap_polish_windows).T_target_source
+    except MapfuseError:
+        return T
+    e = tf.transform_errors(polished, T)
+    if e["rotation_error_deg"] > cfg.polish_max_move_deg or e["translation_error"] > cfg.polish_max_move_voxels * vt:
+        return T
+    return polished
 
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
@@ -242,10 +276,10 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     if not oriented and not cfg.with_scale and (cfg.clique_search == "full" or
                                                 np.sqrt(best.fitness * best.coverage) < cfg.min_overlap):
         # only where the low-overlap evidence decides: the common, wide-overlap path pays nothing
-        # tested with a narrowing refinement also for the greedy search's answers (refined in one wide window):
-        # a wide window lets right answers drift 0.1-1.5 deg from perturbed starts (BENCHMARKS.md)
-        stability = low_overlap_stability(best.T, best.candidate.src_d, index_t, tgt_prep, eps, vt, cfg,
-                                          best.windows or cfg.low_overlap_refine_windows[0])
+        home, stability = low_overlap_evidence(best.T, best.candidate.src_d, tgt_prep, index_t, eps, vt, cfg)
+        fitness, coverage, rmse = overlap(home, best.candidate.src_d, tgt_d, index_t, eps)
+        best = replace(best, T=home, fitness=fitness, coverage=coverage, rmse=rmse)
+        constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ best.T @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
@@ -256,6 +290,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                               stability_deg=None if stability is None else stability.rotation_deg,
                               stability_voxels=None if stability is None else stability.translation_voxels)
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
+    if failure is None and stability is not None:
+        T_c = polish_low_overlap(best.T, src_c, tgt_c, eps, vt, cfg)
+        T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),
         fitness=best.fitness, coverage=best.coverage, inlier_rmse=best.rmse, trustworthy=failure is None,

@@ -1,21 +1,20 @@
 """Evidence for a low-overlap answer beyond its residuals: does the refined pose come back when the
-refinement starts elsewhere, and do the matches that vouch for it span the overlap?
+refinement starts elsewhere?
 
 Why: a true alignment is the bottom of a basin, so refinements started a few degrees and voxels away
 return to it; a wrong pose that lays one surface on another (a wall on a wall, a floor on a floor) sits in
-a trough and the refinements end wherever they slid. A clique of true matches spreads over the shared
-area; the chance agreements that make a wrong clique tend to crowd on one repetitive patch.
+a trough and the refinements end wherever they slid.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from mapfuse import transforms as tf
 from mapfuse.errors import MapfuseError
-from mapfuse.registration.verify import refine_narrowing, refine_wide
 
 
 @dataclass
@@ -47,23 +46,13 @@ def perturbed_starts(T: np.ndarray, centre: np.ndarray, angle_deg: float, shift:
     return out
 
 
-def pose_stability(T: np.ndarray, src_d: np.ndarray, tgt_prep, eps: float, voxel: float, centre: np.ndarray,
-                   angle_deg: float, shift_voxels: float, windows: tuple | None = None) -> Stability:
-    """Refine ``T`` (centred frames, rigid) from itself and from six perturbed starts with the refinement
-    that made it (``windows``: verify.refine_narrowing's, None: refine_wide); the worst distance of the
-    perturbed ends from the first end. A start that cannot be refined counts as not coming back."""
-
-    def refine(start):
-        if windows is None:
-            return refine_wide(src_d, tgt_prep, start, eps, False).T_target_source
-        return refine_narrowing(src_d, tgt_prep, start, eps, windows).T_target_source
-
-    try:
-        home = refine(T)
-    except MapfuseError:
-        return Stability(float("inf"), float("inf"))
+def pose_stability(home: np.ndarray, refine: Callable[[np.ndarray], np.ndarray], centre: np.ndarray,
+                   angle_deg: float, shift: float, voxel: float) -> Stability:
+    """Refine from six starts around ``home`` (an answer ``refine`` already converged to; ``shift`` in the
+    points' unit, ``centre`` the overlap's centroid); the worst distance of their ends from ``home``, the
+    translation in ``voxel`` units. A start that cannot be refined counts as not coming back."""
     worst_r = worst_t = 0.0
-    for start in perturbed_starts(home, centre, angle_deg, shift_voxels * voxel):
+    for start in perturbed_starts(home, centre, angle_deg, shift):
         try:
             end = refine(start)
         except MapfuseError:
@@ -72,14 +61,3 @@ def pose_stability(T: np.ndarray, src_d: np.ndarray, tgt_prep, eps: float, voxel
         worst_r = max(worst_r, e["rotation_error_deg"])
         worst_t = max(worst_t, e["translation_error"] / voxel)
     return Stability(float(worst_r), float(worst_t))
-
-
-def inlier_spread(points: np.ndarray, voxel: float) -> float:
-    """The spread of the matched points that vouch for a pose along their thinnest horizontal-or-not
-    direction: the square root of the second eigenvalue of their covariance, in voxels (a line of matches
-    pins nothing across it; the smallest eigenvalue is ~0 for matches on one floor or wall)."""
-    if len(points) < 3:
-        return 0.0
-    c = points - points.mean(axis=0)
-    ev = np.linalg.eigvalsh(c.T @ c / len(c))
-    return float(np.sqrt(max(ev[1], 0.0)) / voxel)

@@ -57,7 +57,7 @@ def low_overlap_admitted(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
     if e.consensus < cfg.min_low_overlap_consensus:
         return False
     if e.stability_deg is not None:
-        return stable(e, cfg) and ov >= cfg.min_stable_overlap
+        return stable(e, cfg) and ov >= cfg.min_stable_overlap and e.ambiguity <= cfg.max_low_overlap_ambiguity
     return ov >= cfg.min_low_overlap and e.constraint is not None and e.constraint >= cfg.min_low_overlap_constraint
 
 
@@ -70,7 +70,8 @@ def _low_overlap_hint(e: GlobalEvidence, cfg: GlobalConfig) -> str:
         return hint + (f" and a pose that refinements from {cfg.stability_angle_deg:g} deg / "
                        f"{cfg.stability_shift_voxels:g} voxels off return to within {cfg.max_stability_deg:g} deg / "
                        f"{cfg.max_stability_voxels:g} voxel (got {e.stability_deg:.2f} / {e.stability_voxels:.2f}), "
-                       f"overlap >= {cfg.min_stable_overlap}")
+                       f"overlap >= {cfg.min_stable_overlap} and no rival above {cfg.max_low_overlap_ambiguity:.0%} "
+                       f"(got {e.ambiguity:.0%})")
     return hint + (f" and an overlap that pins the pose down, constraint >= {cfg.min_low_overlap_constraint} "
                    f"(got {-1.0 if e.constraint is None else e.constraint:.3f})")
 
