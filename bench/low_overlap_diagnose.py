@@ -1,6 +1,8 @@
 """Why a low-overlap pair fails (issue 10 item 6): for each random pose, how many of the full-graph search's
-feature matches are true (within the inlier threshold of the reference), the largest set of true matches vs
-the cliques found, each clique's pose error, and the verified answer.
+feature matches are true (within the inlier threshold of the reference), the true partner's feature rank, the
+largest clique of true matches vs the cliques found and each clique's pose error, where the three best cliques
+end after rigid point-to-plane refinements in several window schedules (and how far refinements from 3 deg /
+1.5 voxels and 2 deg / 1 voxel off end from them), and what register_global answers.
 
     PYTHONPATH=src python bench/low_overlap_diagnose.py [--distance 21] [--angle 1.6] [--poses 5]
                                                         [--set top_k_matches=3 ...]
@@ -24,7 +26,6 @@ from scipy.spatial import cKDTree  # noqa: E402
 
 import low_overlap as lo  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
-from mapfuse.geometry.voxel import voxel_downsample  # noqa: E402
 from mapfuse.registration.candidates import full_graph_candidates, top_k_both_ways  # noqa: E402
 from mapfuse.registration.config import GlobalConfig  # noqa: E402
 from mapfuse.registration.global_ import _downsample_to  # noqa: E402

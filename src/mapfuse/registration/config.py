@@ -158,7 +158,7 @@ class GlobalConfig:
     # below min_overlap (no sensor positions), trusted only if the overlapping points coincide: inlier RMSE / voxel
     # after the narrowing refinement, right 0.47-0.68, wrong and stable 0.68-0.80 (the 0.68 one: a rival at 98 %)
     max_low_overlap_rmse: Pos = 0.72
-    # where stability is not measured (never on the global stage's own path, kept for callers' evidence):
+    # where stability is not measured (an answer at or above min_overlap whose fitness alone is low):
     min_low_overlap: Fraction = 0.13  # that path's sqrt(fitness x coverage): true >= 0.144, near misses 4-13 deg off <= 0.125
     min_low_overlap_consensus: Int = Field(10, ge=3)  # that path's consensus (true: 11-222 matches)
     # verify.overlap_constraint (true: 0.038-0.063; a pose slid 1.1 m along a wall and floor: 0.017)
