@@ -271,7 +271,6 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     narrowing = cfg.clique_search == "full" and not oriented and not cfg.with_scale
     best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep,
                   schedules=cfg.low_overlap_refine_windows if narrowing else None)
-    constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
     stability = None
     if not oriented and not cfg.with_scale and (cfg.clique_search == "full" or
                                                 np.sqrt(best.fitness * best.coverage) < cfg.min_overlap):
@@ -279,7 +278,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         home, stability = low_overlap_evidence(best.T, best.candidate.src_d, tgt_prep, index_t, eps, vt, cfg)
         fitness, coverage, rmse = overlap(home, best.candidate.src_d, tgt_d, index_t, eps)
         best = replace(best, T=home, fitness=fitness, coverage=coverage, rmse=rmse)
-        constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
+    constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ best.T @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
