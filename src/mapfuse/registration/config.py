@@ -185,6 +185,10 @@ class GlobalConfig:
     max_free_space_violation: Fraction = 0.08  # true poses <= 0.064, wrong ones >= 0.10 (bunny, LiDAR)
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
+    # with viewpoints and an unknown scale: hypotheses whose best candidate overlaps most evenly get that whole share
+    # (the true one led on top2 -> bun000 with min(fitness, coverage) 0.37-0.41 vs <= 0.33), the others this many
+    verify_full_hypotheses: Int = Field(3, ge=1)
+    verify_per_other_hypothesis: Int = Field(2, ge=1)
     screen_points: Int = Field(1000, ge=20)  # source points of the screening refinement
     # screened below this fraction of the leader's score: not refined in full (cannot win nor rival it at max_ambiguity)
     full_refine_ratio: Fraction = 0.5

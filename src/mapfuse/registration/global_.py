@@ -82,6 +82,44 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
                for c in pool)
 
 
+def _balanced_overlap(c: Candidate) -> float:
+    """min(fitness, coverage): a source shrunken by a wrong scale raises its fitness, never its coverage."""
+    return min(c.fitness, c.coverage)
+
+
+def _to_verify(pool: list[Candidate], oriented: bool, eps: float, cfg: GlobalConfig) -> list[Candidate]:
+    """The candidates worth a refinement: the best few *different* poses (pool sorted by key), so that a
+    look-alike rival, if any, gets compared.
+
+    With viewpoints every scale hypothesis gets its own share, so that well-fitting wrong scales (a shrunken
+    source fits anywhere) cannot crowd out the hypothesis that holds the truth; the true pose there often
+    comes from a candidate far down its hypothesis' ranking (23-96 deg off, found by the refinement). With an
+    unknown scale only the ``verify_full_hypotheses`` hypotheses whose best candidate overlaps most evenly
+    (``_balanced_overlap``) get the whole share, the others ``verify_per_other_hypothesis`` each."""
+    if not oriented:
+        groups, shares = [pool], [cfg.verify_candidates]
+    else:
+        by_hyp = {}
+        for c in pool:
+            by_hyp.setdefault(c.hypothesis, []).append(c)
+        groups = list(by_hyp.values())
+        shares = [cfg.verify_per_hypothesis] * len(groups)
+        if cfg.with_scale:
+            order = sorted(range(len(groups)), key=lambda g: max(map(_balanced_overlap, groups[g])), reverse=True)
+            for g in order[cfg.verify_full_hypotheses:]:
+                shares[g] = min(cfg.verify_per_other_hypothesis, cfg.verify_per_hypothesis)
+    chosen: list[Candidate] = []
+    for group, share in zip(groups, shares):
+        taken: list[Candidate] = []
+        for cand in group:
+            if all(distinct_poses(cand.T, c.T, eps) for c in taken):
+                taken.append(cand)
+            if len(taken) == share:
+                break
+        chosen += taken
+    return chosen
+
+
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                     config: GlobalConfig | None = None, **overrides) -> GlobalResult:
     """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
@@ -135,9 +173,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         band = cfg.scale_hypothesis_span ** (1.0 / max(cfg.scale_hypotheses - 1, 1)) * 1.05
     else:
         hyps, band = np.array([1.0]), 1.0
-    if not oriented:
+    if not oriented or cfg.with_scale:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
-        # oriented search keeps its order: its pair sampling draws from one random stream)
+        # rigid oriented search has one hypothesis, whose pair sampling keeps its random stream)
         hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
 
     def target_features():
@@ -167,7 +205,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     report: list[dict] = []
     rng = np.random.default_rng(cfg.seed)
     for k, s_h in enumerate(hyps):
-        if pool and not oriented and _decisive(pool, cfg):
+        if pool and _decisive(pool, cfg):
             break
         features = source_features(s_h)
         if features is None:
@@ -206,21 +244,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     if not pool:
         raise RegistrationError("global registration found no consistent correspondences at any scale")
     pool.sort(key=lambda c: c.key, reverse=True)
-    # verify the best few *different* poses, so that a look-alike rival, if any, gets compared; with
-    # viewpoints every scale hypothesis gets its own share, so that well-fitting wrong scales (a shrunken
-    # source fits anywhere) cannot crowd out the hypothesis that holds the truth
-    groups = ([[c for c in pool if c.hypothesis == h] for h in dict.fromkeys(c.hypothesis for c in pool)]
-              if oriented else [pool])
-    per_group = cfg.verify_per_hypothesis if oriented else cfg.verify_candidates
-    chosen: list[dict] = []
-    for group in groups:
-        taken: list[dict] = []
-        for cand in group:
-            if all(distinct_poses(cand.T, c.T, eps) for c in taken):
-                taken.append(cand)
-            if len(taken) == per_group:
-                break
-        chosen += taken
+    chosen = _to_verify(pool, oriented, eps, cfg)
     tgt_prep = PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads)
     best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep)
     constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
