@@ -131,3 +131,19 @@ def test_no_return_zeros_are_not_contradictions(lidar_pair):
     base = alignment_violation(T, sd, td, (0, 0, 0), (0, 0, 0), tolerance=0.5)
     with_zeros = np.vstack([sd, np.zeros((len(sd) // 10, 3))])  # 10 % no-return points
     assert alignment_violation(T, with_zeros, td, (0, 0, 0), (0, 0, 0), tolerance=0.5) == pytest.approx(base)
+
+
+def test_scale_scan_with_viewpoints_stops_at_a_decisive_hypothesis(data_dir):
+    """With viewpoints and an unknown scale on a wide overlap (bun045 -> bun000, scaled by 7.3), the scan
+    over scale hypotheses starts at the extent-ratio prior and stops once one is decisive: fewer
+    hypotheses tried than configured, and the answer is trusted with its scale within 1 % (issue 10)."""
+    src, tgt = _bunny(data_dir, "bun045.ply"), _bunny(data_dir, "bun000.ply")
+    T_gt = bunny_gt(data_dir, "bun045.ply", "bun000.ply")
+    P = tf.make_transform(scale=7.3) @ random_similarity(np.random.default_rng(3), np.pi, 0.3, (1.0, 1.0))
+    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
+    g = register_global(tf.apply(P, src), tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
+    e = tf.transform_errors(g.T_target_source @ P, T_gt)
+    assert g.trustworthy, g.reason
+    assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 0.005 and e["scale_error"] < 0.01
+    tried = {h["scale_hypothesis"] for h in g.scale_hypotheses}
+    assert len(tried) < GlobalConfig().scale_hypotheses

@@ -189,6 +189,7 @@ class GlobalConfig:
     # (the true one led on top2 -> bun000 with min(fitness, coverage) 0.37-0.41 vs <= 0.33), the others this many
     verify_full_hypotheses: Int = Field(3, ge=1)
     verify_per_other_hypothesis: Int = Field(2, ge=1)
+    coarse_points: Int = Field(1000, ge=20)  # with viewpoints and an unknown scale: points of each cloud in the coarse overlap
     screen_points: Int = Field(1000, ge=20)  # source points of the screening refinement
     # screened below this fraction of the leader's score: not refined in full (cannot win nor rival it at max_ambiguity)
     full_refine_ratio: Fraction = 0.5

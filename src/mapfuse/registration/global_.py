@@ -82,6 +82,11 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
                for c in pool)
 
 
+def _every_nth(points: np.ndarray, at_most: int) -> np.ndarray:
+    """A deterministic subsample of about ``at_most`` points (voxel output is spatially ordered)."""
+    return points[::max(1, int(np.ceil(len(points) / at_most)))]
+
+
 def _balanced_overlap(c: Candidate) -> float:
     """min(fitness, coverage): a source shrunken by a wrong scale raises its fitness, never its coverage."""
     return min(c.fitness, c.coverage)
@@ -176,7 +181,10 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     if not oriented or cfg.with_scale:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
         # rigid oriented search has one hypothesis, whose pair sampling keeps its random stream)
-        hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
+        rank = np.argsort(np.abs(np.log(hyps / prior)), kind="stable")
+        hyps = hyps[rank]
+    else:
+        rank = np.arange(len(hyps))
 
     def target_features():
         n = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
@@ -201,6 +209,10 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     index_t = NeighborIndex(tgt_d)
     tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
 
+    # with viewpoints and an unknown scale ~150 candidates get a coarse overlap: measured on subsamples
+    # (queried against the full clouds' indexes), it costs a quarter and ranks the same way
+    coarse_subsample = oriented and cfg.with_scale
+    coarse_t = _every_nth(tgt_d, cfg.coarse_points) if coarse_subsample else tgt_d
     pool: list[dict] = []
     report: list[dict] = []
     rng = np.random.default_rng(cfg.seed)
@@ -225,8 +237,12 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
                                        num_threads=cfg.num_threads)
-            found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
+            # with an unknown scale each hypothesis draws its own stream, so that its candidates do not
+            # depend on the scan order nor on where the scan stopped
+            draws = np.random.default_rng([cfg.seed, rank[k]]) if cfg.with_scale else rng
+            found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, draws)
         index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
+        coarse_s = _every_nth(src_d, cfg.coarse_points) if coarse_subsample else src_d
         for T, inl in found:
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
@@ -237,7 +253,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
                 rep["rejected"] = "scale left its hypothesis band"
                 continue
-            fitness, coverage, rmse = overlap(T, src_d, tgt_d, index_t, eps, index_s)
+            fitness, coverage, rmse = overlap(T, coarse_s, coarse_t, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
             pool.append(Candidate(T, inl, fitness, coverage, rmse, len(si), float(s_h), band, src_d,
                                   float(np.sqrt(fitness * coverage * len(inl)))))

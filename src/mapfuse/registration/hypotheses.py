@@ -13,6 +13,7 @@ matches cluster inside the overlap, so locally they are ten times denser than ov
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -44,6 +45,26 @@ def _inliers(sR, t, src, tgt, eps, chunk):
         s_b, t_b = (src[b], tgt[b]) if src.ndim == 3 else (src, tgt)
         moved = s_b @ np.transpose(sR[b], (0, 2, 1)) + t[b, None, :]
         out[b] = (np.sum((moved - t_b) ** 2, axis=2) <= eps * eps).sum(axis=1)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _inliers_shared(sR: np.ndarray, t: np.ndarray, src: np.ndarray, tgt: np.ndarray, eps: float) -> np.ndarray:
+    """(H,) inlier counts of H similarities over the same matched rows: one compiled pass instead of
+    (chunk, M, 3) temporaries (the rescoring of 300 poses over ~6,000 matches took ~50 ms in numpy)."""
+    out = np.zeros(len(sR), np.int64)
+    e2 = eps * eps
+    for h in range(len(sR)):
+        A, b = sR[h], t[h]
+        count = 0
+        for m in range(len(src)):
+            x, y, z = src[m, 0], src[m, 1], src[m, 2]
+            dx = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + b[0] - tgt[m, 0]
+            dy = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + b[1] - tgt[m, 1]
+            dz = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + b[2] - tgt[m, 2]
+            if dx * dx + dy * dy + dz * dz <= e2:
+                count += 1
+        out[h] = count
     return out
 
 
@@ -97,7 +118,8 @@ def pair_hypotheses(src: np.ndarray, src_normals: np.ndarray, tgt: np.ndarray, t
     # local support first (cheap, and where the true matches are dense), then all matches for the best
     local = _inliers(sR, t, src[nb[i]], tgt[nb[i]], eps, chunk=2048)
     top = np.argsort(-local, kind="stable")[:rescore]
-    full = _inliers(sR[top], t[top], src, tgt, eps, chunk=32)
+    full = _inliers_shared(np.ascontiguousarray(sR[top]), np.ascontiguousarray(t[top]), np.ascontiguousarray(src, float),
+                           np.ascontiguousarray(tgt, float), float(eps))
     order = top[np.argsort(-full, kind="stable")]
     kept = _distinct(sR, t, order, keep, 10.0, 10.0 * eps)
     out = np.tile(np.eye(4), (len(kept), 1, 1))

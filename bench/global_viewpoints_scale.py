@@ -1,0 +1,83 @@
+"""Global registration with the scanners' positions and an unknown scale: success over random poses.
+
+    PYTHONPATH=src python bench/global_viewpoints_scale.py [--poses 20] [--pairs "bunny top2->bun000,lidar"]
+    PYTHONPATH=/path/to/other/src python bench/global_viewpoints_scale.py ...   # the same for another checkout
+
+The poses and scales are those of bench/run.py's global case (same generator, same draws per pair), so the
+rows match its "mapfuse (unknown scale, viewpoints)" rows; success as there (rotation < 5 deg, translation
+< 5 % of the target's extent). Also printed: trusted, trusted and wrong, the largest scale error of a
+trusted answer (issue 10 item 7: within 1 %), and the median wall and process CPU time of one call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import pin_threads  # noqa: E402
+
+pin_threads()
+
+import numpy as np  # noqa: E402
+
+from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.registration import register_global  # noqa: E402
+from mapfuse.simulate import random_similarity  # noqa: E402
+from run import VIEWPOINTS, pairs  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--poses", type=int, default=20)
+    ap.add_argument("--pairs", default=",".join(VIEWPOINTS), help="comma-separated names of bench/run.py's pairs")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a GlobalConfig override for ablations, e.g. --set verify_full_hypotheses=9")
+    ap.add_argument("--verbose", action="store_true", help="one line per pose that is not a success")
+    ap.add_argument("--only", default="", help="comma-separated pose indices to run (diagnosis)")
+    args = ap.parse_args()
+    overrides = {k: eval(v) for k, v in (a.split("=", 1) for a in args.set)}  # noqa: S307 (numbers from the command line)
+    wanted = args.pairs.split(",")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, {args.poses} poses")
+    rng = np.random.default_rng(2026)  # bench/run.py's generator: drawn for every pair in its order
+    for name, (src, tgt, T_gt, _, _) in pairs().items():
+        extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
+        draws = []
+        for _ in range(args.poses):
+            P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
+            draws.append((P, float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))))
+        if name not in wanted or name not in VIEWPOINTS:
+            continue
+        vs, vt = VIEWPOINTS[name]
+        ok = trusted = wrong = 0
+        walls, cpus, scale_errors = [], [], []
+        if args.only:
+            draws = [draws[int(i)] for i in args.only.split(",")]
+        for P, s in draws:
+            S = tf.make_transform(scale=s)
+            w0, c0 = time.perf_counter(), time.process_time()
+            g = register_global(tf.apply(P, src) * s, tgt, source_viewpoint=tuple(tf.apply(S @ P, np.array([vs]))[0]),
+                                target_viewpoint=vt, **overrides)
+            walls.append(time.perf_counter() - w0)
+            cpus.append(time.process_time() - c0)
+            e = tf.transform_errors(g.T_target_source @ S @ P, T_gt)
+            right = e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent
+            ok += right
+            if args.verbose and not right:
+                print(f"  pose {len(walls) - 1}: {e['rotation_error_deg']:.1f} deg, trusted {g.trustworthy}: {g.reason}")
+            trusted += g.trustworthy
+            wrong += g.trustworthy and not right
+            if g.trustworthy:
+                scale_errors.append(e["scale_error"])
+        n = len(draws)
+        print(f"{name}: success {ok}/{n}, trusted {trusted}/{n}, trusted and wrong {wrong}, largest trusted scale "
+              f"error {max(scale_errors, default=0.0):.4f}; median {np.median(walls):.2f} s (cpu {np.median(cpus):.2f} s)",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
