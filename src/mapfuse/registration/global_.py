@@ -178,13 +178,11 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         band = cfg.scale_hypothesis_span ** (1.0 / max(cfg.scale_hypotheses - 1, 1)) * 1.05
     else:
         hyps, band = np.array([1.0]), 1.0
-    if not oriented or cfg.with_scale:
+    if not oriented:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
-        # rigid oriented search has one hypothesis, whose pair sampling keeps its random stream)
-        rank = np.argsort(np.abs(np.log(hyps / prior)), kind="stable")
-        hyps = hyps[rank]
-    else:
-        rank = np.arange(len(hyps))
+        # oriented search keeps its order: its pair sampling draws from one random stream, and drawn per
+        # hypothesis in prior order it trusted 2 wrong poses of 40 on top2 -> bun000, BENCHMARKS.md)
+        hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
 
     def target_features():
         n = _oriented_normals(tgt_d, cfg.normal_radius_factor * vt, viewpoints[1]) if oriented else None
@@ -237,10 +235,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
                                        num_threads=cfg.num_threads)
-            # with an unknown scale each hypothesis draws its own stream, so that its candidates do not
-            # depend on the scan order nor on where the scan stopped
-            draws = np.random.default_rng([cfg.seed, rank[k]]) if cfg.with_scale else rng
-            found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, draws)
+            found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
         index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
         coarse_s = _every_nth(src_d, cfg.coarse_points) if coarse_subsample else src_d
         for T, inl in found:
