@@ -178,7 +178,8 @@ def pair_candidates(src, n_src, tgt, n_tgt, s_h, band, eps, voxel, cfg, rng) -> 
     a true pose explains only the few true matches, and a least-squares fit over them and the
     outliers that happen to lie near would pull it away."""
     Ts = pair_hypotheses(src, n_src, tgt, n_tgt, eps, s_h / band, s_h * band, min_length=2.5 * voxel, rng=rng,
-                         with_scale=cfg.with_scale, samples=cfg.pair_samples, keep=cfg.pair_candidates)
+                         with_scale=cfg.with_scale, samples=cfg.pair_samples, keep=cfg.pair_candidates,
+                         workers=resolve_threads(cfg.num_threads))
     return [(T, np.nonzero(np.linalg.norm(tf.apply(T, src) - tgt, axis=1) <= eps)[0]) for T in Ts]
 
 

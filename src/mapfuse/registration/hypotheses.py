@@ -87,16 +87,16 @@ def _distinct(sR: np.ndarray, t: np.ndarray, order: np.ndarray, keep: int, rot_d
 def pair_hypotheses(src: np.ndarray, src_normals: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray,
                     eps: float, scale_lo: float, scale_hi: float, min_length: float, rng: np.random.Generator,
                     with_scale: bool = True, samples: int = 40_000, neighbours: int = 48,
-                    angle_tol_deg: float = 20.0, rescore: int = 300, keep: int = 10) -> np.ndarray:
+                    angle_tol_deg: float = 20.0, rescore: int = 300, keep: int = 10, workers: int = 1) -> np.ndarray:
     """Distinct candidate similarities T_tgt_src, (<= keep, 4, 4), best supported first.
 
     ``src[k] <-> tgt[k]`` are putative correspondences (mostly wrong), normals oriented toward each
-    cloud's sensor; ``eps`` and ``min_length`` in target units."""
+    cloud's sensor; ``eps`` and ``min_length`` in target units; ``workers``: threads of the neighbour query."""
     n = len(src)
     if n < 3:
         return np.zeros((0, 4, 4))
     k = min(neighbours, n - 1)
-    _, nb = cKDTree(src).query(src, k=k + 1)
+    _, nb = cKDTree(src).query(src, k=k + 1, workers=workers)
     i = rng.integers(0, n, samples)
     j = nb[i, rng.integers(1, k + 1, samples)]
     ls, ds, a1s, a2s, a3s = _angles(src, src_normals, i, j)
