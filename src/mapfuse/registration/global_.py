@@ -127,6 +127,49 @@ def polish_low_overlap(T, src_c, tgt_c, eps, vt, cfg: GlobalConfig) -> np.ndarra
     return polished
 
 
+def _every_nth(points: np.ndarray, at_most: int) -> np.ndarray:
+    """A deterministic subsample of about ``at_most`` points (voxel output is spatially ordered)."""
+    return points[::max(1, int(np.ceil(len(points) / at_most)))]
+
+
+def _balanced_overlap(c: Candidate) -> float:
+    """min(fitness, coverage): a source shrunken by a wrong scale raises its fitness, never its coverage."""
+    return min(c.fitness, c.coverage)
+
+
+def _to_verify(pool: list[Candidate], oriented: bool, eps: float, cfg: GlobalConfig) -> list[Candidate]:
+    """The candidates worth a refinement: the best few *different* poses (pool sorted by key), so that a
+    look-alike rival, if any, gets compared.
+
+    With viewpoints every scale hypothesis gets its own share, so that well-fitting wrong scales (a shrunken
+    source fits anywhere) cannot crowd out the hypothesis that holds the truth; the true pose there often
+    comes from a candidate far down its hypothesis' ranking (23-96 deg off, found by the refinement). With an
+    unknown scale only the ``verify_full_hypotheses`` hypotheses whose best candidate overlaps most evenly
+    (``_balanced_overlap``) get the whole share, the others ``verify_per_other_hypothesis`` each."""
+    if not oriented:
+        groups, shares = [pool], [cfg.verify_candidates]
+    else:
+        by_hyp = {}
+        for c in pool:
+            by_hyp.setdefault(c.hypothesis, []).append(c)
+        groups = list(by_hyp.values())
+        shares = [cfg.verify_per_hypothesis] * len(groups)
+        if cfg.with_scale:
+            order = sorted(range(len(groups)), key=lambda g: max(map(_balanced_overlap, groups[g])), reverse=True)
+            for g in order[cfg.verify_full_hypotheses:]:
+                shares[g] = min(cfg.verify_per_other_hypothesis, cfg.verify_per_hypothesis)
+    chosen: list[Candidate] = []
+    for group, share in zip(groups, shares):
+        taken: list[Candidate] = []
+        for cand in group:
+            if all(distinct_poses(cand.T, c.T, eps) for c in taken):
+                taken.append(cand)
+            if len(taken) == share:
+                break
+        chosen += taken
+    return chosen
+
+
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                     config: GlobalConfig | None = None, **overrides) -> GlobalResult:
     """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
@@ -182,7 +225,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         hyps, band = np.array([1.0]), 1.0
     if not oriented:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
-        # oriented search keeps its order: its pair sampling draws from one random stream)
+        # oriented search keeps its order: its pair sampling draws from one random stream, and drawn per
+        # hypothesis in prior order it trusted 2 wrong poses of 40 on top2 -> bun000, BENCHMARKS.md)
         hyps = hyps[np.argsort(np.abs(np.log(hyps / prior)), kind="stable")]
 
     def target_features():
@@ -208,11 +252,15 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     index_t = NeighborIndex(tgt_d)
     tree_t = cKDTree(f_t)  # built once, queried by every scale hypothesis
 
-    pool: list[dict] = []
+    # with viewpoints and an unknown scale ~150 candidates get a coarse overlap: measured on subsamples
+    # (queried against the full clouds' indexes), it costs a quarter and ranks the same way
+    coarse_subsample = oriented and cfg.with_scale
+    coarse_t = _every_nth(tgt_d, cfg.coarse_points) if coarse_subsample else tgt_d
+    pool: list[Candidate] = []
     report: list[dict] = []
     rng = np.random.default_rng(cfg.seed)
     for k, s_h in enumerate(hyps):
-        if pool and not oriented and _decisive(pool, cfg):
+        if pool and _decisive(pool, cfg):
             break
         features = source_features(s_h)
         if features is None:
@@ -234,6 +282,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                                        num_threads=cfg.num_threads)
             found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
         index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
+        coarse_s = _every_nth(src_d, cfg.coarse_points) if coarse_subsample else src_d
         for T, inl in found:
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
@@ -244,28 +293,14 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
                 rep["rejected"] = "scale left its hypothesis band"
                 continue
-            fitness, coverage, rmse = overlap(T, src_d, tgt_d, index_t, eps, index_s)
+            fitness, coverage, rmse = overlap(T, coarse_s, coarse_t, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
             pool.append(Candidate(T, inl, fitness, coverage, rmse, len(si), float(s_h), band, src_d,
                                   float(np.sqrt(fitness * coverage * len(inl)))))
     if not pool:
         raise RegistrationError("global registration found no consistent correspondences at any scale")
     pool.sort(key=lambda c: c.key, reverse=True)
-    # verify the best few *different* poses, so that a look-alike rival, if any, gets compared; with
-    # viewpoints every scale hypothesis gets its own share, so that well-fitting wrong scales (a shrunken
-    # source fits anywhere) cannot crowd out the hypothesis that holds the truth
-    groups = ([[c for c in pool if c.hypothesis == h] for h in dict.fromkeys(c.hypothesis for c in pool)]
-              if oriented else [pool])
-    per_group = cfg.verify_per_hypothesis if oriented else cfg.verify_candidates
-    chosen: list[dict] = []
-    for group in groups:
-        taken: list[dict] = []
-        for cand in group:
-            if all(distinct_poses(cand.T, c.T, eps) for c in taken):
-                taken.append(cand)
-            if len(taken) == per_group:
-                break
-        chosen += taken
+    chosen = _to_verify(pool, oriented, eps, cfg)
     tgt_prep = PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS, num_threads=cfg.num_threads)
     # the full-graph search's (small-overlap) candidates get narrowing refinements: one wide window drags them off
     narrowing = cfg.clique_search == "full" and not oriented and not cfg.with_scale

@@ -13,6 +13,7 @@ matches cluster inside the overlap, so locally they are ten times denser than ov
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -47,6 +48,26 @@ def _inliers(sR, t, src, tgt, eps, chunk):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _inliers_shared(sR: np.ndarray, t: np.ndarray, src: np.ndarray, tgt: np.ndarray, eps: float) -> np.ndarray:
+    """(H,) inlier counts of H similarities over the same matched rows: one compiled pass instead of
+    (chunk, M, 3) temporaries (the rescoring of 300 poses over ~6,000 matches took ~50 ms in numpy)."""
+    out = np.zeros(len(sR), np.int64)
+    e2 = eps * eps
+    for h in range(len(sR)):
+        A, b = sR[h], t[h]
+        count = 0
+        for m in range(len(src)):
+            x, y, z = src[m, 0], src[m, 1], src[m, 2]
+            dx = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + b[0] - tgt[m, 0]
+            dy = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + b[1] - tgt[m, 1]
+            dz = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + b[2] - tgt[m, 2]
+            if dx * dx + dy * dy + dz * dz <= e2:
+                count += 1
+        out[h] = count
+    return out
+
+
 def _distinct(sR: np.ndarray, t: np.ndarray, order: np.ndarray, keep: int, rot_deg: float, trans: float) -> list[int]:
     """Up to ``keep`` indices from ``order`` whose poses differ from every earlier kept one."""
     R = sR / np.cbrt(np.linalg.det(sR))[:, None, None]
@@ -66,16 +87,16 @@ def _distinct(sR: np.ndarray, t: np.ndarray, order: np.ndarray, keep: int, rot_d
 def pair_hypotheses(src: np.ndarray, src_normals: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray,
                     eps: float, scale_lo: float, scale_hi: float, min_length: float, rng: np.random.Generator,
                     with_scale: bool = True, samples: int = 40_000, neighbours: int = 48,
-                    angle_tol_deg: float = 20.0, rescore: int = 300, keep: int = 10) -> np.ndarray:
+                    angle_tol_deg: float = 20.0, rescore: int = 300, keep: int = 10, workers: int = 1) -> np.ndarray:
     """Distinct candidate similarities T_tgt_src, (<= keep, 4, 4), best supported first.
 
     ``src[k] <-> tgt[k]`` are putative correspondences (mostly wrong), normals oriented toward each
-    cloud's sensor; ``eps`` and ``min_length`` in target units."""
+    cloud's sensor; ``eps`` and ``min_length`` in target units; ``workers``: threads of the neighbour query."""
     n = len(src)
     if n < 3:
         return np.zeros((0, 4, 4))
     k = min(neighbours, n - 1)
-    _, nb = cKDTree(src).query(src, k=k + 1)
+    _, nb = cKDTree(src).query(src, k=k + 1, workers=workers)
     i = rng.integers(0, n, samples)
     j = nb[i, rng.integers(1, k + 1, samples)]
     ls, ds, a1s, a2s, a3s = _angles(src, src_normals, i, j)
@@ -97,7 +118,8 @@ def pair_hypotheses(src: np.ndarray, src_normals: np.ndarray, tgt: np.ndarray, t
     # local support first (cheap, and where the true matches are dense), then all matches for the best
     local = _inliers(sR, t, src[nb[i]], tgt[nb[i]], eps, chunk=2048)
     top = np.argsort(-local, kind="stable")[:rescore]
-    full = _inliers(sR[top], t[top], src, tgt, eps, chunk=32)
+    full = _inliers_shared(np.ascontiguousarray(sR[top]), np.ascontiguousarray(t[top]), np.ascontiguousarray(src, float),
+                           np.ascontiguousarray(tgt, float), float(eps))
     order = top[np.argsort(-full, kind="stable")]
     kept = _distinct(sR, t, order, keep, 10.0, 10.0 * eps)
     out = np.tile(np.eye(4), (len(kept), 1, 1))
