@@ -90,6 +90,9 @@ def test_pipeline_keeps_what_the_user_set_and_reports_what_it_derived(bunny_pair
     assert "fine.k_neighbors" not in register_coarse_to_fine(
         src.points, tgt.points, with_scale=False, fine_config=FineConfig(method="p2plane", k_neighbors=15)).derived
     assert "derived" in json.loads(json.dumps(left.to_dict()))
+    gicp = register_coarse_to_fine(src.points, tgt.points, with_scale=False, fine_config=FineConfig(method="gicp"))
+    # rigid GICP derives small_gicp's plane covariances and their k = 10, and says so
+    assert gicp.derived["fine.gicp_covariance"] == "plane" and gicp.derived["fine.k_neighbors"] == 10
 
 
 def test_cli_bad_config_files_fail_fast_naming_the_key(tmp_path, data_dir, capsys):

@@ -17,7 +17,7 @@ from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import MapfuseError, RegistrationError
 from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoints
-from mapfuse.registration.fine import neighbours_for, register, voxel_downsample
+from mapfuse.registration.fine import gicp_covariance_for, neighbours_for, register, voxel_downsample
 from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
 from mapfuse.registration.trust import free_space, scale_not_pinned, sensor_below_surface
@@ -108,6 +108,8 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
 
     if fcfg.k_neighbors is None:  # filled here so that the result says which k the method took
         fcfg = replace(fcfg, k_neighbors=neighbours_for(fcfg))
+    if fcfg.gicp_covariance is None and fcfg.method == "gicp":  # and which covariances GICP used
+        fcfg = replace(fcfg, gicp_covariance=gicp_covariance_for(fcfg))
     derived = {f"fine.{k}": v for k, v in asdict(fcfg).items() if getattr(user_fcfg, k) is None and v is not None}
     starts = [("global", g.T_target_source)] if g is not None else []
     if init is not None:
