@@ -57,14 +57,20 @@ SECOND_REFERENCE = {"lidar": DATA / "lidar_pair_koide_gicp/fast_gicp/relative.tx
 METHODS = ("p2p", "p2plane", "plane2plane", "gicp", "fgicp")
 
 
-def fine_rows(repeats: int, threads: int) -> list[dict]:
-    rows = []
+def bench_pairs():
+    """(name, source, target, reference, voxel, window, start) of the three pairs, each started 5 deg and
+    3 voxels off its reference."""
     for name, (src, tgt, T_gt, voxel, max_dist) in pairs().items():
         if name not in ("lidar", "bunny bun045->bun000", "bunny top3->bun000"):
             continue
         perturb = tf.make_transform(tf.so3_exp(np.radians(5.0) * np.array([0.6, 0.8, 0.0])),
                                     [3 * voxel, -2 * voxel, 2 * voxel])
-        init = perturb @ T_gt
+        yield name, src, tgt, T_gt, voxel, max_dist, perturb @ T_gt
+
+
+def fine_rows(repeats: int, threads: int) -> list[dict]:
+    rows = []
+    for name, src, tgt, T_gt, voxel, max_dist, init in bench_pairs():
         cands = {}
         for m in METHODS:
             cands[f"mapfuse {m}"] = (lambda m=m: register(src, tgt, m, init=init, voxel_size=voxel,
@@ -142,12 +148,7 @@ def phase_rows(phases: int, threads: int, seed: int) -> list[dict]:
     """Errors of every method over ``phases`` common shifts of both clouds (one call each, no timing)."""
     rng = np.random.default_rng(seed)
     rows = []
-    for name, (src, tgt, T_gt, voxel, max_dist) in pairs().items():
-        if name not in ("lidar", "bunny bun045->bun000", "bunny top3->bun000"):
-            continue
-        perturb = tf.make_transform(tf.so3_exp(np.radians(5.0) * np.array([0.6, 0.8, 0.0])),
-                                    [3 * voxel, -2 * voxel, 2 * voxel])
-        init = perturb @ T_gt
+    for name, src, tgt, T_gt, voxel, max_dist, init in bench_pairs():
         cands = {label: (lambda s, t, i, kw=kw: register(s, t, init=i, voxel_size=voxel,
                                                          max_correspondence_distance=max_dist,
                                                          num_threads=threads, **kw).T_target_source)
