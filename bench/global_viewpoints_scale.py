@@ -38,9 +38,19 @@ def main() -> int:
                     help="a GlobalConfig override for ablations, e.g. --set verify_full_hypotheses=9")
     ap.add_argument("--verbose", action="store_true", help="one line per pose that is not a success")
     ap.add_argument("--only", default="", help="comma-separated pose indices to run (diagnosis)")
+    ap.add_argument("--evidence", action="store_true",
+                    help="one line per pose with the trust checks' evidence (GlobalEvidence) and whether it is right")
     args = ap.parse_args()
     overrides = {k: eval(v) for k, v in (a.split("=", 1) for a in args.set)}  # noqa: S307 (numbers from the command line)
     wanted = args.pairs.split(",")
+    seen = []
+    if args.evidence:  # the evidence the trust checks read, recorded as they read it
+        from mapfuse.registration import global_
+
+        def recording(checks, evidence, cfg, _first=global_.first_failure):
+            seen.append(evidence)
+            return _first(checks, evidence, cfg)
+        global_.first_failure = recording
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, {args.poses} poses")
     rng = np.random.default_rng(2026)  # bench/run.py's generator: drawn for every pair in its order
     for name, (src, tgt, T_gt, _, _) in pairs().items():
@@ -54,9 +64,9 @@ def main() -> int:
         vs, vt = VIEWPOINTS[name]
         ok = trusted = wrong = 0
         walls, cpus, scale_errors = [], [], []
-        if args.only:
-            draws = [draws[int(i)] for i in args.only.split(",")]
-        for P, s in draws:
+        indices = [int(i) for i in args.only.split(",")] if args.only else list(range(len(draws)))
+        draws = [draws[i] for i in indices]
+        for index, (P, s) in zip(indices, draws):
             S = tf.make_transform(scale=s)
             w0, c0 = time.perf_counter(), time.process_time()
             g = register_global(tf.apply(P, src) * s, tgt, source_viewpoint=tuple(tf.apply(S @ P, np.array([vs]))[0]),
@@ -67,7 +77,13 @@ def main() -> int:
             right = e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent
             ok += right
             if args.verbose and not right:
-                print(f"  pose {len(walls) - 1}: {e['rotation_error_deg']:.1f} deg, trusted {g.trustworthy}: {g.reason}")
+                print(f"  pose {index}: {e['rotation_error_deg']:.1f} deg, trusted {g.trustworthy}: {g.reason}")
+            if args.evidence and seen:
+                ev = seen[-1]
+                fields = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in vars(ev).items()
+                                  if k not in ("oriented", "full_graph", "scale"))
+                print(f"  pose {index} {'RIGHT' if right else 'WRONG'} trusted={g.trustworthy} "
+                      f"rot={e['rotation_error_deg']:.1f} scale_err={e['scale_error']:.3f} {fields}", flush=True)
             trusted += g.trustworthy
             wrong += g.trustworthy and not right
             if g.trustworthy:

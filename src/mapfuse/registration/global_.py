@@ -48,7 +48,7 @@ from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.stability import Stability, pose_stability
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
-from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, refine_narrowing, verify
+from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, refine_narrowing, scale_change, verify
 from mapfuse.registration.visibility import as_viewpoint
 
 log = logging.getLogger(__name__)
@@ -314,6 +314,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         fitness, coverage, rmse = overlap(home, best.candidate.src_d, tgt_d, index_t, eps)
         best = replace(best, T=home, fitness=fitness, coverage=coverage, rmse=rmse)
     constraint = overlap_constraint(best.T, best.candidate.src_d, index_t, tgt_prep.normals, eps)
+    # with viewpoints and an unknown scale a sliver of overlap can hold a neighbouring hypothesis' scale
+    rescaled = (scale_change(best.T, best.candidate.src_d, tgt_prep, index_t, eps, cfg.global_scale_probe)
+                if oriented and cfg.with_scale else None)
     # back to the original frames: p_t = ct + T_c (p_s - cs)
     T = tf.translation_matrix(ct) @ best.T @ tf.translation_matrix(-cs)
     scale = tf.sim3_decompose(T)[0]
@@ -322,7 +325,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                               ambiguity=best.ambiguity, oriented=oriented, rmse_voxels=best.rmse / vt,
                               constraint=constraint, full_graph=cfg.clique_search == "full",
                               stability_deg=None if stability is None else stability.rotation_deg,
-                              stability_voxels=None if stability is None else stability.translation_voxels)
+                              stability_voxels=None if stability is None else stability.translation_voxels,
+                              rival_scale_ratio=best.rival_scale_ratio, scale_change=rescaled)
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     if failure is None and stability is not None:
         T_c = polish_low_overlap(best.T, src_c, tgt_c, eps, vt, cfg)

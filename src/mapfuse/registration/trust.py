@@ -35,6 +35,9 @@ class GlobalEvidence:
     # starts end from the answer
     stability_deg: float | None = None
     stability_voxels: float | None = None
+    rival_scale_ratio: float | None = None  # verify's best distinct rival's scale / the answer's (None: no rival)
+    # verify.scale_change (None: not measured): refinements from a perturbed scale end this far from the answer's
+    scale_change: float | None = None
 
 
 def stable(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
@@ -138,6 +141,13 @@ def _scale_range(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     return None
 
 
+def _scale_pinned(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
+    if e.scale_change is not None and e.scale_change > cfg.max_global_scale_change:
+        return (f"scale not pinned down: refinements from {cfg.global_scale_probe:.0%} above and below the answer's "
+                f"scale end {e.scale_change:.1%} from it (max {cfg.max_global_scale_change:.1%})")
+    return None
+
+
 def _ambiguity(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     if e.ambiguity > cfg.max_ambiguity:
         return f"ambiguous: a different pose fits {e.ambiguity:.0%} as well (too little distinctive overlap)"
@@ -146,7 +156,7 @@ def _ambiguity(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
 
 # in the order they are reported: the global stage names the first that fails
 GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _fitness, _coverage, _overlap, _coincidence,
-                              _scale_range, _ambiguity]
+                              _scale_range, _scale_pinned, _ambiguity]
 
 
 def first_failure(checks: list[Check], evidence: GlobalEvidence, cfg: GlobalConfig) -> str | None:

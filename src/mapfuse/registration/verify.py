@@ -17,6 +17,7 @@ from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
 from mapfuse.registration.fine import register
 from mapfuse.registration.prepared import PreparedCloud
+from mapfuse.registration.trust import scale_about
 from mapfuse.registration.visibility import alignment_violation, observed
 
 REFINE_NEIGHBOURS = 10  # normals of the short verification refinements (coarse clouds)
@@ -51,6 +52,9 @@ class Verified:
     free_space_violation: float | None
     score: float | None  # None: no candidate could be refined
     windows: tuple | None = None  # the winner's narrowing refinement windows (None: the default refinement)
+    # the best distinct plausible rival's scale / the winner's (None: no rival): near-equal scores at clearly
+    # different scales leave the scale undecided
+    rival_scale_ratio: float | None = None
 
 
 def refine_wide(src_d, tgt_d, T0, eps, with_scale):
@@ -173,10 +177,12 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
                         alignment_violation(c.T, c.src_d, tgt_d, *viewpoints, tolerance=eps), None)
     refined.sort(key=Verdict.rank, reverse=True)
     top = refined[0]
-    rivals = [max(x.score, 0.0) for x in refined[1:] if x.plausible and distinct_poses(x.T, top.T, eps)]
-    ambiguity = float(rivals[0] / top.score) if rivals and top.score > 0 else 0.0
+    rivals = [x for x in refined[1:] if x.plausible and distinct_poses(x.T, top.T, eps)]
+    ambiguity = float(max(rivals[0].score, 0.0) / top.score) if rivals and top.score > 0 else 0.0
+    rival_scale_ratio = (float(tf.sim3_decompose(rivals[0].T)[0] / tf.sim3_decompose(top.T)[0]) if rivals else None)
     fitness, coverage, rmse = overlap(top.T, top.candidate.src_d, tgt_d, index_t, eps, source_aids(top.candidate.src_d)[0])
-    return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score, top.windows)
+    return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score, top.windows,
+                    rival_scale_ratio)
 
 
 def overlap_constraint(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex, target_normals: np.ndarray,
@@ -196,3 +202,27 @@ def overlap_constraint(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex,
     J = np.hstack([np.cross(c, n) / rho, n])
     ev = np.linalg.eigvalsh(J.T @ J / len(J))
     return float(max(ev[0], 0.0) / max(ev[-1], 1e-300))
+
+
+def scale_change(T: np.ndarray, src_d: np.ndarray, tgt_prep: PreparedCloud, index_t: NeighborIndex, eps: float,
+                 probe: float) -> float:
+    """How far refinements with a free scale, started ``probe`` above and below the answer's scale (about the
+    overlap's centre, which stays put), end from the answer's scale (relative; inf: one could not be refined).
+    A true similarity pins its scale down; on a sliver of overlap a neighbouring scale hypothesis' answer sits
+    on a cost that is nearly flat along the scale, and the refinement drifts (BENCHMARKS.md, sim3trust)."""
+    moved = tf.apply(T, src_d)
+    _, d2 = index_t.nearest(moved)
+    near = d2 <= eps * eps
+    centre = src_d[near].mean(axis=0) if near.any() else src_d.mean(axis=0)
+    s0 = tf.sim3_decompose(T)[0]
+    kw = {"voxel_size": 0.0, "max_iterations": 15, "k_neighbors": REFINE_NEIGHBOURS, "with_scale": True,
+          "max_correspondence_distance": eps}
+    worst = 0.0
+    for f in (1.0 - probe, 1.0 + probe):
+        try:
+            r = register(src_d, tgt_prep, "p2plane", init=scale_about(T, f, centre), **kw)
+        except MapfuseError:
+            return float("inf")
+        worst = max(worst, abs(r.scale / s0 - 1.0))
+    return float(worst)
+
