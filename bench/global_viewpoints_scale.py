@@ -7,6 +7,8 @@ The poses and scales are those of bench/run.py's global case (same generator, sa
 rows match its "mapfuse (unknown scale, viewpoints)" rows; success as there (rotation < 5 deg, translation
 < 5 % of the target's extent). Also printed: trusted, trusted and wrong, the largest scale error of a
 trusted answer (issue 10 item 7: within 1 %), and the median wall and process CPU time of one call.
+``--evidence`` prints, per pose, the GlobalEvidence the trust checks read (how the thresholds were measured);
+``--only 24,26`` runs just those poses of the ``--poses`` draws (numbered as in the full run).
 """
 
 from __future__ import annotations

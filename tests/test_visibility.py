@@ -147,3 +147,38 @@ def test_scale_scan_with_viewpoints_stops_at_a_decisive_hypothesis(data_dir):
     assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 0.005 and e["scale_error"] < 0.01
     tried = {h["scale_hypothesis"] for h in g.scale_hypotheses}
     assert len(tried) < GlobalConfig().scale_hypotheses
+
+
+def _bench_scaled_poses(extent, n_pairs_before, n_poses):
+    """bench/global_viewpoints_scale.py's (bench/run.py's) draws for the pair after ``n_pairs_before`` others."""
+    rng = np.random.default_rng(2026)
+    draws = []
+    for pair in range(n_pairs_before + 1):
+        for _ in range(n_poses):
+            P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
+            draws.append((P, float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))))
+    return draws[n_pairs_before * n_poses:]
+
+
+def test_unknown_scale_with_viewpoints_refuses_an_unpinned_scale(data_dir):
+    """top2 -> bun000 (8 % overlap), both scanners known, unknown scale: the bench's 20-pose pose 10 was trusted
+    166 deg off with its scale 41 % off (a neighbouring scale hypothesis' answer on a sliver of overlap). Its
+    scale is not pinned down (refinements from 5 % off drift 9 %), so it must be refused; pose 1, right, stays
+    trusted (its refinements return within 1.1 %)."""
+    src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
+    draws = _bench_scaled_poses(extent, 2, 20)  # after the bench's LiDAR and bun045 pairs
+    outcomes = {}
+    for pose in (10, 1):
+        P, s = draws[pose]
+        S = tf.make_transform(scale=s)
+        g = register_global(tf.apply(P, src) * s, tgt, source_viewpoint=tuple(tf.apply(S @ P, np.array([SCANNER]))[0]),
+                            target_viewpoint=SCANNER)
+        e = tf.transform_errors(g.T_target_source @ S @ P, T_gt)
+        outcomes[pose] = (e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent, g, e)
+    right, g, e = outcomes[10]
+    assert right or (not g.trustworthy and "scale not pinned" in g.reason), (e, g.reason)
+    right, g, e = outcomes[1]
+    assert right and g.trustworthy, (e, g.reason)
+    assert e["scale_error"] < 0.01  # a trusted Sim(3)'s scale within 1 % (issue 10 item 7)
