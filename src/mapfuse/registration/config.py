@@ -231,10 +231,11 @@ class GlobalConfig:
     # the pipeline's fine stage after a low-overlap answer it keeps in place (scanner crops 21 m apart: true 0.18)
     min_fine_fitness_low_overlap: Fraction = 0.1
     min_overlap_with_viewpoints: Fraction = 0.15
-    # the global stage with viewpoints and an unknown scale: refinements from +-global_scale_probe must agree this well
-    # (a neighbouring scale hypothesis' answer on top2 -> bun000's sliver of overlap drifts; BENCHMARKS.md sim3trust)
+    # the global stage with viewpoints and an unknown scale: refinements started this far above and below the answer's
+    # scale must return within max_global_scale_change (a neighbouring scale hypothesis' answer on top2 -> bun000's
+    # sliver of overlap drifts away; BENCHMARKS.md sim3trust)
     global_scale_probe: Fraction = 0.05
-    max_global_scale_change: Fraction = 0.025  # right 0.006-0.011, trusted-wrong 0.055-0.23 (top2 -> bun000)
+    max_global_scale_change: Fraction = 0.025  # right 0.00004-0.0124 (4 pairs, 120 poses), trusted-wrong 0.055-0.23
     max_trusted_scale_change: Fraction = 0.01  # a trusted Sim(3): refinements from +-scale_probe agree this well
     scale_probe: Fraction = 0.03  # the scale errors seen trusted on a partial room-scale overlap
     # a sensor's positions, given, must lie above the target's lowest surface: a near-flat aerial map
