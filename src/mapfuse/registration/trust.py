@@ -172,6 +172,14 @@ def scale_about(T: np.ndarray, factor: float, point: np.ndarray) -> np.ndarray:
     return T @ tf.translation_matrix(point) @ tf.make_transform(scale=factor) @ tf.translation_matrix(-point)
 
 
+def probed_scale_change(T: np.ndarray, point: np.ndarray, probe: float,
+                        refine: Callable[[np.ndarray], RegistrationResult]) -> float:
+    """How far ``refine`` (a refinement with a free scale), started ``probe`` above and below the scale of ``T``
+    (about ``point``), ends from that scale, relative: the worst of the two. A refinement error propagates."""
+    s0 = tf.sim3_decompose(T)[0]
+    return max(abs(refine(scale_about(T, f, point)).scale / s0 - 1.0) for f in (1.0 - probe, 1.0 + probe))
+
+
 def scale_not_pinned(source, target, fine: RegistrationResult, cfg: FineConfig, probe: float,
                      tolerance: float) -> str | None:
     """A similarity is trusted only if the data pin its scale down: refinements started ``probe`` above
@@ -180,13 +188,11 @@ def scale_not_pinned(source, target, fine: RegistrationResult, cfg: FineConfig, 
     the iteration stopped (3-4 % off with a 0.5 m translation error on a room-scale pair)."""
     centroid = np.asarray(source.original_points if hasattr(source, "original_points") else source, float).mean(axis=0)
     probe_cfg = replace(cfg, pyramid_levels=1, with_scale=True)
-    worst = 0.0
-    for f in (1.0 - probe, 1.0 + probe):
-        try:
-            r = register(source, target, init=scale_about(fine.T_target_source, f, centroid), config=probe_cfg)
-        except MapfuseError as exc:
-            return f"scale not pinned down: a refinement from {f - 1:+.0%} failed ({exc})"
-        worst = max(worst, abs(r.scale / fine.scale - 1.0))
+    try:
+        worst = probed_scale_change(fine.T_target_source, centroid, probe,
+                                    lambda start: register(source, target, init=start, config=probe_cfg))
+    except MapfuseError as exc:
+        return f"scale not pinned down: a refinement from {probe:.0%} above or below failed ({exc})"
     if worst > tolerance:
         return (f"scale not pinned down to {tolerance:.0%}: refinements from {probe:.0%} above and below "
                 f"end up to {worst:.1%} apart")

@@ -17,7 +17,7 @@ from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
 from mapfuse.registration.fine import register
 from mapfuse.registration.prepared import PreparedCloud
-from mapfuse.registration.trust import scale_about
+from mapfuse.registration.trust import probed_scale_change
 from mapfuse.registration.visibility import alignment_violation, observed
 
 REFINE_NEIGHBOURS = 10  # normals of the short verification refinements (coarse clouds)
@@ -214,15 +214,11 @@ def scale_change(T: np.ndarray, src_d: np.ndarray, tgt_prep: PreparedCloud, inde
     _, d2 = index_t.nearest(moved)
     near = d2 <= eps * eps
     centre = src_d[near].mean(axis=0) if near.any() else src_d.mean(axis=0)
-    s0 = tf.sim3_decompose(T)[0]
     kw = {"voxel_size": 0.0, "max_iterations": 15, "k_neighbors": REFINE_NEIGHBOURS, "with_scale": True,
           "max_correspondence_distance": eps}
-    worst = 0.0
-    for f in (1.0 - probe, 1.0 + probe):
-        try:
-            r = register(src_d, tgt_prep, "p2plane", init=scale_about(T, f, centre), **kw)
-        except MapfuseError:
-            return float("inf")
-        worst = max(worst, abs(r.scale / s0 - 1.0))
-    return float(worst)
+    try:
+        return float(probed_scale_change(T, centre, probe,
+                                         lambda start: register(src_d, tgt_prep, "p2plane", init=start, **kw)))
+    except MapfuseError:
+        return float("inf")
 
