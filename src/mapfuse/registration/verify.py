@@ -7,6 +7,8 @@ scores almost as well makes the answer ambiguous. All refinements share one prep
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,11 +18,22 @@ from mapfuse.errors import MapfuseError
 from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
 from mapfuse.registration.fine import register
+from mapfuse.registration.pool import resolve_threads
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.trust import probed_scale_change
 from mapfuse.registration.visibility import alignment_violation, observed
 
 REFINE_NEIGHBOURS = 10  # normals of the short verification refinements (coarse clouds)
+# its own pool: the kernels' pool (pool.py) may be waited on from inside a refinement
+_SCREEN = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-screen")
+
+
+def _reset_after_fork() -> None:
+    global _SCREEN  # a forked child inherits the executor but not its threads
+    _SCREEN = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-screen")
+
+
+os.register_at_fork(after_in_child=_reset_after_fork)
 
 
 @dataclass
@@ -100,6 +113,19 @@ def refine_tight(src_d, tgt_d, T0, eps, with_scale):
     return register(src_d, tgt_d, "p2plane", init=T_rigid, with_scale=False, max_correspondence_distance=0.5 * eps, **kw)
 
 
+def _map_in_order(fn, jobs: list, num_threads: int, warm) -> list:
+    """``[fn(j) for j in jobs]``, on two threads when ``num_threads`` allows: the screening refinements
+    are independent and their compiled kernels release the GIL. Everything they read lazily (the target's
+    tree, normals and spacing, each source's aids) is made first, so the threads only read."""
+    if resolve_threads(num_threads) < 2 or len(jobs) < 2:
+        return [fn(j) for j in jobs]
+    tgt_fit, pool, source_aids = warm
+    _ = (tgt_fit.tree, tgt_fit.normals, tgt_fit.spacing)
+    for cand in pool:
+        source_aids(cand.src_d)
+    return list(_SCREEN.map(fn, jobs))
+
+
 def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented: bool = False,
            tgt_prep: PreparedCloud | None = None, schedules: tuple | None = None) -> Verified:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
@@ -140,18 +166,22 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
             score = np.sqrt(fitness * coverage)
         return Verdict(plausible, float(score), cand.key, r.T_target_source, cand, viol, windows)
 
-    refined = []
+    def judged(job):
+        cand, src_fit, windows, T0 = job
+        try:
+            return judge(cand, T0, src_fit, windows)
+        except MapfuseError:  # a candidate that cannot be refined is simply not chosen
+            return None
+
+    jobs = []
     rng = np.random.default_rng(cfg.seed)
     for cand in pool:
         src_fit = cand.src_d
         if oriented and len(src_fit) > cfg.screen_points:
             # many candidates with viewpoints: screened on a subsample, the best few refined in full below
             src_fit = src_fit[rng.choice(len(src_fit), cfg.screen_points, replace=False)]
-        for windows in schedules or (None,):
-            try:
-                refined.append(judge(cand, cand.T, src_fit, windows))
-            except MapfuseError:  # a candidate that cannot be refined is simply not chosen
-                continue
+        jobs += [(cand, src_fit, windows, cand.T) for windows in schedules or (None,)]
+    refined = [v for v in _map_in_order(judged, jobs, cfg.num_threads, warm=(tgt_fit, pool, source_aids)) if v is not None]
     if oriented:
         refined.sort(key=Verdict.rank, reverse=True)
         # refined in full: the best few distinct poses (candidates often converge to one pose while
@@ -164,12 +194,8 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
                 break
             if all(distinct_poses(x.T, w.T, eps) for w in worth):
                 worth.append(x)
-        full = []
-        for x in worth:
-            try:
-                full.append(judge(x.candidate, x.T, x.candidate.src_d))
-            except MapfuseError:
-                continue
+        full = [v for v in _map_in_order(judged, [(x.candidate, x.candidate.src_d, None, x.T) for x in worth],
+                                         cfg.num_threads, warm=(tgt_fit, pool, source_aids)) if v is not None]
         refined = full + [x for x in refined if all(x is not w for w in worth)]
     if not refined:
         c = pool[0]
