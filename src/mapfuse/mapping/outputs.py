@@ -21,6 +21,15 @@ def _json(path: Path, data) -> None:
     write_text(path, json.dumps(jsonable(data), indent=2) + "\n")
 
 
+def write_metrics_and_config(outdir: Path, metrics: dict, extra_metrics: dict | None, config: dict) -> dict:
+    """metrics.json (the run's metrics, with the caller's extra ones) and config.json; the metrics, merged."""
+    if extra_metrics:
+        metrics.update(extra_metrics)
+    _json(outdir / "metrics.json", metrics)
+    _json(outdir / "config.json", config)
+    return metrics
+
+
 def _placed(result, members) -> np.ndarray:
     out = []
     for k in members:
@@ -104,11 +113,7 @@ def write_results_2d(outdir: Path, result, log_, config: dict, map_format: str =
     write_cloud(outdir / f"map.{map_format}", cloud)
     write_g2o(outdir / "posegraph.g2o", result.graph)
     _json(outdir / "loops.json", {"loops": [c.to_dict() for c in result.loops]})
-    metrics = metrics_2d(result, log_)
-    if extra_metrics:
-        metrics.update(extra_metrics)
-    _json(outdir / "metrics.json", metrics)
-    _json(outdir / "config.json", config)
+    metrics = write_metrics_and_config(outdir, metrics_2d(result, log_), extra_metrics, config)
     report_2d(outdir, result, cloud, metrics)
     return metrics
 

@@ -9,7 +9,7 @@ import numpy as np
 from mapfuse.io.clouds import write_cloud
 from mapfuse.io.trajectories import write_trajectory
 from mapfuse.mapping.mapper3d import Mapping3DResult, map_cloud_3d
-from mapfuse.mapping.outputs import _json, loop_counts, time_stats
+from mapfuse.mapping.outputs import _json, loop_counts, time_stats, write_metrics_and_config
 from mapfuse.mapping.posegraph import write_g2o
 from mapfuse.trajectory import Trajectory
 
@@ -44,11 +44,7 @@ def write_results_3d(outdir: Path, result: Mapping3DResult, config: dict, map_vo
     write_cloud(outdir / f"map.{map_format}", cloud)
     write_g2o(outdir / "posegraph.g2o", result.graph)
     _json(outdir / "loops.json", {"loops": [c.to_dict() for c in result.loops]})
-    metrics = metrics_3d(result)
-    if extra_metrics:
-        metrics.update(extra_metrics)
-    _json(outdir / "metrics.json", metrics)
-    _json(outdir / "config.json", config)
+    metrics = write_metrics_and_config(outdir, metrics_3d(result), extra_metrics, config)
     report_3d(outdir, result, cloud.points, metrics)
     return metrics
 
@@ -117,11 +113,7 @@ def write_localization_3d(outdir: Path, res, stamps: np.ndarray, map_points: np.
     traj = Trajectory(np.asarray(stamps, float), res.poses)
     write_trajectory(outdir / "trajectory.tum", traj, "tum")
     write_trajectory(outdir / "trajectory.kitti", traj, "kitti")
-    metrics = localization_metrics_3d(res)
-    if extra_metrics:
-        metrics.update(extra_metrics)
-    _json(outdir / "metrics.json", metrics)
-    _json(outdir / "config.json", config)
+    metrics = write_metrics_and_config(outdir, localization_metrics_3d(res), extra_metrics, config)
     _localization_report(outdir, res, map_points, metrics)
     return metrics
 
