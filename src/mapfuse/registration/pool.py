@@ -47,14 +47,17 @@ def run_ranges(num_threads: int, n: int, fn, *args) -> list:
 
 
 _PAIR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-prepare")
+# whole jobs (global verification's refinements): a pool of its own, since a job may wait on the others
+_JOBS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-jobs")
 
 
 def _reset_after_fork() -> None:
     # a forked child inherits the executors but not their threads: submitting to them would wait forever
-    global _PAIR, _POOL_LOCK
+    global _PAIR, _JOBS, _POOL_LOCK
     _POOLS.clear()
     _POOL_LOCK = threading.Lock()
     _PAIR = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-prepare")
+    _JOBS = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-jobs")
 
 
 os.register_at_fork(after_in_child=_reset_after_fork)
@@ -68,6 +71,14 @@ def run_pair(first, second, num_threads: int) -> tuple:
     a = _PAIR.submit(first)
     b = second()
     return a.result(), b
+
+
+def run_jobs(fn, jobs: list, num_threads: int) -> list:
+    """``[fn(j) for j in jobs]``, in order, on two threads when ``num_threads`` allows and there are two jobs
+    (for independent jobs whose compiled kernels release the GIL and that only read shared state)."""
+    if resolve_threads(num_threads) < 2 or len(jobs) < 2:
+        return [fn(j) for j in jobs]
+    return list(_JOBS.map(fn, jobs))
 
 
 def chunk_count(num_threads: int, n: int, min_per_thread: int = MIN_POINTS_PER_THREAD) -> int:

@@ -7,8 +7,6 @@ scores almost as well makes the answer ambiguous. All refinements share one prep
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,22 +16,12 @@ from mapfuse.errors import MapfuseError
 from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
 from mapfuse.registration.fine import register
-from mapfuse.registration.pool import resolve_threads
+from mapfuse.registration.pool import resolve_threads, run_jobs
 from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.trust import probed_scale_change
 from mapfuse.registration.visibility import alignment_violation, observed
 
 REFINE_NEIGHBOURS = 10  # normals of the short verification refinements (coarse clouds)
-# its own pool: the kernels' pool (pool.py) may be waited on from inside a refinement
-_SCREEN = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-screen")
-
-
-def _reset_after_fork() -> None:
-    global _SCREEN  # a forked child inherits the executor but not its threads
-    _SCREEN = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mapfuse-screen")
-
-
-os.register_at_fork(after_in_child=_reset_after_fork)
 
 
 @dataclass
@@ -123,7 +111,7 @@ def _map_in_order(fn, jobs: list, num_threads: int, warm) -> list:
     _ = (tgt_fit.tree, tgt_fit.normals, tgt_fit.spacing)
     for cand in pool:
         source_aids(cand.src_d)
-    return list(_SCREEN.map(fn, jobs))
+    return run_jobs(fn, jobs, num_threads)
 
 
 def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented: bool = False,
