@@ -48,7 +48,8 @@ from mapfuse.registration.prepared import PreparedCloud
 from mapfuse.registration.result import GlobalResult
 from mapfuse.registration.stability import Stability, pose_stability
 from mapfuse.registration.trust import GLOBAL_CHECKS, GlobalEvidence, first_failure
-from mapfuse.registration.verify import REFINE_NEIGHBOURS, overlap_constraint, refine_narrowing, scale_change, verify
+from mapfuse.registration.verify import (REFINE_NEIGHBOURS, overlap_constraint, overlapping, refine_narrowing,
+                                         scale_change, verify)
 from mapfuse.registration.visibility import as_viewpoint
 
 log = logging.getLogger(__name__)
@@ -84,9 +85,7 @@ def _decisive(pool, cfg: GlobalConfig) -> bool:
 
 
 def _overlap_centre(T, src_d, index_t, eps) -> np.ndarray:
-    moved = tf.apply(T, src_d)
-    _, d2 = index_t.nearest(moved)
-    near = d2 <= eps * eps
+    moved, near = overlapping(T, src_d, index_t, eps)
     return moved[near].mean(axis=0) if near.any() else moved.mean(axis=0)
 
 

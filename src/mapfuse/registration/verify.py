@@ -218,15 +218,20 @@ def overlap_constraint(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex,
     return float(max(ev[0], 0.0) / max(ev[-1], 1e-300))
 
 
+def overlapping(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """(the source moved by T, which of its points lie within ``eps`` of the target)."""
+    moved = tf.apply(T, src_d)
+    _, d2 = index_t.nearest(moved)
+    return moved, d2 <= eps * eps
+
+
 def scale_change(T: np.ndarray, src_d: np.ndarray, tgt_prep: PreparedCloud, index_t: NeighborIndex, eps: float,
                  probe: float) -> float:
     """How far refinements with a free scale, started ``probe`` above and below the answer's scale (about the
     overlap's centre, which stays put), end from the answer's scale (relative; inf: one could not be refined).
     A true similarity pins its scale down; on a sliver of overlap a neighbouring scale hypothesis' answer sits
     on a cost that is nearly flat along the scale, and the refinement drifts (BENCHMARKS.md, sim3trust)."""
-    moved = tf.apply(T, src_d)
-    _, d2 = index_t.nearest(moved)
-    near = d2 <= eps * eps
+    near = overlapping(T, src_d, index_t, eps)[1]
     centre = src_d[near].mean(axis=0) if near.any() else src_d.mean(axis=0)
     kw = {"voxel_size": 0.0, "max_iterations": 15, "k_neighbors": REFINE_NEIGHBOURS, "with_scale": True,
           "max_correspondence_distance": eps}
