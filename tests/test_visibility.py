@@ -169,16 +169,61 @@ def test_unknown_scale_with_viewpoints_refuses_an_unpinned_scale(data_dir):
     T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
     extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
     draws = _bench_scaled_poses(extent, 2, 20)  # after the bench's LiDAR and bun045 pairs
+    # the search over every scale hypothesis, with the full screening share for three of them, is the one that
+    # trusted pose 10 (the default climb no longer reaches that answer: checked below as well)
+    every_hypothesis = {"scale_search": "all", "verify_full_hypotheses": 3}
     outcomes = {}
-    for pose in (10, 1):
+    for pose, overrides in ((10, every_hypothesis), (1, every_hypothesis), (10, {}), (1, {})):
         P, s = draws[pose]
         S = tf.make_transform(scale=s)
         g = register_global(tf.apply(P, src) * s, tgt, source_viewpoint=tuple(tf.apply(S @ P, np.array([SCANNER]))[0]),
-                            target_viewpoint=SCANNER)
+                            target_viewpoint=SCANNER, **overrides)
         e = tf.transform_errors(g.T_target_source @ S @ P, T_gt)
-        outcomes[pose] = (e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent, g, e)
-    right, g, e = outcomes[10]
+        outcomes[pose, bool(overrides)] = (e["rotation_error_deg"] < 5.0 and e["translation_error"] < 0.05 * extent, g, e)
+    right, g, e = outcomes[10, True]
     assert right or (not g.trustworthy and "scale not pinned" in g.reason), (e, g.reason)
-    right, g, e = outcomes[1]
-    assert right and g.trustworthy, (e, g.reason)
-    assert e["scale_error"] < 0.01  # a trusted Sim(3)'s scale within 1 % (issue 10 item 7)
+    right, g, e = outcomes[10, False]
+    assert right or not g.trustworthy, (e, g.reason)
+    for search in (True, False):
+        right, g, e = outcomes[1, search]
+        assert right and g.trustworthy, (e, g.reason)
+        assert e["scale_error"] < 0.01  # a trusted Sim(3)'s scale within 1 % (issue 10 item 7)
+
+
+def test_scale_climb_stops_at_a_clear_peak_and_searches_past_a_flat_one():
+    """global_._climb on made-up score curves (no real data has a chosen prior error): started four hypotheses
+    below a clear peak it walks up to it and stops one past it; on a curve with no clear peak it visits all."""
+    from mapfuse.registration.global_ import _climb
+
+    def run(scores, start):
+        seen = []
+
+        def evaluate(k):
+            seen.append(k)
+            return scores[k]
+        _climb(evaluate, len(scores), start, 1, 1.3, lambda: False)
+        return seen
+
+    floor_then_peak = [0.15, 0.13, 0.17, 0.28, 0.85, 0.30, 0.12, 0.11, 0.10]  # a noisy floor, then the true scale
+    seen = run(floor_then_peak, 0)
+    assert seen[:5] == [0, 1, 2, 3, 4] and set(seen) == {0, 1, 2, 3, 4, 5}
+    assert run(floor_then_peak, 4) == [4, 3, 5]
+    flat = [0.15, 0.14, 0.16, 0.15, 0.14, 0.16, 0.15, 0.15, 0.14]
+    assert sorted(run(flat, 4)) == list(range(9))
+    assert run([None, 0.5, 0.2], 2) == [2, 1, 0]  # a hypothesis without candidates scores below any other
+
+
+def test_scale_climb_with_viewpoints_tries_few_hypotheses(data_dir):
+    """top2 -> bun000 (8 % overlap, no decisive hypothesis), both scanners known, unknown scale 3.1: the climb
+    from the extent-ratio prior evaluates 3 to 5 of the 9 scale hypotheses and the answer is right and trusted
+    with its scale within 1 %."""
+    src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
+    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
+    P = tf.make_transform(scale=3.1) @ random_similarity(np.random.default_rng(1), np.pi, 0.3, (1.0, 1.0))
+    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
+    g = register_global(tf.apply(P, src), tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
+    e = tf.transform_errors(g.T_target_source @ P, T_gt)
+    assert g.trustworthy, g.reason
+    assert e["rotation_error_deg"] < 5.0 and e["scale_error"] < 0.01
+    tried = {h["scale_hypothesis"] for h in g.scale_hypotheses}
+    assert 3 <= len(tried) <= 5

@@ -154,6 +154,13 @@ class GlobalConfig:
     scale_range: tuple[Pos, Pos] = (0.01, 100.0)  # allowed scale target/source
     scale_hypotheses: Int = Field(9, ge=1)  # feature radii tried around the extent-ratio prior
     scale_hypothesis_span: Num = Field(4.0, ge=1)  # hypotheses cover prior / span .. prior * span
+    # with both viewpoints and an unknown scale: "climb" evaluates hypotheses from the prior's outward while their
+    # best candidate's min(fitness, coverage) rises (global_._climb), "all" every one of them
+    scale_search: Literal["all", "climb"] = "climb"
+    scale_climb_beyond: Int = Field(1, ge=1)  # "climb": hypotheses evaluated past the best on each side
+    # "climb": the best hypothesis ends the search when it scores this many times every other (true peaks 1.2-3.5x
+    # their neighbours, LiDAR / top2 -> bun000; the noisy floor far from the true scale 1.05-1.15x)
+    scale_climb_clear_ratio: Num = Field(1.3, ge=1)
     max_correspondences: Int = Field(1500, ge=3)
     mutual_filter: Bool = True
     ratio_test: Num = Field(0.95, gt=0, le=1)  # Lowe ratio on the two best feature distances (1 disables)
@@ -217,8 +224,9 @@ class GlobalConfig:
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
     # with viewpoints and an unknown scale: hypotheses whose best candidate overlaps most evenly get that whole share
-    # (the true one led on top2 -> bun000 with min(fitness, coverage) 0.37-0.41 vs <= 0.33), the others this many
-    verify_full_hypotheses: Int = Field(3, ge=1)
+    # (the true one led on top2 -> bun000 with min(fitness, coverage) 0.33-0.47 vs <= 0.30 in 20 of 20 poses), the
+    # others this many
+    verify_full_hypotheses: Int = Field(1, ge=1)
     verify_per_other_hypothesis: Int = Field(2, ge=1)
     coarse_points: Int = Field(1000, ge=20)  # with viewpoints and an unknown scale: points of each cloud in the coarse overlap
     screen_points: Int = Field(1000, ge=20)  # source points of the screening refinement

@@ -169,6 +169,37 @@ def _to_verify(pool: list[Candidate], oriented: bool, eps: float, cfg: GlobalCon
     return chosen
 
 
+
+def _climb(evaluate, n: int, start: int, beyond: int, clear_ratio: float, decisive) -> None:
+    """Evaluate hypotheses 0..n-1 (in log-scale order) from ``start`` outward, always next to the best one so
+    far, until its ``beyond`` neighbours on each side are evaluated and it is a clear peak: ``clear_ratio``
+    times every other hypothesis' score (or the range ends, or ``decisive()``).
+
+    The score, the best candidate's min(fitness, coverage), peaks at the true scale: a source shrunk by a
+    wrong scale loses coverage, one enlarged loses fitness (top2 -> bun000: 0.33-0.47 at the true hypothesis,
+    falling on both sides). Far from it the scores are a noisy floor (0.10-0.17, LiDAR): a peak that is not
+    clear of the others is searched past (BENCHMARKS.md)."""
+    score: dict[int, float] = {}
+
+    def visit(k):
+        value = evaluate(k)
+        score[k] = -1.0 if value is None else value
+
+    visit(start)
+    while not decisive():
+        peak = max(sorted(score), key=lambda k: score[k])
+        todo = [k for k in range(peak - beyond, peak + beyond + 1) if 0 <= k < n and k not in score]
+        if not todo:
+            others = [v for k, v in score.items() if k != peak]
+            if not others or score[peak] >= clear_ratio * max(others):
+                return
+            todo = [k for k in range(n) if k not in score]
+            if not todo:
+                return
+        # the nearest to the peak first: the peak may move before the farther ones are needed
+        visit(min(todo, key=lambda k: (abs(k - peak), k)))
+
+
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
                     config: GlobalConfig | None = None, **overrides) -> GlobalResult:
     """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
@@ -258,12 +289,13 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     pool: list[Candidate] = []
     report: list[dict] = []
     rng = np.random.default_rng(cfg.seed)
-    for k, s_h in enumerate(hyps):
-        if pool and _decisive(pool, cfg):
-            break
+
+    def evaluate(k: int) -> float | None:
+        """Candidates of hypothesis ``k`` into ``pool``; their best min(fitness, coverage) (None: none)."""
+        s_h = hyps[k]
         features = source_features(s_h)
         if features is None:
-            continue
+            return None
         src_d, n_s, f_s = features
         if cfg.clique_search == "full":
             si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t, cfg.num_threads)
@@ -279,9 +311,12 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
                                        num_threads=cfg.num_threads)
-            found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, rng)
+            # a climbing search visits hypotheses in the data's order: each draws from its own stream
+            draws = np.random.default_rng([cfg.seed, k]) if climbing else rng
+            found += pair_candidates(src_d[wi], n_s[wi], tgt_d[wj], n_t[wj], s_h, band, eps, vt, cfg, draws)
         index_s = NeighborIndex(src_d)  # every candidate of this hypothesis scores the same source
         coarse_s = _every_nth(src_d, cfg.coarse_points) if coarse_subsample else src_d
+        best = None
         for T, inl in found:
             if not tf.is_valid_transform(T):  # a clique of near-duplicate points collapses the scale
                 continue
@@ -294,8 +329,21 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                 continue
             fitness, coverage, rmse = overlap(T, coarse_s, coarse_t, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
-            pool.append(Candidate(T, inl, fitness, coverage, rmse, len(si), float(s_h), band, src_d,
-                                  float(np.sqrt(fitness * coverage * len(inl)))))
+            cand = Candidate(T, inl, fitness, coverage, rmse, len(si), float(s_h), band, src_d,
+                             float(np.sqrt(fitness * coverage * len(inl))))
+            pool.append(cand)
+            best = max(best or 0.0, _balanced_overlap(cand))
+        return best
+
+    climbing = oriented and cfg.with_scale and cfg.scale_search == "climb" and len(hyps) > 1
+    if climbing:
+        _climb(evaluate, len(hyps), int(np.argmin(np.abs(np.log(hyps / prior)))), cfg.scale_climb_beyond,
+               cfg.scale_climb_clear_ratio, lambda: _decisive(pool, cfg))
+    else:
+        for k in range(len(hyps)):
+            if pool and _decisive(pool, cfg):
+                break
+            evaluate(k)
     if not pool:
         raise RegistrationError("global registration found no consistent correspondences at any scale")
     pool.sort(key=lambda c: c.key, reverse=True)
