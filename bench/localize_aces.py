@@ -28,6 +28,7 @@ def main() -> int:
     ap.add_argument("--scans", type=int, default=3000)
     ap.add_argument("--start", type=int, default=2000)
     ap.add_argument("--map-from", type=int, default=1800)
+    ap.add_argument("--config", help="an Odometry2DConfig YAML for `mapfuse localize --config` (ablations)")
     ap.add_argument("--odom-lines", action="store_true", help="keep the log's ODOM messages (the test has none)")
     args = ap.parse_args()
     from mapfuse.cli.main import main as cli
@@ -61,7 +62,8 @@ def main() -> int:
     (out / "part.clf").write_text("".join(lines))
     x, y, yaw = res.poses[args.start]
     rc = cli(["localize", "--map", str(out / "prior.ply"), str(out / "part.clf"), "--initial", str(x + 0.4),
-              str(y - 0.3), str(yaw + 0.08), "--search-radius", "1.0", "-o", str(out / "loc"), "--overwrite"])
+              str(y - 0.3), str(yaw + 0.08), "--search-radius", "1.0", "-o", str(out / "loc"), "--overwrite"]
+             + (["--config", args.config] if args.config else []))
     m = json.loads((out / "loc" / "metrics.json").read_text())
     tum = np.loadtxt(out / "loc" / "trajectory.tum")
     ref = res.poses[args.start:args.scans]
@@ -72,7 +74,7 @@ def main() -> int:
     loc = relation_metric(Trajectory(tum[:, 0], planar_to_se3(np.column_stack([tum[:, 1], tum[:, 2], yaw_l]))), r)
     odo = relation_metric(Trajectory(log.stamps, planar_to_se3(res.odometry_poses)), r)
     print(f"rc {rc} load {os.getloadavg()[0]:.1f} failed {m['events']['registration_failed']} of {len(tum)} "
-          f"inliers median {m['inlier_fraction']['median']:.3f} distance to the mapping's poses median {np.median(d):.3f} "
+          f"gated {m['events']['correction_gated']} inliers median {m['inlier_fraction']['median']:.3f} distance to the mapping's poses median {np.median(d):.3f} "
           f"max {d.max():.3f} m")
     print(f"relations ({loc.matched}): localised {loc.translation['mean_m']:.4f} m {loc.rotation['mean_deg']:.3f} deg; "
           f"odometry {odo.translation['mean_m']:.4f} m {odo.rotation['mean_deg']:.3f} deg")

@@ -243,10 +243,11 @@ def test_localize_on_the_prior_map_of_the_same_area(data_dir, aces_mapped, aces_
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["initial_search"]["accepted"] and m["events"]["registration_failed"] <= 3  # of 1000
-    assert m["inlier_fraction"]["median"] > 0.9
+    assert m["inlier_fraction"]["median"] > 0.9 and "correction_gated" in m["events"]
     tum = np.loadtxt(out / "trajectory.tum")
-    # the localised poses agree with the mapping's own poses of the same scans (measured: 6.9 cm median, at
-    # most 1.04 m; last round 11 cm and up to 3.5 m, sliding along the corridor)
+    # the localised poses agree with the mapping's own poses of the same scans (measured: 8.0 cm median, at
+    # most 0.93 m, 261 corrections gated; without the gate, on this round's libraries, 11 cm and up to 7.8 m
+    # after a jump along the corridor at scan 2585; earlier rounds 6.9 cm / 1.04 m without it)
     ref = res.poses[start:ACES_SUBSET]
     d = np.hypot(tum[:, 1] - ref[:, 0], tum[:, 2] - ref[:, 1])
     assert np.median(d) < 0.1 and d.max() < 1.6

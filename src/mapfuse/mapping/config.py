@@ -62,6 +62,9 @@ class Odometry2DConfig:
     localize_with_odometry: bool = True
     localize_prior_sigma_m: float = 0.02
     localize_prior_sigma_rad: float = 0.005
+    # a scan the map pulls farther from its odometry prediction than this many of those sigmas keeps the prediction
+    # (a look-alike stretch of corridor; ACES 2000-2999 relation error 0.136 m without the gate, 0.055 m with it)
+    localize_gate_sigmas: float = 10.0
     icp: PlanarICPConfig = field(default_factory=PlanarICPConfig)
 
 

@@ -21,6 +21,15 @@ from mapfuse.mapping.planar_icp import between, compose, register_planar
 from mapfuse.mapping.sequences import LaserLog
 
 
+def _beyond_gate(pred: np.ndarray, pose: np.ndarray, cfg: Odometry2DConfig) -> bool:
+    """Is ``pose`` farther from the odometry prediction than ``localize_gate_sigmas`` prior sigmas? A fixed
+    gate, not one that widens while the track is held on its odometry: widened by sqrt(scans held), it let
+    the corridor jumps through again (ACES, three 1,000-scan stretches; BENCHMARKS.md)."""
+    e = between(pred, pose)
+    return bool(np.hypot(e[0], e[1]) > cfg.localize_gate_sigmas * cfg.localize_prior_sigma_m
+                or abs(e[2]) > cfg.localize_gate_sigmas * cfg.localize_prior_sigma_rad)
+
+
 @dataclass
 class Localization2DResult:
     poses: np.ndarray  # (N, 3) in the map frame
@@ -54,7 +63,8 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
     poses = np.zeros((n, 3))
     frac = np.zeros(n)
     times = np.zeros(n)
-    events = {"registration_failed": 0, "degenerate": 0, "retried_wide": 0, "odometry_at_scan_stamp": n_interp}
+    events = {"registration_failed": 0, "degenerate": 0, "retried_wide": 0, "correction_gated": 0,
+              "odometry_at_scan_stamp": n_interp}
     search = None
     if initial_pose is None:
         from mapfuse.mapping.global_localize2d import global_localize
@@ -104,7 +114,12 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
             # prediction stands in, as a failed registration would leave the track to drift on the odometry
             events["retried_wide"] += 1
             res = register_planar(pts, lines, normals, tree, pred, cfg.max_threshold, cfg.icp, info)
-        if res.failed:
+        if not res.failed and i > 0 and odo is not None and _beyond_gate(pred, res.pose, cfg):
+            # the map pulled the scan farther from its odometry prediction than the odometry errs: along a
+            # corridor a look-alike stretch of the map does this, and tracking would jump to it
+            events["correction_gated"] += 1
+            poses[i] = pred
+        elif res.failed:
             events["registration_failed"] += 1
             poses[i] = pred
         else:
