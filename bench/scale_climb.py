@@ -1,7 +1,7 @@
 """The evidence behind the scale climb (global_._climb): unknown scale, both scanner positions.
 
     PYTHONPATH=src python bench/scale_climb.py scores [--poses 20] [--pairs "bunny top2->bun000"]
-    PYTHONPATH=src python bench/scale_climb.py starts [--poses 8] [--pairs "bunny top2->bun000,lidar"] [--starts 0,2,6,8]
+    PYTHONPATH=src python bench/scale_climb.py starts [--poses 8] [--pairs "bunny top2->bun000,lidar"] [--starts=-1,0,2,6,8]
 
 ``scores``: every scale hypothesis evaluated (``scale_search="all"``), per pose the best candidate's
 min(fitness, coverage) of each hypothesis in log-scale order, and which hypothesis the answer came from.

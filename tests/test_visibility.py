@@ -133,16 +133,21 @@ def test_no_return_zeros_are_not_contradictions(lidar_pair):
     assert alignment_violation(T, with_zeros, td, (0, 0, 0), (0, 0, 0), tolerance=0.5) == pytest.approx(base)
 
 
+def _scaled_with_viewpoints(data_dir, name: str, scale: float, seed: int):
+    """``name`` -> bun000 moved by a random pose (``seed``) and scaled by ``scale``, both scanners known, unknown
+    scale: the global result and its errors against bun.conf."""
+    src, tgt = _bunny(data_dir, name), _bunny(data_dir, "bun000.ply")
+    P = tf.make_transform(scale=scale) @ random_similarity(np.random.default_rng(seed), np.pi, 0.3, (1.0, 1.0))
+    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
+    g = register_global(tf.apply(P, src), tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
+    return g, tf.transform_errors(g.T_target_source @ P, bunny_gt(data_dir, name, "bun000.ply"))
+
+
 def test_scale_scan_with_viewpoints_stops_at_a_decisive_hypothesis(data_dir):
     """With viewpoints and an unknown scale on a wide overlap (bun045 -> bun000, scaled by 7.3), the scan
     over scale hypotheses starts at the extent-ratio prior and stops once one is decisive: fewer
     hypotheses tried than configured, and the answer is trusted with its scale within 1 % (issue 10)."""
-    src, tgt = _bunny(data_dir, "bun045.ply"), _bunny(data_dir, "bun000.ply")
-    T_gt = bunny_gt(data_dir, "bun045.ply", "bun000.ply")
-    P = tf.make_transform(scale=7.3) @ random_similarity(np.random.default_rng(3), np.pi, 0.3, (1.0, 1.0))
-    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
-    g = register_global(tf.apply(P, src), tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
-    e = tf.transform_errors(g.T_target_source @ P, T_gt)
+    g, e = _scaled_with_viewpoints(data_dir, "bun045.ply", 7.3, 3)
     assert g.trustworthy, g.reason
     assert e["rotation_error_deg"] < 2.0 and e["translation_error"] < 0.005 and e["scale_error"] < 0.01
     tried = {h["scale_hypothesis"] for h in g.scale_hypotheses}
@@ -217,12 +222,7 @@ def test_scale_climb_with_viewpoints_tries_few_hypotheses(data_dir):
     """top2 -> bun000 (8 % overlap, no decisive hypothesis), both scanners known, unknown scale 3.1: the climb
     from the extent-ratio prior evaluates 3 to 5 of the 9 scale hypotheses and the answer is right and trusted
     with its scale within 1 %."""
-    src, tgt = _bunny(data_dir, "top2.ply"), _bunny(data_dir, "bun000.ply")
-    T_gt = bunny_gt(data_dir, "top2.ply", "bun000.ply")
-    P = tf.make_transform(scale=3.1) @ random_similarity(np.random.default_rng(1), np.pi, 0.3, (1.0, 1.0))
-    vp = tuple(tf.apply(P, np.array([SCANNER]))[0])
-    g = register_global(tf.apply(P, src), tgt, source_viewpoint=vp, target_viewpoint=SCANNER)
-    e = tf.transform_errors(g.T_target_source @ P, T_gt)
+    g, e = _scaled_with_viewpoints(data_dir, "top2.ply", 3.1, 1)
     assert g.trustworthy, g.reason
     assert e["rotation_error_deg"] < 5.0 and e["scale_error"] < 0.01
     tried = {h["scale_hypothesis"] for h in g.scale_hypotheses}
