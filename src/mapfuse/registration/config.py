@@ -154,8 +154,9 @@ class GlobalConfig:
     scale_range: tuple[Pos, Pos] = (0.01, 100.0)  # allowed scale target/source
     scale_hypotheses: Int = Field(9, ge=1)  # feature radii tried around the extent-ratio prior
     scale_hypothesis_span: Num = Field(4.0, ge=1)  # hypotheses cover prior / span .. prior * span
-    # with both viewpoints and an unknown scale: "climb" evaluates hypotheses from the prior's outward while their
-    # best candidate's min(fitness, coverage) rises (global_._climb), "all" every one of them
+    # with an unknown scale: "climb" evaluates hypotheses from the prior's outward, next to the best so far, until a
+    # clear peak of their best candidate's min(fitness, coverage) (global_._climb); "all" every one, nearest the
+    # prior first (without viewpoints; in log-scale order with them), both ending at a decisive hypothesis
     scale_search: Literal["all", "climb"] = "climb"
     scale_climb_beyond: Int = Field(1, ge=1)  # "climb": hypotheses evaluated past the best on each side
     # "climb": the best hypothesis ends the search when it scores this many times every other (true peaks 1.2-3.5x

@@ -253,7 +253,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         band = cfg.scale_hypothesis_span ** (1.0 / max(cfg.scale_hypotheses - 1, 1)) * 1.05
     else:
         hyps, band = np.array([1.0]), 1.0
-    if not oriented:
+    climbing = cfg.with_scale and cfg.scale_search == "climb" and len(hyps) > 1  # hyps in log-scale order
+    if not oriented and not climbing:
         # nearest the extent-ratio prior first, so that a decisive hypothesis ends the scan early (the
         # oriented search keeps its order: its pair sampling draws from one random stream, and drawn per
         # hypothesis in prior order it trusted 2 wrong poses of 40 on top2 -> bun000, BENCHMARKS.md)
@@ -335,7 +336,6 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             best = max(best or 0.0, _balanced_overlap(cand))
         return best
 
-    climbing = oriented and cfg.with_scale and cfg.scale_search == "climb" and len(hyps) > 1
     if climbing:
         _climb(evaluate, len(hyps), int(np.argmin(np.abs(np.log(hyps / prior)))), cfg.scale_climb_beyond,
                cfg.scale_climb_clear_ratio, lambda: _decisive(pool, cfg))
