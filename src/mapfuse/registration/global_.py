@@ -169,7 +169,6 @@ def _to_verify(pool: list[Candidate], oriented: bool, eps: float, cfg: GlobalCon
     return chosen
 
 
-
 def _climb(evaluate, n: int, start: int, beyond: int, clear_ratio: float, decisive) -> None:
     """Evaluate hypotheses 0..n-1 (in log-scale order) from ``start`` outward, always next to the best one so
     far, until its ``beyond`` neighbours on each side are evaluated and it is a clear peak: ``clear_ratio``
