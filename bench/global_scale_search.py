@@ -26,8 +26,7 @@ import numpy as np  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from mapfuse.simulate import random_similarity  # noqa: E402
-from run import DATA, bunny_pose, pairs  # noqa: E402
+from run import DATA, bunny_pose, draw_scaled_pose, pairs  # noqa: E402
 
 
 def all_pairs() -> dict:
@@ -50,8 +49,7 @@ def main() -> int:
     rng = np.random.default_rng(2026)  # bench/run.py's generator, drawn for every pair in its order
     for name, (src, tgt, T_gt, _, _) in all_pairs().items():
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
-        draws = [(random_similarity(rng, np.pi, extent, (1.0, 1.0)), float(np.exp(rng.uniform(np.log(0.05), np.log(20.0)))))
-                 for _ in range(args.poses)]
+        draws = [draw_scaled_pose(rng, extent) for _ in range(args.poses)]
         if wanted and name not in wanted:
             continue
         stats = {s: {"right": 0, "trusted": 0, "wrong": 0, "hyps": [], "wall": []} for s in ("all", "climb")}

@@ -28,8 +28,7 @@ import numpy as np  # noqa: E402
 
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from mapfuse.simulate import random_similarity  # noqa: E402
-from run import VIEWPOINTS, pairs  # noqa: E402
+from run import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
 
 
 def main() -> int:
@@ -59,8 +58,7 @@ def main() -> int:
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         draws = []
         for _ in range(args.poses):
-            P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
-            draws.append((P, float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))))
+            draws.append(draw_scaled_pose(rng, extent))
         if name not in wanted or name not in VIEWPOINTS:
             continue
         vs, vt = VIEWPOINTS[name]

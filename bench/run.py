@@ -30,6 +30,15 @@ from mapfuse.io import read_cloud, read_trajectory  # noqa: E402
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+def draw_scaled_pose(rng: np.random.Generator, extent: float) -> tuple[np.ndarray, float]:
+    """One draw of the global case: a random rigid pose (any rotation, translation within ``extent``), then a
+    scale in [0.05, 20], log-uniform. The scripts that reuse the case's poses draw with this, in this order."""
+    from mapfuse.simulate import random_similarity
+
+    P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
+    return P, float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))
+
+
 def bunny_pose(name):
     from mapfuse.io.datasets import read_bunny_conf
 
@@ -103,7 +112,6 @@ def case_fine(repeats: int) -> list[dict]:
 # ---------------------------------------------------------------- case 2: global registration
 def case_global(poses: int) -> list[dict]:
     from mapfuse.registration import register_global
-    from mapfuse.simulate import random_similarity
 
     rows = []
     rng = np.random.default_rng(2026)
@@ -120,8 +128,7 @@ def case_global(poses: int) -> list[dict]:
             methods["KISS-Matcher"] = peers.kiss_matcher_global(gvoxel)
         stats = {m: {"ok": 0, "times": [], "n": 0, "error": None, "trusted": 0, "trusted_wrong": 0} for m in methods}
         for _ in range(poses):
-            P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
-            s = float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))
+            P, s = draw_scaled_pose(rng, extent)
             moved_rigid = tf.apply(P, src)
             moved_scaled = moved_rigid * s  # scale about the origin of the moved frame
             S = tf.make_transform(scale=s)

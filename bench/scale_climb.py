@@ -25,8 +25,7 @@ import numpy as np  # noqa: E402
 import mapfuse.registration.global_ as G  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from mapfuse.simulate import random_similarity  # noqa: E402
-from run import VIEWPOINTS, pairs  # noqa: E402
+from run import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
 
 
 def poses(wanted: list[str], n: int):
@@ -34,8 +33,7 @@ def poses(wanted: list[str], n: int):
     rng = np.random.default_rng(2026)  # bench/run.py's generator: drawn for every pair in its order
     for name, (src, tgt, T_gt, _, _) in pairs().items():
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
-        draws = [(random_similarity(rng, np.pi, extent, (1.0, 1.0)), float(np.exp(rng.uniform(np.log(0.05), np.log(20.0)))))
-                 for _ in range(n)]
+        draws = [draw_scaled_pose(rng, extent) for _ in range(n)]
         if name in wanted and name in VIEWPOINTS:
             yield name, src, tgt, T_gt, extent, draws
 
