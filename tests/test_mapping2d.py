@@ -369,6 +369,21 @@ def test_global_localisation_refuses_a_place_the_map_does_not_hold(data_dir, ace
     assert "global localisation" in capsys.readouterr().err and not out.exists()
 
 
+@pytest.mark.parametrize("key", ["localize_gate_sigmas", "localize_prior_sigma_m"])
+def test_localize_rejects_a_gate_or_prior_that_is_not_positive(data_dir, aces_one_pass_map, tmp_path, capsys, key):
+    """A zero or negative gate would hold every scan on its odometry without a word: one line naming the key,
+    a non-zero exit and no output folder."""
+    from mapfuse.cli.main import main
+
+    sub = _write_log(tmp_path / "part.clf", _flaser_slice(data_dir, "aces", 2000, 2010))
+    (tmp_path / "bad.yaml").write_text(f"{key}: -1\n")
+    out = tmp_path / "loc"
+    assert main(["localize", "--map", str(aces_one_pass_map), str(sub), "--initial", "0", "0", "0",
+                 "--config", str(tmp_path / "bad.yaml"), "-o", str(out)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"Odometry2DConfig.{key}: must be > 0" in err[0] and not out.exists()
+
+
 def test_point_grid_searches_equal_the_kd_tree_on_a_real_map(aces_mapped):
     """The compiled grid searches (odometry, loops, localisation) are exact: the same neighbours as scipy's
     KD-tree, on the ACES map and the points of scans placed near it, at the radii the matcher uses."""

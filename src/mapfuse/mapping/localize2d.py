@@ -47,6 +47,9 @@ def localize_log(log: LaserLog, map_points: np.ndarray, cfg: Odometry2DConfig, i
     grid + ICP, the loop verification), for a rough initial guess. Without ``initial_pose`` the first
     pose is searched over the whole map (global_localize2d), which refuses rather than guess.
     """
+    for key in ("localize_prior_sigma_m", "localize_prior_sigma_rad", "localize_gate_sigmas"):
+        if not getattr(cfg, key) > 0:  # a zero or negative gate would hold every scan on its odometry
+            raise InputError(f"Odometry2DConfig.{key}: must be > 0, got {getattr(cfg, key)!r}")
     if len(map_points) < cfg.icp.min_correspondences:
         raise InputError(f"the prior map has {len(map_points)} points; too few to localise in")
     normals, lines, tree = line_points(map_points, cfg.normal_neighbours, cfg.normal_radius, cfg.normal_max_flatness,
