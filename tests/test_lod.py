@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import os
+
 import numpy as np
 import pytest
 
@@ -255,7 +257,7 @@ def test_bad_input(tmp_path, bunny_records):
     with pytest.raises(InputError, match="node_budget"):
         build_octree(PointCloud(bunny_records), [MemorySink()], LodConfig(node_budget=0))
     write_lod(PointCloud(bunny_records[:100]), tmp_path / "exists", ("potree",), SMALL)
-    with pytest.raises(InputError, match="already exists"):
+    with pytest.raises(InputError, match="earlier mapfuse run"):
         write_lod(PointCloud(bunny_records[:100]), tmp_path / "exists", ("potree",), SMALL)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exists"]  # nothing half-written beside it
 
@@ -272,7 +274,7 @@ def test_out_of_core_partitions_give_the_same_tree(bunny_records, bunny_tree):
         np.testing.assert_array_equal(sort_records(rec), sort_records(ref[key]))
 
 
-def test_cli_lod_and_view_export(tmp_path, data_dir, capsys):
+def test_cli_lod_and_view_export(tmp_path, data_dir, capsys, monkeypatch):
     import json
 
     import laspy
@@ -292,7 +294,7 @@ def test_cli_lod_and_view_export(tmp_path, data_dir, capsys):
     before = sorted(p.name for p in out.iterdir())
     assert main(["lod", str(las), "-o", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "already exists" in err
+    assert len(err.splitlines()) == 1 and "earlier mapfuse run" in err
     assert sorted(p.name for p in out.iterdir()) == before
     assert main(["lod", str(las), "-o", str(tmp_path / "zero"), "--budget", "0"]) == 2
     assert "node_budget" in capsys.readouterr().err and not (tmp_path / "zero").exists()
@@ -308,19 +310,25 @@ def test_cli_lod_and_view_export(tmp_path, data_dir, capsys):
     assert config["pointBudget"] == 500000 and config["trajectories"][0]["name"] == "fr2_desk_ORB"
     assert len(PotreeReader(site / "lod").nodes) == json.loads((out / "lod-result.json").read_text())["nodes"]
 
-    # `mapfuse view MAP` builds MAP.lod beside a map file once and reuses it
+    # `mapfuse view MAP` builds the octree once under the user's cache folder (never beside the map) and
+    # reuses it; a changed map is rebuilt
     from mapfuse.cli.view import lod_folder, add_parser
     import argparse
 
-    copy = tmp_path / "building.las"
+    copy = tmp_path / "data" / "building.las"
+    copy.parent.mkdir()
     copy.write_bytes(las.read_bytes())
     sub = argparse.ArgumentParser().add_subparsers()
     add_parser(sub)
     args = sub.choices["view"].parse_args([str(copy), "--budget", "2000"])
-    assert lod_folder(args) == tmp_path / "building.las.lod"
-    assert "built" in capsys.readouterr().err
-    assert lod_folder(args) == tmp_path / "building.las.lod"
-    assert "reusing" in capsys.readouterr().err
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    built = lod_folder(args)
+    assert built.parent == tmp_path / "cache" / "mapfuse" / "lod" and built.name.startswith("building.las-")
+    assert "built" in capsys.readouterr().err and sorted(p.name for p in copy.parent.iterdir()) == ["building.las"]
+    assert lod_folder(args) == built and "reusing" in capsys.readouterr().err
+    copy.write_bytes(las.read_bytes() + b"")
+    os.utime(copy, ns=(1, 1))
+    assert lod_folder(args) == built and "built" in capsys.readouterr().err
 
 
 def test_georef_lod_writes_the_viewer(tmp_path, bunny_pair, data_dir):

@@ -38,12 +38,13 @@ def add_cluster_arguments(p) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapfuse.cli.georef import config_from_args
-    from mapfuse.distributed.batch import load_jobs, run_batch
+    from mapfuse.distributed.batch import check_batch_output, load_jobs, run_batch
     from mapfuse.distributed.cluster import ClusterConfig
     from mapfuse.distributed.tiles import load_index
 
     jobs = load_jobs(args.jobs)
     load_index(args.reference)  # a bad index fails here, not once per job
+    check_batch_output(args.output, jobs, [args.jobs, args.reference, args.config])
     ns = argparse.Namespace(config=args.config, method=None, no_scale=args.no_scale, units_per_metre=None)
     georef_cfg = config_from_args(ns).to_dict()
     cluster = ClusterConfig(scheduler=args.scheduler, workers=args.workers, memory_limit=args.memory_limit,

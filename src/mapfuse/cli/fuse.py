@@ -20,13 +20,15 @@ def add_parser(sub) -> None:
     p.add_argument("sessions", help="SESSIONS.yaml: a 'sessions' list of name, map[, trajectory, rough, anchor]")
     add_cluster_arguments(p)
     p.add_argument("--config", help="YAML file with FuseConfig keys (max_neighbours, reject_chi2, ...)")
-    p.add_argument("-o", "--output", required=True, help="output folder (replaced whole)")
+    p.add_argument("-o", "--output", required=True, help="output folder (new, or an earlier fuse run with --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier mapfuse run in the output folder")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from mapfuse.distributed.cluster import ClusterConfig, dask_client
-    from mapfuse.distributed.fuse import FuseConfig, fuse_sessions, load_sessions, write_fusion
+    from mapfuse.distributed.fuse import FuseConfig, fuse_sessions, load_sessions, session_files, write_fusion
+    from mapfuse.io.outputs import OutputSet
 
     data = load_yaml(args.config)
     known = {f.name for f in fields(FuseConfig)}
@@ -35,10 +37,12 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"{args.config}: unknown key {key!r}; known: {', '.join(sorted(known))}")
     cfg = FuseConfig(**data)
     sessions = load_sessions(args.sessions)
+    inputs = [args.sessions, args.config]
+    OutputSet(args.output, inputs=[*session_files(sessions), *inputs], overwrite=args.overwrite).check()  # before the work
     with dask_client(ClusterConfig(scheduler=args.scheduler, workers=args.workers,
                                    memory_limit=args.memory_limit)) as client:
         res = fuse_sessions(sessions, cfg, client)
-    write_fusion(res, sessions, args.output)
+    write_fusion(res, sessions, args.output, args.overwrite, inputs)
     for p in res.pairs:
         status(f"  pair {p.target} <- {p.source}: {p.status} (fitness {p.fitness:.3f}) {p.reason}")
     print(f"{len(res.T_common_session)} of {len(sessions)} sessions placed in {res.anchor}'s frame; "

@@ -18,7 +18,9 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapfuse.distributed.tiles import build_index
+    from mapfuse.io.outputs import check_output_file
 
+    check_output_file(args.output, [args.tiles], "-o/--output")  # before the tiles are read
     index = build_index(args.tiles)
     write_json(args.output, index.to_dict())
     copc = sum(t.copc for t in index.tiles)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapfuse.cli.common import load_yaml, status
+from mapfuse.cli.common import load_yaml, progress_disable, status
 
 EXAMPLES = """examples:
   mapfuse lod fused_map.ply -o map_lod                      # Potree 2.0 folder
@@ -54,7 +54,7 @@ class ProgressBars:
             self.close()
             self.stage = stage
             self.bar = tqdm(total=self.total, desc=self.NAMES.get(stage, stage), unit="pt", unit_scale=True,
-                            leave=False, mininterval=0.5)
+                            leave=False, mininterval=0.5, disable=progress_disable())
         self.bar.update(n)
 
     def close(self) -> None:
@@ -63,12 +63,13 @@ class ProgressBars:
             self.bar = None
 
 
-def build(map_path, out, formats, cfg, overwrite: bool):
+def build(map_path, out, formats, cfg, overwrite: bool, extra_files: dict[str, str] | None = None):
     from mapfuse.lod.output import write_lod
 
     bars = ProgressBars()
     try:
-        return write_lod(map_path, out, tuple(formats), cfg, bars, overwrite, name=Path(str(map_path)).stem or "map")
+        return write_lod(map_path, out, tuple(formats), cfg, bars, overwrite, name=Path(str(map_path)).stem or "map",
+                         extra_files=extra_files)
     finally:
         bars.close()
 

@@ -17,11 +17,12 @@ def add_parser(sub) -> None:
                        description=__doc__)
     p.add_argument("graph", help="g2o (VERTEX_SE2/SE3:QUAT) or TORO (VERTEX2/EDGE2, EDGE3) file")
     p.add_argument("-o", "--output", required=True, help="optimised graph (g2o)")
-    p.add_argument("--method", choices=("lm", "isam2"), default="lm")
+    p.add_argument("--method", choices=("lm", "isam2"), default="lm",
+                   help="lm: batch Levenberg-Marquardt; isam2: incremental, as an online mapper")
     p.add_argument("--robust", choices=("none", "cauchy", "huber"), default="none",
                    help="robust kernel on the non-consecutive (loop) edges")
     p.add_argument("--robust-scale", type=float, default=1.0, help="kernel width in sigmas")
-    p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--max-iterations", type=int, default=100, help="optimiser iterations at most")
     p.add_argument("--isam2-batch", type=int, default=100,
                    help="vertices per iSAM2 update (1: vertex by vertex, as an online mapper)")
     p.add_argument("--json", help="write the summary (costs, iterations) here")
@@ -29,8 +30,12 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mapfuse.io.outputs import check_output_file
     from mapfuse.mapping.posegraph import optimize, read_posegraph, write_g2o
 
+    check_output_file(args.output, [args.graph], "-o/--output")  # before the work: never over the input
+    if args.json:
+        check_output_file(args.json, [args.graph, args.output], "--json")
     g = read_posegraph(args.graph)
     for e in g.edges:
         if abs(e.j - e.i) != 1:

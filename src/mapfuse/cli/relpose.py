@@ -10,8 +10,8 @@ from mapfuse.cli.common import status, write_json
 
 def add_parser(sub) -> None:
     p = sub.add_parser("relpose", help="relative pose between two images (T_b_a: camera a -> camera b)")
-    p.add_argument("image_a")
-    p.add_argument("image_b")
+    p.add_argument("image_a", help="first image (camera a)")
+    p.add_argument("image_b", help="second image (camera b)")
     p.add_argument("--calib", required=True, help="calibration (KITTI calib.txt, EuRoC / KITTI / mapfuse yaml)")
     p.add_argument("--right-a", help="the right image of A's stereo pair: metric translation by stereo + PnP")
     p.add_argument("-o", "--output", help="write the result as JSON to this file")
@@ -24,6 +24,10 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.vo.images import load_calibration, read_image
     from mapfuse.vo.relpose import relpose_pair, relpose_stereo
 
+    from mapfuse.io.outputs import check_output_file
+
+    if args.output:
+        check_output_file(args.output, [args.image_a, args.image_b, args.right_a, args.calib], "-o/--output")
     calib = load_calibration(args.calib, monocular=not args.right_a)
     a, b = read_image(args.image_a, grey=True), read_image(args.image_b, grey=True)
     if args.right_a:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import glob
 
-from mapfuse.cli.common import examples, finite_float, positive_float, ranged, status
+from mapfuse.cli.common import examples, finite_float, positive_float, progress_disable, ranged, status
 from mapfuse.errors import FileFormatError, InputError
 
 
@@ -68,23 +68,20 @@ def run(args: argparse.Namespace) -> int:
 
     from mapfuse.io.outputs import check_output_file
 
-    inputs = [args.calib, args.calib_right, args.poses]
-    check_output_file(args.output, inputs, "-o/--output")
+    lefts = sorted(glob.glob(args.left)) if any(ch in args.left for ch in "*?[") else [args.left]
+    rights = sorted(glob.glob(args.right)) if any(ch in args.right for ch in "*?[") else [args.right]
+    inputs = [args.calib, args.calib_right, args.poses, *lefts, *rights]
+    check_output_file(args.output, inputs, "-o/--output")  # before anything is read
     if args.disparity_out:
         check_output_file(args.disparity_out, inputs + [args.output], "--disparity-out")
     if args.min_depth is not None and args.max_depth is not None and args.min_depth >= args.max_depth:
         raise InputError(f"--min-depth {args.min_depth} must be below --max-depth {args.max_depth}")
     if args.stripe and not args.stripe[0] < args.stripe[1]:
         raise InputError(f"--stripe {args.stripe[0]} {args.stripe[1]}: LO must be below HI")
-    calib = read_calibration(args.calib, args.calib_right)
-    cfg = SGBMConfig(block_size=args.block_size, uniqueness_ratio=args.uniqueness)
-    lefts = sorted(glob.glob(args.left)) if any(ch in args.left for ch in "*?[") else [args.left]
-    rights = sorted(glob.glob(args.right)) if any(ch in args.right for ch in "*?[") else [args.right]
     if len(lefts) != len(rights) or not lefts:
         raise InputError(f"{len(lefts)} left and {len(rights)} right images")
-    check_output_file(args.output, lefts + rights, "-o/--output")
-    if args.disparity_out:
-        check_output_file(args.disparity_out, lefts + rights, "--disparity-out")
+    calib = read_calibration(args.calib, args.calib_right)
+    cfg = SGBMConfig(block_size=args.block_size, uniqueness_ratio=args.uniqueness)
     poses = None
     if len(lefts) > 1:
         if not args.poses:
@@ -96,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     disp = None
     from tqdm import tqdm
 
-    pairs = tqdm(list(zip(lefts, rights)), desc="stereo pairs", unit="pair", disable=len(lefts) < 2 or None)
+    pairs = tqdm(list(zip(lefts, rights)), desc="stereo pairs", unit="pair", disable=progress_disable(len(lefts) < 2))
     for i, (lp, rp) in enumerate(pairs):
         cloud, disp = stereo_to_cloud(_imread(lp), _imread(rp), calib, cfg, args.min_depth, args.max_depth,
                                       args.scale, tuple(args.stripe) if args.stripe else None)

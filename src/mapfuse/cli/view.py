@@ -7,12 +7,14 @@ import json
 import tempfile
 from pathlib import Path
 
+from mapfuse.choices import TRAJECTORY_FORMATS
 from mapfuse.cli.common import status
 from mapfuse.cli.lod import add_lod_options, build, lod_config_from_args
 from mapfuse.errors import InputError
 
+STAMP_FILE = "mapfuse-source.json"
 EXAMPLES = """examples:
-  mapfuse view fused_map.ply                                # builds fused_map.ply.lod/, serves the page
+  mapfuse view fused_map.ply                                # builds its octree in the cache, serves it
   mapfuse view tile.las --trajectory robot_a.tum robot_b.tum
   mapfuse view map_lod/ --export site/                      # a static folder for any web server
 """
@@ -22,16 +24,28 @@ def add_parser(sub) -> None:
     p = sub.add_parser("view", help="browse a map's level-of-detail octree in the web browser",
                        epilog=EXAMPLES)
     p.add_argument("map", help="point cloud file, or a folder written by `mapfuse lod`")
-    p.add_argument("--lod-dir", help="where the octree is built or reused (default: MAP.lod beside the map)")
+    p.add_argument("--lod-dir", help="where the octree is built or reused (default: a folder under ~/.cache/mapfuse/lod)")
     p.add_argument("--trajectory", nargs="+", default=[], help="trajectories to draw (tum, kitti, euroc)")
-    p.add_argument("--trajectory-format")
+    p.add_argument("--trajectory-format", choices=TRAJECTORY_FORMATS,
+                   help="format of the trajectories when the extension does not tell")
     p.add_argument("--point-budget", type=int, default=2_000_000, help="points drawn at most (default 2M)")
     p.add_argument("--export", help="write the static page to this folder instead of serving it")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--host", default="127.0.0.1", help="address the local server listens on")
+    p.add_argument("--port", type=int, default=8765, help="port of the local server (0: any free one)")
     p.add_argument("--no-browser", action="store_true", help="serve without opening a browser")
     add_lod_options(p)
     p.set_defaults(func=run)
+
+
+def default_lod_dir(src: Path) -> Path:
+    """Where ``view MAP`` keeps the octree of MAP without --lod-dir: the user's cache folder, never beside
+    the user's data. One folder per map path, so two maps of the same name do not share an octree."""
+    import hashlib
+    import os
+
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mapfuse" / "lod"
+    key = hashlib.sha256(str(src.resolve()).encode()).hexdigest()[:16]
+    return cache / f"{src.name}-{key}.lod"
 
 
 def lod_folder(args: argparse.Namespace) -> Path:
@@ -43,16 +57,15 @@ def lod_folder(args: argparse.Namespace) -> Path:
         return src
     if not src.is_file():
         raise InputError(f"{src}: no such file")
-    out = Path(args.lod_dir) if args.lod_dir else src.with_name(src.name + ".lod")
+    out = Path(args.lod_dir) if args.lod_dir else default_lod_dir(src)
     stamp = {"source": str(src.resolve()), "size": src.stat().st_size, "mtime_ns": src.stat().st_mtime_ns}
-    stamp_file = out / "mapfuse-source.json"
-    if out.is_dir() and stamp_file.is_file() and json.loads(stamp_file.read_text()) == stamp and not args.overwrite:
+    stamp_file = out / STAMP_FILE
+    ours = stamp_file.is_file()  # an octree `view` built: rebuilt when its map changed
+    if out.is_dir() and ours and json.loads(stamp_file.read_text()) == stamp and not args.overwrite:
         status(f"reusing the octree in {out}")
         return out
-    if out.exists() and not stamp_file.is_file() and not args.overwrite:
-        raise InputError(f"{out}: exists and was not built from {src} (pass --overwrite or --lod-dir)")
-    res = build(src, out, ["potree"], lod_config_from_args(args), overwrite=True)
-    stamp_file.write_text(json.dumps(stamp) + "\n")
+    res = build(src, out, ["potree"], lod_config_from_args(args), overwrite=ours or args.overwrite,
+                extra_files={STAMP_FILE: json.dumps(stamp) + "\n"})
     status(f"built {res.nodes} nodes from {res.points} points in {res.seconds:.1f} s into {out}")
     return out
 
@@ -68,6 +81,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.point_budget < 1:
         raise InputError(f"--point-budget must be >= 1, got {args.point_budget}")
+    if args.export:  # before the octree is built or anything read
+        from mapfuse.io.outputs import check_output_folder
+
+        check_output_folder(args.export, [args.map, args.lod_dir, *args.trajectory], args.overwrite, "--export")
     trajectories = read_trajectories(args.trajectory, args.trajectory_format)
     lod = lod_folder(args)
     title = Path(args.map).name

@@ -26,7 +26,6 @@ import os
 import re
 import shutil
 import socket
-import tempfile
 import time
 import uuid
 from dataclasses import asdict, dataclass, replace
@@ -38,7 +37,7 @@ import numpy as np
 from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError, MapfuseError, RegistrationError
-from mapfuse.distributed.outputs import cell, publish_dir, table_csv
+from mapfuse.distributed.outputs import cell, table_csv
 from mapfuse.io.atomic import write_text
 
 log = logging.getLogger(__name__)
@@ -187,16 +186,32 @@ def publish_output_set(result, reference, moving, gt, outdir: Path, name: str, j
     """Write the whole output set beside OUT/<name>, then rename it into place in one step."""
     from mapfuse.georef import write_outputs
 
+    from mapfuse.io.outputs import OutputSet
+
     final = outdir / name
-    tmp = Path(tempfile.mkdtemp(prefix=f".partial-{name}-", dir=outdir))
-    try:
+    # a rerun (or a retried task) replaces the job's earlier set whole; any other folder of that name is refused
+    with OutputSet(final, inputs=job_files(job_record["job"]), overwrite=True) as tmp:
         write_outputs(result, reference, moving, tmp, gt, {"batch_job": job_record})
         (tmp / "job.json").write_text(json.dumps(job_record, indent=2))
-        publish_dir(tmp, final)  # a rerun replaces the earlier set whole
-        return final
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def job_files(job: dict) -> list[str]:
+    """The files a job reads (as GeorefJob fields): its output set may not hold or replace them."""
+    return [job[k] for k in ("moving", "trajectory", "ground_truth", "init") if job.get(k)]
+
+
+def check_batch_output(outdir: str | Path, jobs: list[GeorefJob], inputs=()) -> Path:
+    """Before any job runs: OUT is new, empty or an earlier batch (summary.csv or attempts from mapfuse), and
+    none of OUT/<name> is, holds or lies inside an input or is a folder mapfuse did not write."""
+    from mapfuse.io.outputs import check_output_folder
+
+    files = [*inputs, *(f for j in jobs for f in job_files(asdict(j)))]
+    out = check_output_folder(outdir, files, overwrite=True, written_by_mapfuse=lambda d: (
+        (d / "summary.csv").is_file() or (d / ATTEMPTS_DIR).is_dir()))
+    for j in jobs:
+        check_output_folder(out / j.name, files, overwrite=True, flag=f"-o/--output job {j.name!r}:")
+    return out
 
 
 def run_job(job: GeorefJob, index_path: str, outdir: str, georef_config: dict | None = None,

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -386,17 +384,23 @@ def fuse_sessions(sessions: list[SessionSpec], cfg: FuseConfig | None = None, cl
     return FusionResult(names, anchor_spec.name, poses, unplaced, pairs, cfg, time.perf_counter() - t0)
 
 
-def write_fusion(result: FusionResult, sessions: list[SessionSpec], outdir: str | Path) -> Path:
+def session_files(sessions: list[SessionSpec]) -> list[str]:
+    """The files the sessions are read from (maps, trajectories, rough fixes): an output may not touch them."""
+    return [f for s in sessions for f in (s.map, s.trajectory, s.rough) if f]
+
+
+def write_fusion(result: FusionResult, sessions: list[SessionSpec], outdir: str | Path, overwrite: bool = False,
+                 inputs=()) -> Path:
     """OUT/<session>/{map.ply, trajectory.tum, T_common_session.txt}, OUT/fused_map.ply (label = session),
-    sessions.json, pairs.csv, fusion.json: written in a sibling folder, then renamed into place whole."""
-    from mapfuse.distributed.outputs import publish_dir, table_csv
+    sessions.json, pairs.csv, fusion.json: a mapfuse output set (io.outputs), never over an input or a folder
+    mapfuse did not write, and over an earlier run only with ``overwrite``."""
+    from mapfuse.distributed.outputs import table_csv
     from mapfuse.io import read_cloud, read_trajectory, write_cloud, write_trajectory
+    from mapfuse.io.outputs import OutputSet
     from mapfuse.io.transforms import write_transform
 
     outdir = Path(outdir)
-    outdir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".partial-{outdir.name}-", dir=outdir.parent))
-    try:
+    with OutputSet(outdir, inputs=[*session_files(sessions), *inputs], overwrite=overwrite).check() as tmp:
         labels, fused = {}, []
         for i, s in enumerate(sessions):
             T = result.T_common_session.get(s.name)
@@ -418,12 +422,8 @@ def write_fusion(result: FusionResult, sessions: list[SessionSpec], outdir: str 
         (tmp / "pairs.csv").write_text(table_csv(rows, ("target", "source", "status", "trusted", "fitness",
                                                                 "time_s", "reason")))
         (tmp / "fusion.json").write_text(json.dumps(result.to_dict(), indent=2))
-        publish_dir(tmp, outdir)
-        return outdir
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    return outdir
 
 
 __all__ = ["SessionSpec", "FuseConfig", "PairResult", "FusionResult", "load_sessions", "candidate_pairs",
-           "register_pair", "solve_pose_graph", "fuse_sessions", "write_fusion", "to_similarity3", "from_similarity3"]
+           "register_pair", "solve_pose_graph", "fuse_sessions", "write_fusion", "session_files", "to_similarity3", "from_similarity3"]

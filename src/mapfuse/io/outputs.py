@@ -48,6 +48,44 @@ def check_output_file(path: str | os.PathLike, inputs=(), flag: str = "output") 
     return path
 
 
+def check_output_folder(target: str | os.PathLike, inputs=(), overwrite: bool = False,
+                        flag: str = "-o/--output", written_by_mapfuse=None) -> Path:
+    """The one check every command's output folder passes before any work.
+
+    Refused: a file where the folder should be; a place that cannot be written; a folder that is, holds or
+    lies inside an input; a non-empty folder without a mapfuse manifest (never replaced, ``overwrite`` or
+    not); an earlier mapfuse set unless ``overwrite``. Temporary folders of killed runs are swept first.
+    ``written_by_mapfuse(folder)`` tells an earlier run of this command (default: the set's manifest).
+    """
+    ours = written_by_mapfuse or is_output_set
+    t = Path(target)
+    if t.exists() and not t.is_dir():
+        raise InputError(f"{flag} {t}: is a file; an output folder is needed")
+    _check_parent_writable(t / "x", flag) if t.is_dir() else _check_parent_writable(t, flag)
+    resolved = _resolved(t)
+    for inp in inputs:
+        if inp is None:
+            continue
+        r = _resolved(inp)
+        if r == resolved or resolved in r.parents:
+            raise InputError(f"{flag} {t}: holds the input {inp}; replacing the folder would delete it")
+        if r in resolved.parents:
+            raise InputError(f"{flag} {t}: lies inside the input {inp}; choose a folder outside it")
+    remove_stale(t)
+    if t.is_dir() and any(t.iterdir()):
+        if not ours(t):  # never replace a folder mapfuse did not write, --overwrite or not
+            raise InputError(f"{flag} {t}: was not written by mapfuse (not a mapfuse output set); "
+                             "choose another folder")
+        if not overwrite:
+            raise InputError(f"{flag} {t}: holds an earlier mapfuse run; pass --overwrite to replace it")
+    return t
+
+
+def is_output_set(folder: str | os.PathLike) -> bool:
+    """Whether ``folder`` carries the manifest mapfuse writes last into every output set."""
+    return (Path(folder) / MANIFEST).is_file()
+
+
 def _check_parent_writable(path: Path, flag: str) -> None:
     parent = _resolved(path).parent
     probe = parent
@@ -143,22 +181,7 @@ class OutputSet:
 
     def check(self) -> OutputSet:
         """Before the work: raise InputError naming the flag if the set could not be written as asked."""
-        t = self.target
-        if t.exists() and not t.is_dir():
-            raise InputError(f"{self.flag} {t}: is a file; an output folder is needed")
-        _check_parent_writable(t / "x", self.flag) if t.is_dir() else _check_parent_writable(t, self.flag)
-        resolved = _resolved(t)
-        for inp in self.inputs:
-            r = _resolved(inp)
-            if r == resolved or resolved in r.parents:
-                raise InputError(f"{self.flag} {t}: holds the input {inp}; replacing the folder would delete it")
-        remove_stale(t)
-        if t.is_dir() and any(t.iterdir()):
-            if not (t / MANIFEST).is_file():  # never replace a folder mapfuse did not write, --overwrite or not
-                raise InputError(f"{self.flag} {t}: holds files that are not a mapfuse output set; "
-                                 "choose a new or empty folder")
-            if not self.overwrite:
-                raise InputError(f"{self.flag} {t}: holds an earlier mapfuse run; pass --overwrite to replace it")
+        check_output_folder(self.target, self.inputs, self.overwrite, self.flag)
         return self
 
     def __enter__(self) -> Path:
@@ -185,6 +208,8 @@ class OutputSet:
         mode = file_mode()
         files = []
         for p in sorted(tmp.rglob("*")):  # subfolders (a viewer, a VO run) belong to the set, by relative path
+            if p.is_symlink():  # a linked folder (the served viewer's octree) is not part of the set
+                continue
             if p.is_dir():
                 os.chmod(p, mode | (mode & 0o444) >> 2)
                 continue
@@ -211,6 +236,8 @@ def replace_folder(staged: str | os.PathLike, target: str | os.PathLike) -> None
     """Put a finished folder in place of ``target`` (which may not exist): one atomic exchange where the
     kernel offers it, else the old folder steps aside under a name the next run's stale-folder sweep knows."""
     staged, target = Path(staged), Path(target)
+    if target.is_dir() and any(target.iterdir()) and not is_output_set(target):  # the last line of defence
+        raise InputError(f"{target}: was not written by mapfuse (not a mapfuse output set); nothing replaced")
     if not target.exists():
         os.rename(staged, target)
         return

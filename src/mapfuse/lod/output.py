@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
+import os
 from pathlib import Path
 
 from mapfuse.errors import InputError
-from mapfuse.io.outputs import replace_folder
+from mapfuse.io.outputs import OutputSet
 from mapfuse.lod.config import LodConfig
 from mapfuse.lod.copc import CopcSink
 from mapfuse.lod.octree import BuildResult, Progress, build_octree
@@ -19,34 +18,29 @@ RESULT_FILE = "lod-result.json"
 
 
 def write_lod(data, out_dir: str | Path, formats: tuple[str, ...] = ("potree",), cfg: LodConfig | None = None,
-              progress: Progress | None = None, overwrite: bool = False, name: str = "map") -> BuildResult:
+              progress: Progress | None = None, overwrite: bool = False, name: str = "map",
+              extra_files: dict[str, str] | None = None) -> BuildResult:
     """Build the octree of ``data`` (a cloud file, PointCloud or RECORD array) into ``out_dir``.
 
-    The folder appears whole or not at all: it is built beside its final place and moved in at the
-    end. An existing folder is an error unless ``overwrite``.
+    The folder is a mapfuse output set (io.outputs): checked before any work (never a folder that holds the
+    input or one mapfuse did not write), built beside its final place and moved in whole at the end; an
+    earlier set is replaced only with ``overwrite``. ``extra_files`` (name -> text) are written into the set.
     """
-    out = Path(out_dir)
     for f in formats:
         if f not in FORMATS:
             raise InputError(f"unknown LOD format {f!r}; use one of {', '.join(FORMATS)}")
     if not formats:
         raise InputError("no LOD format requested")
-    if out.exists() and not overwrite:
-        raise InputError(f"{out}: already exists (pass --overwrite to replace it)")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    inputs = [data] if isinstance(data, (str, os.PathLike)) else []
+    out_set = OutputSet(out_dir, inputs=inputs, overwrite=overwrite).check()
+    with out_set as stage:
         sinks = []
         if "potree" in formats:
             sinks.append(PotreeSink(stage, name))
         if "copc" in formats:
             sinks.append(CopcSink(stage / f"{name}.copc.laz"))
-        result, _ = build_octree(data, sinks, cfg, progress, workdir=out.parent)
+        result, _ = build_octree(data, sinks, cfg, progress, workdir=stage)
         (stage / RESULT_FILE).write_text(json.dumps(result.to_dict() | {"formats": list(formats)}, indent=1) + "\n")
-        replace_folder(stage, out)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
+        for fname, text in (extra_files or {}).items():
+            (stage / fname).write_text(text)
     return result

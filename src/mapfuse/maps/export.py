@@ -6,15 +6,12 @@ into place whole, so a failed run leaves nothing half-written."""
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from mapfuse.errors import InputError
-from mapfuse.io.outputs import replace_folder
 from mapfuse.maps.obstacles import ObstacleMap
 
 # map_server reads p = value / 255 with negate 1: white obstacles (255) occupied, black (0) free
@@ -88,25 +85,21 @@ def _frame_note(omap: ObstacleMap) -> str:
     return f"map plane of the reference frame: X = world {axis(R[0])}, Y = world {axis(R[1])}, up = world {axis(R[2])}"
 
 
-def prepare_output(path: str | Path, overwrite: bool) -> Path:
-    """Check the output folder can be written before any work is done."""
-    path = Path(path)
-    if path.exists() and (not path.is_dir() or any(path.iterdir())) and not overwrite:
-        raise InputError(f"{path}: output folder exists and is not empty (pass --overwrite to replace it)")
-    if path.exists() and not path.is_dir():
-        raise InputError(f"{path}: exists and is not a folder")
-    return path
+def prepare_output(path: str | Path, overwrite: bool, inputs=()) -> Path:
+    """Check the output folder can be written before any work is done (io.outputs' one check)."""
+    from mapfuse.io.outputs import check_output_folder
+
+    return check_output_folder(path, inputs, overwrite)
 
 
 def write_outputs(omap: ObstacleMap, out_dir: str | Path, trajectory_xyz: np.ndarray | None = None,
-                  extra_metrics: dict | None = None, overwrite: bool = False) -> dict:
-    """Write the whole results folder atomically; returns the metrics written."""
+                  extra_metrics: dict | None = None, overwrite: bool = False, inputs=()) -> dict:
+    """Write the whole results folder as a mapfuse output set (io.outputs); returns the metrics written."""
     import yaml
 
-    out_dir = prepare_output(out_dir, overwrite)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
+    from mapfuse.io.outputs import OutputSet
+
+    with OutputSet(out_dir, inputs=inputs, overwrite=overwrite).check() as tmp:
         g = omap.grid
         res_m = 1.0 / g.resolution
         level_files = {}
@@ -152,10 +145,6 @@ def write_outputs(omap: ObstacleMap, out_dir: str | Path, trajectory_xyz: np.nda
         from mapfuse.maps.report import write_report
 
         write_report(tmp / "report.html", omap, metrics, trajectory_xyz)
-        replace_folder(tmp, out_dir)  # no moment without a whole folder
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return metrics
 
 

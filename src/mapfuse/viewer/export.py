@@ -45,17 +45,16 @@ def export_viewer(out_dir: str | Path, lod_dir: str | Path, trajectories: dict[s
                   title: str = "mapfuse map", budget: int = 2_000_000, overwrite: bool = False,
                   link: bool = False) -> Path:
     """A folder that any static web server can serve (the octree is fetched with HTTP range requests,
-    or whole when the server ignores ranges). ``link`` symlinks the octree instead of copying it."""
+    or whole when the server ignores ranges). ``link`` symlinks the octree instead of copying it.
+    The folder is a mapfuse output set (io.outputs): checked before the work, moved in whole."""
+    from mapfuse.io.outputs import OutputSet
+
     out, lod = Path(out_dir), Path(lod_dir)
     if not (lod / "metadata.json").is_file():
         raise InputError(f"{lod}: no Potree 2.0 octree here (metadata.json missing)")
-    if out.exists() and not overwrite:
-        raise InputError(f"{out}: already exists (pass --overwrite to replace it)")
     if budget < 1:
         raise InputError(f"point budget must be >= 1, got {budget}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
+    with OutputSet(out, inputs=[lod], overwrite=overwrite, flag="--export").check() as stage:
         write_page(stage, trajectories, title, budget)
         if link:
             os.symlink(lod.resolve(), stage / LOD_FOLDER)
@@ -64,12 +63,6 @@ def export_viewer(out_dir: str | Path, lod_dir: str | Path, trajectories: dict[s
             for f in ("metadata.json", "hierarchy.bin", "octree.bin", "gapfill.bin", "mapfuse-lod.json"):
                 if (lod / f).is_file():
                     shutil.copyfile(lod / f, stage / LOD_FOLDER / f)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(stage, out)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
     return out
 
 
@@ -77,11 +70,12 @@ def export_map_viewer(out_dir: str | Path, data, trajectories: dict[str, np.ndar
                       title: str = "mapfuse map", cfg=None, budget: int = 2_000_000, overwrite: bool = False,
                       progress=None) -> Path:
     """Build the octree of a map (file, PointCloud or records) and write the static viewer around it."""
+    from mapfuse.io.outputs import check_output_folder
     from mapfuse.lod.output import write_lod
 
     out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out}: already exists (pass --overwrite to replace it)")
+    inputs = [data] if isinstance(data, (str, os.PathLike)) else []
+    check_output_folder(out, inputs, overwrite, "--export")  # before the octree is built
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".lod", dir=out.parent))
     try:
