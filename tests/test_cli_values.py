@@ -62,12 +62,12 @@ def test_version_quiet_help_and_exit_codes(data_dir, tmp_path, capsys):
 
 
 def test_internal_errors_are_one_line_with_exit_1(monkeypatch, data_dir, tmp_path, capsys):
-    import mapfuse.cli.filter_ as filter_cli
+    import mapfuse.io
 
     def broken(*a, **k):
         raise ZeroDivisionError("simulated bug")
 
-    monkeypatch.setattr(filter_cli, "read_cloud", broken)
+    monkeypatch.setattr(mapfuse.io, "read_cloud", broken)  # the command imports it when it runs
     (tmp_path / "f.yaml").write_text("filters:\n  - voxel: {size: 0.004}\n")
     rc = main(["filter", str(data_dir / BUNNY), str(tmp_path / "o.ply"), "--config", str(tmp_path / "f.yaml")])
     err = capsys.readouterr().err.strip().splitlines()

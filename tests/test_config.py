@@ -62,7 +62,16 @@ def test_defaults_are_the_models_dump_and_load_back(capsys):
     assert set(dumped) == {"fine", "global", "georef", "vo", "obstacles", "lod", "mapping"}
     tree = load_config(dumped)
     assert isinstance(tree, MapfuseConfig)
-    assert tree.global_ == GlobalConfig() and tree.fine == FineConfig() and tree.georef == GeorefConfig()
+    assert tree.global_ == GlobalConfig() and tree.fine == FineConfig()
+    # georef's registration stages are printed in full, and read back they are the stages' defaults
+    g = dumped["georef"]
+    assert set(g["global_config"]) == set(dumped["global"]) and "voxel_size" in g["fine_config"]
+    assert tree.georef.fine() == GeorefConfig().fine() and "method" not in g["fine_config"]
+    from mapfuse.registration.config import config_from_dict
+
+    assert config_from_dict(GlobalConfig, tree.georef.global_config) == GlobalConfig()
+    edited = GeorefConfig(**{**g, "fine_method": "p2plane"})  # the printed file, one setting changed
+    assert edited.fine().method == "p2plane"
     from mapfuse.lod.config import LodConfig
     from mapfuse.maps.config import ObstacleConfig
     from mapfuse.vo.config import VOConfig

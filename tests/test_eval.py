@@ -153,3 +153,27 @@ def test_cli_eval_bad_file_one_line(tmp_path, data_dir, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "3 columns" in err[0]
+
+
+def test_cli_eval_warns_when_few_poses_match(tmp_path, data_dir, capsys, caplog):
+    """A KITTI ground truth read with index stamps against an estimate stamped in seconds (times.txt) pairs a
+    handful of poses: the run says so and names --assoc index, and its table carries units and the scale."""
+    import numpy as np
+
+    from mapfuse.cli.main import main
+    from mapfuse.io import read_trajectory, write_trajectory
+
+    d = data_dir / "evo_trajectories"
+    est = read_trajectory(d / "KITTI_00_ORB.txt", "kitti")
+    times = np.loadtxt(d / "KITTI_00_gt_times.txt")
+    est_s = tmp_path / "orb_seconds.tum"
+    write_trajectory(est_s, type(est)(times[:len(est)], est.poses), "tum")
+    capsys.readouterr()
+    assert main(["eval", str(d / "KITTI_00_gt.txt"), str(est_s)]) == 0  # a warning, not a refusal
+    out = capsys.readouterr()
+    assert "try --assoc index" in caplog.text and "poses matched the ground truth" in caplog.text, caplog.text
+    assert "rmse [m]" in out.out and "scale" in out.out
+    # the same files paired by index: no warning
+    assert main(["eval", str(d / "KITTI_00_gt.txt"), str(d / "KITTI_00_ORB.txt"), "--format", "kitti",
+                 "--assoc", "index"]) == 0
+    assert caplog.text.count("try --assoc index") == 1

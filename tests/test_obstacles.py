@@ -325,6 +325,40 @@ def test_cli_stereo_writes_planner_outputs(tmp_path, data_dir, euroc, capsys):
     assert "keyframes" in capsys.readouterr().out
 
 
+def test_cli_stereo_takes_a_recorded_body_trajectory_by_timestamp(tmp_path, data_dir, euroc, capsys):
+    """The Vicon file as recorded (200 Hz body poses, not one per image): matched to the images by their
+    nanosecond names and moved to cam0 by the calibration's T_BS, it gives the map of the cam0 poses."""
+    from mapfuse.cli.main import main
+
+    args = _euroc_stereo_args(tmp_path, data_dir, euroc)
+    args[args.index("--poses") + 1] = str(data_dir / "euroc_V1_01_micro/V101_gt_evo.txt")
+    out = tmp_path / "out"
+    assert main(args + ["-o", str(out)]) == 0
+    assert "body poses" in capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    lib = ObstacleMap(ObstacleConfig(**EUROC_CFG))
+    for (L, R), T in zip(euroc["pairs"][:2], euroc["poses"][:2]):
+        lib.add_stereo_keyframe(L, R, euroc["calib"], T)
+    assert metrics["keyframes"]["mapped"] == 2 and metrics["polygons"] == len(lib.polygons())
+    # given as camera poses, the same file draws another map (the 0.2 m body-camera offset and rotation)
+    assert main(args + ["--poses-frame", "camera", "-o", str(tmp_path / "cam")]) == 0
+    assert json.loads((tmp_path / "cam/metrics.json").read_text())["polygons"] != metrics["polygons"] or \
+        json.loads((tmp_path / "cam/metrics.json").read_text())["levels"] != metrics["levels"]
+
+
+def test_cli_stereo_poses_outside_the_images_time_are_refused(tmp_path, data_dir, euroc, capsys):
+    from mapfuse.cli.main import main
+    from mapfuse.io import write_trajectory
+    from mapfuse.trajectory import Trajectory
+
+    args = _euroc_stereo_args(tmp_path, data_dir, euroc)
+    write_trajectory(tmp_path / "late.tum", Trajectory(euroc["stamps"] + 1000.0, euroc["poses"]))
+    args[args.index("--poses") + 1] = str(tmp_path / "late.tum")
+    assert main(args + ["-o", str(tmp_path / "out")]) != 0
+    assert "time span" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_cli_ready_clouds_and_map_with_keyframes(tmp_path, euroc):
     from mapfuse.cli.main import main
     from mapfuse.cloud import PointCloud
@@ -384,11 +418,8 @@ def test_cli_bad_input_exits_nonzero_and_writes_nothing(tmp_path, data_dir, euro
         err = capsys.readouterr().err
         assert err.startswith("mapfuse obstacles: error:") and err.count("\n") == 1
     i = args.index("--poses") + 1
-    line = [ln for ln in (tmp_path / "cam0.tum").read_text().splitlines() if not ln.startswith("#")][0]
-    later = " ".join([str(float(line.split()[0]) + 1.0)] + line.split()[1:])
-    (tmp_path / "two.tum").write_text(f"{line}\n{later}\n")
     (tmp_path / "nan.tum").write_text("0 nan 0 0 0 0 0 1\n")
-    for poses, message in (("two.tum", "2 poses for 1 image pairs"), ("nan.tum", "non-finite value in pose 0")):
+    for poses, message in (("nan.tum", "non-finite value in pose 0"),):
         assert main(args[:i] + [str(tmp_path / poses)] + args[i + 1:] + ["-o", str(tmp_path / "bad")]) == 2
         assert message in capsys.readouterr().err and not (tmp_path / "bad").exists()
     (tmp_path / "full").mkdir()

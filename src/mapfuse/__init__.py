@@ -1,6 +1,6 @@
 """mapfuse: fuse point clouds and trajectories from different robots into one geo-referenced map."""
 
-from mapfuse.cloud import PointCloud
+from mapfuse._lazy import lazy_namespace
 from mapfuse.errors import (
     AssociationError,
     DegenerateGeometryError,
@@ -9,13 +9,16 @@ from mapfuse.errors import (
     MapfuseError,
     RegistrationError,
 )
-from mapfuse.trajectory import Trajectory
 
 __version__ = "0.1.0"
 
+__getattr__, __dir__, _lazy_members = lazy_namespace(__name__, {
+    "mapfuse.cloud": ("PointCloud",),
+    "mapfuse.trajectory": ("Trajectory",),
+})
+
 __all__ = [
-    "PointCloud",
-    "Trajectory",
+    *_lazy_members,
     "MapfuseError",
     "InputError",
     "FileFormatError",

@@ -55,7 +55,20 @@ def dump(value: Any) -> dict:
 
 
 def defaults(which: str = "all") -> dict:
-    """Every default value, from the models themselves (``mapfuse defaults``)."""
+    """Every default value, from the models themselves (``mapfuse defaults``), nested settings included."""
     if which == "all":
-        return dump(MapfuseConfig())
-    return dump(BRANCHES[which]())
+        tree = dump(MapfuseConfig())
+        tree["georef"] = _georef_defaults(tree["georef"])
+        return tree
+    branch = dump(BRANCHES[which]())
+    return _georef_defaults(branch) if which == "georef" else branch
+
+
+def _georef_defaults(georef: dict) -> dict:
+    """georef's registration stages spelled out: its global_config / fine_config hold only the keys a user
+    changes, and empty they mean the stages' defaults, which are printed instead. The fine method is left to
+    ``fine_method`` (one place to set it)."""
+    fine = dump(FineConfig())
+    fine.pop("method")
+    return {**georef, "global_config": dump(GlobalConfig()) | georef["global_config"],
+            "fine_config": fine | georef["fine_config"]}

@@ -10,10 +10,11 @@ from pathlib import Path
 
 from mapfuse.errors import InputError
 from mapfuse.io.atomic import write_text
-from mapfuse.io.jsonable import jsonable
 
 
 def write_json(path: str | Path, data: dict) -> None:
+    from mapfuse.io.jsonable import jsonable  # numpy: loaded by the commands that write, not by --help
+
     write_text(path, json.dumps(jsonable(data), indent=2) + "\n")
 
 
@@ -42,14 +43,22 @@ EXIT_CODES_HELP = ("exit codes: 0 ok, 1 internal error, 2 bad input (file, confi
                    "(nothing written), 64 usage (command line), 130 interrupted")
 
 _quiet = False
+_no_progress = False
 
 
-def setup_logging(verbose: int, quiet: bool = False) -> None:
-    global _quiet
+def setup_logging(verbose: int, quiet: bool = False, no_progress: bool = False) -> None:
+    global _quiet, _no_progress
     _quiet = quiet
+    _no_progress = quiet or no_progress
     level = logging.ERROR if quiet else logging.WARNING if verbose <= 0 else logging.INFO if verbose == 1 \
         else logging.DEBUG
     logging.basicConfig(level=level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
+
+
+def progress_disable(hidden: bool = False) -> bool | None:
+    """tqdm's ``disable``: off with --no-progress, -q or ``hidden``; otherwise None, which tqdm reads as "shown on a
+    terminal only", so bars never leak into piped or redirected stderr."""
+    return True if (hidden or _no_progress) else None
 
 
 def status(msg: str) -> None:

@@ -9,9 +9,7 @@ from pathlib import Path
 
 from mapfuse.cli.common import examples, positive_float, positive_int, status, write_json
 from mapfuse.errors import InputError
-from mapfuse.eval import ALIGNMENTS, ate, repeated_runs, rpe, spline_distance
-from mapfuse.io import TRAJECTORY_FORMATS, read_trajectory
-from mapfuse.io.atomic import write_text
+from mapfuse.choices import ALIGNMENTS, ASSOCIATIONS, TRAJECTORY_FORMATS
 
 
 def add_parser(sub) -> None:
@@ -25,7 +23,7 @@ def add_parser(sub) -> None:
     p.add_argument("estimates", nargs="*", help="one or more estimated trajectories")
     p.add_argument("--align", choices=ALIGNMENTS, default="se3", help="alignment before the errors")
     p.add_argument("--align-first", type=positive_int, help="fit the alignment on the first N matched poses only")
-    p.add_argument("--assoc", choices=("time", "interpolate", "index"), default="time",
+    p.add_argument("--assoc", choices=ASSOCIATIONS, default="time",
                    help="how poses are matched to the ground truth")
     p.add_argument("--max-dt", type=positive_float, default=0.01,
                    help="max timestamp difference for association [s] (default 0.01)")
@@ -42,6 +40,8 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mapfuse.eval import ate, repeated_runs, rpe, spline_distance
+    from mapfuse.io import read_trajectory
     from mapfuse.io.outputs import OutputSet
 
     if args.relations:
@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
             d["spline"] = spline_distance(gt, est.transformed(r.alignment))
         per[path] = d
         results.append((path, r))
+        _warn_if_poorly_matched(path, r.matched_poses, len(est), gt, est, args.assoc)
     key = "ate_horizontal" if args.horizontal else "ate"
     out: dict = dict(per[args.estimates[0]]) if len(ests) == 1 else {"estimates": per}
     if len(ests) > 1:
@@ -79,9 +80,11 @@ def run(args: argparse.Namespace) -> int:
     w = csv.writer(buf)
     w.writerow(header)
     w.writerows(rows)
-    print(f"{'estimate':40s} {'matched':>7s} {'rmse':>10s} {'mean':>10s} {'median':>10s} {'max':>10s}")
+    print(f"{'estimate':40s} {'matched':>7s} {'rmse [m]':>10s} {'mean [m]':>10s} {'median [m]':>10s} {'max [m]':>10s} "
+          f"{'scale':>9s}")
     for row in rows:
-        print(f"{Path(row[0]).name[:40]:40s} {row[1]:7d} {row[2]:10.6f} {row[3]:10.6f} {row[4]:10.6f} {row[7]:10.6f}")
+        print(f"{Path(row[0]).name[:40]:40s} {row[1]:7d} {row[2]:10.6f} {row[3]:10.6f} {row[4]:10.6f} {row[7]:10.6f} "
+              f"{row[8]:9.5f}")
     if len(ests) > 1:
         s = out["summary"]
         print(f"trueness rmse {s['trueness']['rmse_m']:.6f} m, repeatability mean {s['repeatability']['mean_m']:.6f} m, "
@@ -93,6 +96,26 @@ def run(args: argparse.Namespace) -> int:
             _write_outputs(outdir, args, out, key, buf, results, ests)
         status(f"wrote results to {args.output}")
     return 0
+
+
+# under half of the estimate paired with the ground truth: the stamps are likely on other clocks or indices
+MIN_MATCHED_FRACTION = 0.5
+
+
+def _warn_if_poorly_matched(path: str, matched: int, total: int, gt, est, assoc: str) -> None:
+    """A warning line (the run goes on) when few poses paired: a silent small-sample error is the worst case."""
+    if total == 0 or matched >= MIN_MATCHED_FRACTION * total:
+        return
+    g0, g1 = float(gt.timestamps[0]), float(gt.timestamps[-1])
+    e0, e1 = float(est.timestamps[0]), float(est.timestamps[-1])
+    overlap = max(0.0, min(g1, e1) - max(g0, e0)) / max(e1 - e0, 1e-12)
+    hint = " (or --gt-times FILE)" if assoc != "index" else ""
+    import logging
+
+    logging.getLogger("mapfuse.eval").warning(
+        "%s: only %d of %d poses matched the ground truth (time ranges overlap %.0f %% of the estimate's); if the "
+        "stamps are frame indices or on another clock, try --assoc index%s", Path(path).name, matched, total,
+        100 * overlap, hint)
 
 
 def _read_times(path: str):
@@ -116,6 +139,7 @@ def _read_times(path: str):
 
 def _write_outputs(outdir: Path, args, out: dict, key: str, buf, results, ests) -> None:
     from mapfuse.eval.plots import axis_error_plot, box_plot, error_over_time_plot, trajectory_error_plot
+    from mapfuse.io.atomic import write_text
 
     write_json(outdir / "metrics.json", {**out, "headline": key})
     write_json(outdir / "config.json", {k: v for k, v in vars(args).items() if k != "func"})
@@ -144,6 +168,7 @@ def _write_outputs(outdir: Path, args, out: dict, key: str, buf, results, ests) 
 
 def run_relations(args: argparse.Namespace) -> int:
     from mapfuse.eval.relations import read_relations, relation_metric
+    from mapfuse.io import read_trajectory
     from mapfuse.io.outputs import OutputSet
 
     inputs = [args.ground_truth, *args.estimates, args.relations]

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 
 from mapfuse.cli.common import examples, load_yaml, status, write_json
-from mapfuse.filters.pipeline import FilterPipeline
-from mapfuse.io import read_cloud, write_cloud
 
 
 def add_parser(sub) -> None:
@@ -20,6 +18,8 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mapfuse.filters.pipeline import FilterPipeline
+    from mapfuse.io import read_cloud, write_cloud
     from mapfuse.io.outputs import check_output_file
 
     check_output_file(args.output, [args.input, args.config], "output")

@@ -8,9 +8,7 @@ from pathlib import Path
 
 from mapfuse.cli.common import examples, load_yaml, positive_float, status
 from mapfuse.errors import InputError
-from mapfuse.georef import GeorefConfig, georeference, write_outputs
-from mapfuse.io import TRAJECTORY_FORMATS, read_cloud, read_transform, read_trajectory
-from mapfuse.registration import METHODS
+from mapfuse.choices import REGISTRATION_METHODS as METHODS, TRAJECTORY_FORMATS
 
 
 def add_parser(sub) -> None:
@@ -41,7 +39,9 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def config_from_args(args: argparse.Namespace) -> GeorefConfig:
+def config_from_args(args: argparse.Namespace):
+    from mapfuse.georef import GeorefConfig
+
     data = load_yaml(args.config)
     known = {f.name for f in fields(GeorefConfig)}
     for key in data:
@@ -68,6 +68,8 @@ def config_from_args(args: argparse.Namespace) -> GeorefConfig:
 
 def run(args: argparse.Namespace) -> int:
     from mapfuse.geo_outputs import resolve_geo
+    from mapfuse.georef import georeference, write_outputs
+    from mapfuse.io import read_cloud, read_transform, read_trajectory
     from mapfuse.io.outputs import OutputSet
 
     inputs = [args.reference, args.moving, args.trajectory, args.ground_truth, args.init, args.config,

@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapfuse.cli.common import add_camera_inputs, load_yaml, status, write_json
+from mapfuse.cli.common import add_camera_inputs, load_yaml, progress_disable, status, write_json
 from mapfuse.errors import InputError
 
 LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
@@ -159,7 +159,7 @@ def run_3d(args: argparse.Namespace, inputs: list) -> int:
         seq = seq.subset(args.max_scans)
     prior = read_cloud(args.map)
     status(f"{args.scans or args.left}: {len(seq)} {kind}; prior map {args.map}: {len(prior)} points")
-    with tqdm(total=len(seq), desc="localize", unit="scan", disable=args.no_progress or None) as bar:
+    with tqdm(total=len(seq), desc="localize", unit="scan", disable=progress_disable(args.no_progress)) as bar:
         res = localize_scans(seq.clouds(), prior.points, cfg.odometry3d, loc_cfg, initial, bar.update)
     extra = {}
     if args.ground_truth:

@@ -22,7 +22,21 @@ def build_parser() -> argparse.ArgumentParser:
     for module in (demo, georef, register, eval_, filter_, stereo, map_, posegraph, localize, vo, relpose, obstacles,
                    lod, view, index, batch, fuse, tiled, defaults):
         module.add_parser(sub)
+    for command in _leaf_parsers(sub):
+        if "--no-progress" not in command._option_string_actions:
+            command.add_argument("--no-progress", action="store_true", help="no progress bars (they are shown only on "
+                                 "a terminal anyway)")
     return p
+
+
+def _leaf_parsers(sub: argparse._SubParsersAction):
+    """Every command's parser, the steps of two-level commands (tiled filter, batch georef) included."""
+    for parser in sub.choices.values():
+        nested = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if nested:
+            yield from _leaf_parsers(nested[0])
+        else:
+            yield parser
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version (0) or a usage error (EXIT_USAGE, one line on stderr)
         return int(exc.code or 0)
-    setup_logging(args.verbose, args.quiet)
+    setup_logging(args.verbose, args.quiet, getattr(args, "no_progress", False))
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE

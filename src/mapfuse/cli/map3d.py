@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cli.common import status
+from mapfuse.cli.common import progress_disable, status
 from mapfuse.errors import InputError
 
 
@@ -89,7 +89,7 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
     if args.odometry_prior:
         prior = _prior(args.odometry_prior, seq.stamps, seq.stamp_source, cfg.scans3d.prior_max_dt)
     status(f"{args.scans or args.left}: {len(seq)} {kind}, stamps from {seq.stamp_source}")
-    with tqdm(total=len(seq), desc="odometry", unit="scan", disable=args.no_progress or None) as bar:
+    with tqdm(total=len(seq), desc="odometry", unit="scan", disable=progress_disable(args.no_progress)) as bar:
         result = map_scans(seq.clouds(), seq.stamps, cfg, prior, bar.update)
     extra = {}
     if args.ground_truth:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapfuse.cli.common import add_camera_inputs, load_yaml, status
+from mapfuse.cli.common import add_camera_inputs, load_yaml, progress_disable, status
 from mapfuse.errors import InputError
 
 LOG_SUFFIXES = (".clf", ".log", ".carmen")
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     status(f"{src.name}: {len(log_)} scans, {log_.ranges.shape[1]} beams")
     from tqdm import tqdm
 
-    with tqdm(total=len(log_), desc="odometry", unit="scan", disable=args.no_progress or None) as bar:
+    with tqdm(total=len(log_), desc="odometry", unit="scan", disable=progress_disable(args.no_progress)) as bar:
         result = map_laser_log(log_, cfg, bar.update)
     extra = {}
     if args.relations:

@@ -4,16 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
-from mapfuse import transforms as tf
 from mapfuse.cli.common import (examples, finite_float, nonnegative_float, positive_float, positive_int, ranged,
                                 status, write_json)
+from mapfuse.choices import CLOUD_FORMATS, REGISTRATION_METHODS as METHODS, ROBUST_KERNELS as KERNELS
 from mapfuse.errors import DegenerateGeometryError, RegistrationError
-from mapfuse.io import CLOUD_FORMATS, read_cloud, read_transform, write_cloud
-from mapfuse.registration import METHODS, FineConfig, GlobalConfig, register, register_coarse_to_fine
-from mapfuse.registration.kernels import KERNELS
-
 
 # beyond 1e9 units (a million km in metres) the neighbour search's squared radii overflow
 MAX_DISTANCE = ranged(float, 0.0, 1e9, lo_open=True)
@@ -50,7 +44,12 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from mapfuse import transforms as tf
+    from mapfuse.io import read_cloud, read_transform, write_cloud
     from mapfuse.io.outputs import check_output_file
+    from mapfuse.registration import FineConfig, GlobalConfig, register, register_coarse_to_fine
 
     inputs = [args.source, args.target, args.init]
     if args.output_cloud:

@@ -1,28 +1,10 @@
 """Trajectory and map evaluation (pure maths; file formats live in mapfuse.io, plots in mapfuse.eval.plots)."""
 
-from mapfuse.eval.alignment import ALIGNMENTS, alignment_transform
-from mapfuse.eval.association import ASSOCIATIONS, associate, interpolate_poses
-from mapfuse.eval.metrics import (
-    ATEResult,
-    ate,
-    error_stats,
-    registration_errors,
-    repeated_runs,
-    rpe,
-    spline_distance,
-)
+from mapfuse._lazy import lazy_namespace
 
-__all__ = [
-    "ALIGNMENTS",
-    "ASSOCIATIONS",
-    "ATEResult",
-    "alignment_transform",
-    "associate",
-    "ate",
-    "error_stats",
-    "interpolate_poses",
-    "registration_errors",
-    "repeated_runs",
-    "rpe",
-    "spline_distance",
-]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.eval.alignment": ("ALIGNMENTS", "alignment_transform"),
+    "mapfuse.eval.association": ("ASSOCIATIONS", "associate", "interpolate_poses"),
+    "mapfuse.eval.metrics": ("ATEResult", "ate", "error_stats", "registration_errors", "repeated_runs", "rpe",
+        "spline_distance"),
+})

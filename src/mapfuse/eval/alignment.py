@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapfuse.choices import ALIGNMENTS
 from mapfuse import transforms as tf
 from mapfuse.alignment import umeyama
 from mapfuse.errors import InputError
 
-ALIGNMENTS = ("none", "se3", "sim3", "posyaw")
 
 
 def posyaw_alignment(source: np.ndarray, target: np.ndarray) -> np.ndarray:

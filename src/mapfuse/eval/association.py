@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from mapfuse.choices import ASSOCIATIONS
 from mapfuse.errors import AssociationError
 from mapfuse.trajectory import Trajectory
 
-ASSOCIATIONS = ("time", "interpolate", "index")
 
 
 @dataclass

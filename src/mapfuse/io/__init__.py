@@ -1,16 +1,9 @@
 """File formats: point clouds and trajectories, chosen by extension or an explicit format."""
 
-from mapfuse.io.clouds import CLOUD_FORMATS, read_cloud, write_cloud
-from mapfuse.io.trajectories import TRAJECTORY_FORMATS, read_trajectory, write_trajectory
-from mapfuse.io.transforms import read_transform, write_transform
+from mapfuse._lazy import lazy_namespace
 
-__all__ = [
-    "CLOUD_FORMATS",
-    "TRAJECTORY_FORMATS",
-    "read_cloud",
-    "write_cloud",
-    "read_trajectory",
-    "write_trajectory",
-    "read_transform",
-    "write_transform",
-]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.io.clouds": ("CLOUD_FORMATS", "read_cloud", "write_cloud"),
+    "mapfuse.io.trajectories": ("TRAJECTORY_FORMATS", "read_trajectory", "write_trajectory"),
+    "mapfuse.io.transforms": ("read_transform", "write_transform"),
+})

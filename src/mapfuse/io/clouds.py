@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
+from mapfuse.choices import CLOUD_FORMATS
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import FileFormatError, InputError
 from mapfuse.io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 
-CLOUD_FORMATS = ("ply", "pcd", "las", "laz", "xyz", "csv", "txt", "npy", "bin", "e57", "bag")
 
 
 def cloud_format(path: str | Path, fmt: str | None = None) -> str:

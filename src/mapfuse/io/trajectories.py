@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from mapfuse.choices import TRAJECTORY_FORMATS
 from mapfuse.errors import FileFormatError
 from mapfuse.io.atomic import write_text
 from mapfuse.io.limits import DEFAULT_LIMITS
 from mapfuse.trajectory import Trajectory
 
-TRAJECTORY_FORMATS = ("tum", "kitti", "euroc")
 
 
 def trajectory_format(path: str | Path, fmt: str | None = None) -> str:

@@ -1,6 +1,8 @@
 """Level-of-detail octree for large maps and its standard outputs (Potree 2.0, COPC)."""
 
-from mapfuse.lod.config import LodConfig
-from mapfuse.lod.octree import BuildResult, Node, Sink, build_octree
+from mapfuse._lazy import lazy_namespace
 
-__all__ = ["LodConfig", "BuildResult", "Node", "Sink", "build_octree"]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.lod.config": ("LodConfig",),
+    "mapfuse.lod.octree": ("BuildResult", "Node", "Sink", "build_octree"),
+})

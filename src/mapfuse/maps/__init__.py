@@ -1,7 +1,9 @@
 """Maps built from registered keyframes: obstacle level maps of growing tiles (UAV obstacle-map thesis)."""
 
-from mapfuse.maps.config import ObstacleConfig
-from mapfuse.maps.obstacles import KeyframeOutcome, ObstacleMap
-from mapfuse.maps.query import Window, is_free, occupied, window_occupancy
+from mapfuse._lazy import lazy_namespace
 
-__all__ = ["ObstacleConfig", "ObstacleMap", "KeyframeOutcome", "Window", "is_free", "occupied", "window_occupancy"]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.maps.config": ("ObstacleConfig",),
+    "mapfuse.maps.obstacles": ("KeyframeOutcome", "ObstacleMap"),
+    "mapfuse.maps.query": ("Window", "is_free", "occupied", "window_occupancy"),
+})

@@ -48,6 +48,9 @@ class ObstacleConfig:
     max_tiles_per_polygon: Int = Field(16, ge=1)  # a larger polygon comes from a bad cloud or pose: skipped, counted
     max_levels_per_polygon: Int = Field(64, ge=1)  # likewise for its altitude span (64 levels: 32 m at d = 0.5 m)
     max_tile_jump: Int = Field(1000, ge=1)  # a keyframe this many tiles outside the explored range: skipped, counted
+    # recorded poses (Vicon, VIO) matched to images by timestamp: an image whose bracketing poses lie further
+    # apart than this is left out (200 Hz Vicon samples 5 ms apart, 10-20 Hz VIO 50-100 ms)
+    pose_max_gap_s: Pos = 0.1
     rebuild_radius: Pos = 10.0  # loop closure: keyframes within this map-plane distance are re-added
     crs: Optional[str] = None  # CRS of the reference frame (from georef) written into the GeoJSON
     threads: Int = Field(2, ge=1)

@@ -11,27 +11,14 @@ Two levels, as in small_gicp: one call (:func:`register`, :func:`register_global
 - :mod:`mapfuse.geometry` for neighbour search, voxel grids, normals and covariances, :mod:`.features`.
 """
 
-from mapfuse.registration.config import FineConfig, GlobalConfig
-from mapfuse.registration.factors import FACTORS, Factor, FactorSettings, make_factor
-from mapfuse.registration.fine import METHODS, register
-from mapfuse.registration.global_ import register_global
-from mapfuse.registration.pipeline import register_coarse_to_fine
-from mapfuse.registration.prepared import PreparedCloud, prepare
-from mapfuse.registration.result import GlobalResult, RegistrationResult
+from mapfuse._lazy import lazy_namespace
 
-__all__ = [
-    "FineConfig",
-    "GlobalConfig",
-    "METHODS",
-    "register",
-    "register_global",
-    "register_coarse_to_fine",
-    "RegistrationResult",
-    "GlobalResult",
-    "PreparedCloud",
-    "prepare",
-    "FACTORS",
-    "Factor",
-    "FactorSettings",
-    "make_factor",
-]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.registration.config": ("FineConfig", "GlobalConfig"),
+    "mapfuse.registration.factors": ("FACTORS", "Factor", "FactorSettings", "make_factor"),
+    "mapfuse.registration.fine": ("METHODS", "register"),
+    "mapfuse.registration.global_": ("register_global",),
+    "mapfuse.registration.pipeline": ("register_coarse_to_fine",),
+    "mapfuse.registration.prepared": ("PreparedCloud", "prepare"),
+    "mapfuse.registration.result": ("GlobalResult", "RegistrationResult"),
+})

@@ -16,6 +16,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from mapfuse.choices import REGISTRATION_METHODS
 from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud, as_points
 from mapfuse.errors import DegenerateGeometryError, InputError, RegistrationError
@@ -31,7 +32,9 @@ from mapfuse.registration.result import RegistrationResult, covariance_about
 
 log = logging.getLogger(__name__)
 
-METHODS = tuple(FACTORS)
+METHODS = REGISTRATION_METHODS
+if set(METHODS) != set(FACTORS):  # one list of names for the CLI and the factors behind them
+    raise ImportError(f"registration methods {METHODS} differ from the factors {tuple(FACTORS)}")
 # the plane covariances (FGICP's, GICP's "plane") are small_gicp's; k = 10 is its neighbourhood for them:
 # over random voxel-grid phases their errors are small_gicp's on every bench pair, at k = 15-20 the LiDAR
 # rotation error triples; GICP's "normalised" covariances and the normal-based methods keep 20

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapfuse.choices import ROBUST_KERNELS
 from mapfuse.errors import InputError
 
-KERNELS = ("none", "huber", "cauchy", "geman_mcclure", "tls")
+KERNELS = ROBUST_KERNELS
 
 
 def robust_weights(r: np.ndarray, kernel: str, c: float) -> np.ndarray:

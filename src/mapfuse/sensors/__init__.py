@@ -1,31 +1,14 @@
 """Sensor front-ends: stereo (calibration, rectification, SGBM, reprojection), depth images, LiDAR
 colourisation from cameras, and rigid multi-camera rigs."""
 
-from mapfuse.sensors.calibration import (
-    PinholeCamera,
-    StereoCalibration,
-    calibrate_stereo_chessboard,
-    read_calibration,
-    write_calibration,
-)
-from mapfuse.sensors.colorize import colorize
-from mapfuse.sensors.depth import depth_to_cloud
-from mapfuse.sensors.rig import merge_rig_clouds, propagate_trajectory
-from mapfuse.sensors.stereo import SGBMConfig, disparity_to_cloud, rectify_pair, sgbm_disparity, stereo_to_cloud
+from mapfuse._lazy import lazy_namespace
 
-__all__ = [
-    "PinholeCamera",
-    "StereoCalibration",
-    "calibrate_stereo_chessboard",
-    "read_calibration",
-    "write_calibration",
-    "colorize",
-    "depth_to_cloud",
-    "merge_rig_clouds",
-    "propagate_trajectory",
-    "SGBMConfig",
-    "disparity_to_cloud",
-    "rectify_pair",
-    "sgbm_disparity",
-    "stereo_to_cloud",
-]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.sensors.calibration": ("PinholeCamera", "StereoCalibration", "calibrate_stereo_chessboard",
+        "read_calibration", "write_calibration"),
+    "mapfuse.sensors.colorize": ("colorize",),
+    "mapfuse.sensors.depth": ("depth_to_cloud",),
+    "mapfuse.sensors.rig": ("merge_rig_clouds", "propagate_trajectory"),
+    "mapfuse.sensors.stereo": ("SGBMConfig", "disparity_to_cloud", "rectify_pair", "sgbm_disparity",
+        "stereo_to_cloud"),
+})

@@ -1,5 +1,7 @@
 """The browser viewer: a static three.js page that streams a Potree 2.0 octree, and its local server."""
 
-from mapfuse.viewer.export import export_map_viewer, export_viewer
+from mapfuse._lazy import lazy_namespace
 
-__all__ = ["export_map_viewer", "export_viewer"]
+__getattr__, __dir__, __all__ = lazy_namespace(__name__, {
+    "mapfuse.viewer.export": ("export_map_viewer", "export_viewer"),
+})
