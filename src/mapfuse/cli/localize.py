@@ -22,6 +22,7 @@ import argparse
 from pathlib import Path
 
 from mapfuse.cli.common import add_camera_inputs, load_yaml, status, write_json
+from mapfuse.cli.common import nonnegative_float, positive_int  # 0 / -1 ran on everything
 from mapfuse.errors import InputError
 
 LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
@@ -37,9 +38,9 @@ def add_parser(sub) -> None:
                    help="pose of the first scan in the map: X Y YAW (2D, yaw in rad) or X Y Z QX QY QZ QW (3D); "
                    "without it the first pose is searched over the whole map (an error when the map does not "
                    "say it unambiguously)")
-    p.add_argument("--search-radius", type=float, default=0.0,
+    p.add_argument("--search-radius", type=nonnegative_float, default=0.0,
                    help="search the first pose this far around --initial (m) before tracking")
-    p.add_argument("--max-scans", type=int, help="localise only the first N scans (default: all)")
+    p.add_argument("--max-scans", type=positive_int, help="localise only the first N scans (default: all)")
     p.add_argument("--config", help="YAML: 2D, Odometry2DConfig keys; 3D, sections " + ", ".join(LOCALIZE_3D_SECTIONS))
     g = p.add_argument_group("3D scans and RGB-D frames")
     g.add_argument("--times", help="one stamp per scan (default as `mapfuse map`: times.txt, numeric names, index)")

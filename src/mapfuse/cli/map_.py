@@ -23,6 +23,7 @@ import argparse
 from pathlib import Path
 
 from mapfuse.cli.common import add_camera_inputs, load_yaml, status
+from mapfuse.cli.common import ranged  # --max-scans: 0 was falsy and mapped every scan
 from mapfuse.errors import InputError
 
 LOG_SUFFIXES = (".clf", ".log", ".carmen")
@@ -36,7 +37,7 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--output", required=True, help="results folder")
     p.add_argument("--config", help="YAML with MapConfig keys (odometry2d, loops2d, posegraph, map_voxel)")
     p.add_argument("--no-loops", action="store_true", help="odometry only")
-    p.add_argument("--max-scans", type=int, help="map only the first N scans")
+    p.add_argument("--max-scans", type=ranged(int, 2), help="map only the first N scans")
     p.add_argument("--relations", help="Freiburg relations file: report the relation metric")
     p.add_argument("--ground-truth", help="reference trajectory (TUM/KITTI/EuRoC): report ATE")
     p.add_argument("--map-format", choices=("ply", "las", "laz", "pcd"), default="ply", help="format of OUTPUT/map.*")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from mapfuse.cli.common import status, write_json
+from mapfuse.cli.common import positive_float, positive_int, status, write_json
 
 
 def add_parser(sub) -> None:
@@ -20,9 +20,9 @@ def add_parser(sub) -> None:
     p.add_argument("--method", choices=("lm", "isam2"), default="lm")
     p.add_argument("--robust", choices=("none", "cauchy", "huber"), default="none",
                    help="robust kernel on the non-consecutive (loop) edges")
-    p.add_argument("--robust-scale", type=float, default=1.0, help="kernel width in sigmas")
-    p.add_argument("--max-iterations", type=int, default=100)
-    p.add_argument("--isam2-batch", type=int, default=100,
+    p.add_argument("--robust-scale", type=positive_float, default=1.0, help="kernel width in sigmas")
+    p.add_argument("--max-iterations", type=positive_int, default=100)
+    p.add_argument("--isam2-batch", type=positive_int, default=100,
                    help="vertices per iSAM2 update (1: vertex by vertex, as an online mapper)")
     p.add_argument("--json", help="write the summary (costs, iterations) here")
     p.set_defaults(func=run)

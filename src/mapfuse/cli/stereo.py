@@ -72,6 +72,9 @@ def run(args: argparse.Namespace) -> int:
     check_output_file(args.output, inputs, "-o/--output")
     if args.disparity_out:
         check_output_file(args.disparity_out, inputs + [args.output], "--disparity-out")
+        if not cv2.haveImageWriter(args.disparity_out):  # before any work: the cloud would be written first
+            raise InputError(f"--disparity-out {args.disparity_out}: not an image format OpenCV writes "
+                             "(use .png)")
     if args.min_depth is not None and args.max_depth is not None and args.min_depth >= args.max_depth:
         raise InputError(f"--min-depth {args.min_depth} must be below --max-depth {args.max_depth}")
     if args.stripe and not args.stripe[0] < args.stripe[1]:

@@ -7,6 +7,7 @@ import argparse
 import time
 
 from mapfuse.cli.common import load_yaml, status
+from mapfuse.cli.common import positive_float, positive_int  # --max-frames -1 read every frame
 from mapfuse.errors import InputError
 
 EXAMPLES = """examples:
@@ -26,8 +27,8 @@ def add_parser(sub) -> None:
     p.add_argument("--right", help="right images (stereo VO, metric scale from the baseline)")
     p.add_argument("--right-calib", help="right camera's sensor.yaml (EuRoC) when not beside the left one")
     p.add_argument("--times", help="timestamps file, one per frame (default: EuRoC data.csv, else --fps)")
-    p.add_argument("--fps", type=float, help="frame rate for timestamps (default: the video's, else 10)")
-    p.add_argument("--max-frames", type=int, help="use only the first N frames")
+    p.add_argument("--fps", type=positive_float, help="frame rate for timestamps (default: the video's, else 10)")
+    p.add_argument("--max-frames", type=positive_int, help="use only the first N frames")
     p.add_argument("--corner-recovery", action="store_true", help="stereo: where the tracked features collapse "
                    "or VO fails, take the motion of an ICP between consecutive SGBM clouds (flags in metrics.json)")
     p.add_argument("--config", help="YAML with VOConfig keys (features, two_view, keyframes, bundle, ...)")

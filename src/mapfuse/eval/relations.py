@@ -34,9 +34,9 @@ class RelationsResult:
 
 def read_relations(path: str | Path) -> np.ndarray:
     """(K, 8) rows t1 t2 x y z roll pitch yaw; a malformed line is an error naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(f"{path}: no such relations file")
+    from mapfuse.io.paths import require_file
+
+    path = require_file(path, "relations file")
     rows = []
     for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
         s = line.strip()

@@ -71,7 +71,9 @@ def _number(value):
 
 def _integer(lo: int, hi: float = float("inf")):
     def check(v):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or not lo <= v <= hi:
+        # finite first: int() of .nan / .inf raises instead of saying which key is wrong
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v != int(v) \
+                or not lo <= v <= hi:
             upper = "" if hi == float("inf") else f" and <= {hi:g}"
             return f"must be an integer >= {lo}{upper}"
         return None
@@ -142,8 +144,12 @@ class FilterPipeline:
         extra = set(data) - {"filters"}
         if extra:
             raise InputError(f"{source}: unknown key {sorted(extra)[0]!r} (only 'filters' is allowed)")
+        chain = data["filters"]
+        if chain is not None and not isinstance(chain, list):
+            raise InputError(f"{source}: 'filters' must be a list of filters, not {type(chain).__name__} "
+                             f"{chain!r}")
         steps = []
-        for i, item in enumerate(data["filters"] or []):
+        for i, item in enumerate(chain or []):
             if isinstance(item, str):
                 item = {item: {}}
             if not isinstance(item, dict) or len(item) != 1:

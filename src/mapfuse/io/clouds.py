@@ -15,6 +15,7 @@ import numpy as np
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import FileFormatError, InputError
 from mapfuse.io.atomic import atomic_path
+from mapfuse.io.paths import require_file
 
 log = logging.getLogger(__name__)
 
@@ -36,9 +37,9 @@ def read_cloud(path: str | Path, fmt: str | None = None) -> PointCloud:
     if fmt is None and path.is_dir() and is_bag(path):
         fmt = "bag"  # a ROS 2 bag is a folder
     fmt = cloud_format(path, fmt)
-    if path.is_dir() and fmt != "bag":
-        raise FileFormatError(f"{path}: is a folder, not a point cloud file")
-    if not path.exists():
+    if fmt != "bag":
+        require_file(path, "point cloud file")
+    elif not path.exists():
         raise FileFormatError(f"{path}: no such file")
     reader = {
         "ply": _read_ply, "pcd": _read_pcd, "las": _read_las, "laz": _read_las,

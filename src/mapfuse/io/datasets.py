@@ -16,10 +16,9 @@ def read_bunny_conf(path: str | Path) -> dict[str, np.ndarray]:
     The convention (checked against the scans' overlap): p_world = R(q)^T p_scan + t, i.e. the conjugate
     quaternion, translation added after the rotation."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise FileFormatError(f"{path}: no such file") from None
+    from mapfuse.io.safe_yaml import read_text_file
+
+    lines = read_text_file(path, "poses file").splitlines()
     poses = {}
     for lineno, line in enumerate(lines, 1):
         p = line.split()

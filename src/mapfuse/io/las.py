@@ -17,6 +17,7 @@ import numpy as np
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import FileFormatError
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
+from mapfuse.io.paths import require_file
 
 _VLR_HEADER_BYTES = 54
 _MIN_HEADER_BYTES = 227
@@ -49,6 +50,7 @@ class LasGeoInfo:
 
 
 def check_las_layout(path: Path, limits: ReaderLimits = DEFAULT_LIMITS) -> LasLayout:
+    path = require_file(path, "LAS/LAZ file")
     size = path.stat().st_size
     with open(path, "rb") as fh:
         head = fh.read(375)
@@ -93,8 +95,8 @@ def check_las_layout(path: Path, limits: ReaderLimits = DEFAULT_LIMITS) -> LasLa
             if count * record_length > limits.max_laz_expansion * max(body, 1):
                 raise FileFormatError(f"{path}: LAZ header claims {count} points, more than its {body} compressed "
                                       f"bytes can hold (x{limits.max_laz_expansion:g} at most)")
-            if count > 0:
-                _check_chunk_table(path, fh, point_offset, size, count)
+            if count > 0 and _check_chunk_table(path, fh, point_offset, size, count):
+                _check_laz_count(path, fh, lay)
     return lay
 
 
@@ -107,7 +109,7 @@ def _check_chunk_table(path: Path, fh, point_offset: int, size: int, count: int)
         raise FileFormatError(f"{path}: LAZ body truncated (no chunk table offset)")
     (table,) = struct.unpack("<q", raw)
     if table == -1:  # written by a streaming encoder without a table: laszip scans the chunks
-        return
+        return False
     if not point_offset + 8 <= table <= size - 8:
         raise FileFormatError(f"{path}: LAZ chunk table offset {table} lies outside the {size}-byte file")
     fh.seek(table)
@@ -115,6 +117,64 @@ def _check_chunk_table(path: Path, fh, point_offset: int, size: int, count: int)
     if version != 0 or not 1 <= n_chunks <= count:
         raise FileFormatError(f"{path}: LAZ chunk table is corrupt (version {version}, {n_chunks} chunks "
                               f"for {count} points)")
+    return True
+
+
+def _laszip_vlr(fh, lay: LasLayout) -> bytes | None:
+    fh.seek(lay.header_size)
+    for _ in range(lay.n_vlrs):
+        head = fh.read(_VLR_HEADER_BYTES)
+        if len(head) < _VLR_HEADER_BYTES:
+            return None
+        user_id, record_id, length = struct.unpack_from("<16sHH", head, 2)
+        if user_id.rstrip(b"\0") == b"laszip encoded" and record_id == 22204:
+            return fh.read(length)
+        fh.seek(length, 1)
+    return None
+
+
+def _check_laz_count(path: Path, fh, lay: LasLayout) -> None:
+    """A header count lower than the compressed points: laspy decodes only the header's count and drops the
+    rest without a word. The chunk table bounds the count to its last chunk (fixed-size chunks) or gives it
+    (variable-size chunks); then the last chunk is decoded once with one point more than the header leaves
+    it: a chunk that really ends there runs out of bytes (measured on the three PDAL LAS files written as
+    LAZ, point formats 1, 3 and 7), one that holds more decodes it, and the file is refused."""
+    import lazrs
+
+    vlr_data = _laszip_vlr(fh, lay)
+    if vlr_data is None:
+        return  # laspy names a missing LASzip record itself
+    try:
+        vlr = lazrs.LazVlr(vlr_data)
+        chunk_size = vlr.chunk_size()
+        fh.seek(lay.point_offset)
+        table = lazrs.read_chunk_table(fh, vlr)
+    except Exception as exc:  # lazrs raises its own types for a corrupt record or table
+        raise FileFormatError(f"{path}: LAZ chunk table unreadable ({type(exc).__name__}: {exc})") from None
+    counts = [int(c) for c, _ in table]
+    sizes = [int(b) for _, b in table]
+    variable = chunk_size == 0xFFFFFFFF
+    last = counts[-1] if variable else lay.count - (len(table) - 1) * chunk_size
+    if variable and sum(counts) != lay.count or not variable and not 1 <= last <= chunk_size:
+        held = f"{sum(counts)}" if variable else f"{(len(table) - 1) * chunk_size + 1}..{len(table) * chunk_size}"
+        raise FileFormatError(f"{path}: LAZ header says {lay.count} points, its {len(table)} chunks hold {held}")
+    fh.seek(lay.point_offset + 8 + sum(sizes[:-1]))
+    chunk = fh.read(sizes[-1])
+
+    def decodes(n: int) -> bool:
+        out = np.zeros(n * lay.record_length, np.uint8)
+        try:
+            lazrs.decompress_points_with_chunk_table(chunk, vlr_data, out, [(n, len(chunk))])
+        except Exception:  # lazrs: "failed to fill whole buffer" when the chunk's bytes run out
+            return False
+        return True
+
+    if not decodes(last):  # laspy would decode the chunk table's bytes as points
+        raise FileFormatError(f"{path}: LAZ header says {lay.count} points, its compressed data ends before "
+                              "(truncated, or the header count is too high)")
+    if decodes(last + 1):
+        raise FileFormatError(f"{path}: LAZ header says {lay.count} points, but its compressed data holds more "
+                              "(the header count is too low; laspy would drop the rest without a word)")
 
 
 def read_las(path: Path, limits: ReaderLimits = DEFAULT_LIMITS) -> PointCloud:

@@ -20,12 +20,20 @@ class ReaderLimits:
     max_bag_record_header_bytes: int = 16 << 20
     # |norm(q) - 1| above this is a corrupt pose, not rounding; normalising it would hide the corruption
     quaternion_norm_tolerance: float = 0.01
+    # max |R^T R - I| of a KITTI pose's rotation block. The real pose files (KITTI 00 ground truth and ORB,
+    # KITTI 06/07, FAST-LIO keyframes) reach 1.3e-6 (float32 estimates printed with 9 digits); rows printed
+    # with only 4 decimals reach ~3e-4. A rotation off by 0.008 is a corrupt or hand-edited pose, not rounding
+    pose_rotation_tolerance: float = 1e-3
     # configs are small hand-written files: a megabyte or 64 nesting levels is already far more than any needs
     max_yaml_bytes: int = 4 << 20
     max_yaml_depth: int = 64
     max_yaml_aliases: int = 256
     # orthonormality of a calibration's rotation: max |R^T R - I|
     rotation_tolerance: float = 1e-4
+    # a stereo rig's baseline is centimetres to a few metres (KITTI 0.54 m, EuRoC 0.11 m, the OpenCV board
+    # sample 3.3 squares): 1e4 is 10 km in metres and 10 m in millimetres, past any rig in either unit. A
+    # baseline of 1e305 (`Camera.bf: 1e308`) makes every depth f*B/d overflow to inf
+    max_stereo_baseline: float = 1e4
 
 
 DEFAULT_LIMITS = ReaderLimits()

@@ -1,8 +1,10 @@
 """YAML loaded safely: a size cap, a nesting-depth cap and an alias cap checked on the event stream before any
-object is built (deep nesting would otherwise end in a RecursionError, aliases in an exponential expansion)."""
+object is built (deep nesting would otherwise end in a RecursionError, aliases in an exponential expansion), and
+duplicate keys refused (PyYAML keeps the last one without a word, so an edited copy of a setting silently wins)."""
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -12,7 +14,9 @@ from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 
 def read_text_file(path: str | os.PathLike, what: str = "file", max_bytes: int | None = None) -> str:
     """The text of a file, or one FileFormatError line saying why not (missing, a folder, unreadable, binary)."""
-    path = Path(path)
+    from mapfuse.io.paths import require_file
+
+    path = require_file(path, what)
     try:
         if max_bytes is not None and path.stat().st_size > max_bytes:
             raise FileFormatError(f"{path}: {what} is {path.stat().st_size} bytes; the limit is {max_bytes}")
@@ -51,6 +55,35 @@ def check_yaml_structure(text: str, source: str, limits: ReaderLimits = DEFAULT_
         raise FileFormatError(f"{source}: invalid YAML ({str(exc).splitlines()[0]})") from None
 
 
+class DuplicateKeyError(Exception):
+    def __init__(self, key, line: int):
+        super().__init__(key, line)
+        self.key, self.line = key, line
+
+
+@functools.lru_cache(maxsize=None)
+def _unique_key_loader():
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        def construct_mapping(self, node, deep=False):
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *base` entries may be overridden: allowed
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    duplicate = key in seen
+                except TypeError:  # an unhashable key: the base constructor names it
+                    continue
+                if duplicate:
+                    raise DuplicateKeyError(key, key_node.start_mark.line + 1)
+                seen.add(key)
+            return super().construct_mapping(node, deep)
+
+    return UniqueKeyLoader
+
+
 def safe_load_yaml_text(text: str, source: str, limits: ReaderLimits = DEFAULT_LIMITS):
     import yaml
 
@@ -58,7 +91,10 @@ def safe_load_yaml_text(text: str, source: str, limits: ReaderLimits = DEFAULT_L
         raise FileFormatError(f"{source}: YAML is {len(text)} characters; the limit is {limits.max_yaml_bytes}")
     check_yaml_structure(text, source, limits)
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_unique_key_loader())  # noqa: S506 - a SafeLoader subclass
+    except DuplicateKeyError as exc:
+        raise FileFormatError(f"{source}:{exc.line}: duplicate key {exc.key!r} (YAML would keep only the last "
+                              "one)") from None
     except yaml.YAMLError as exc:
         raise FileFormatError(f"{source}: invalid YAML ({str(exc).splitlines()[0]})") from None
     except (RecursionError, MemoryError, ValueError, OverflowError) as exc:

@@ -99,7 +99,11 @@ def _raise_first_bad_line(path: Path, numbered: list, lo: int, hi: int, delimite
             [float(p) for p in parts]
         except ValueError:
             raise FileFormatError(f"{path}:{lineno}: non-numeric value in {s[:60]!r}") from None
-    raise FileFormatError(f"{path}: rows of different widths")  # each line fits alone, not together
+    # each line fits alone, not together (an EuRoC row with a second one spliced on): name the first odd one
+    widths = [len(s.split(delimiter) if delimiter else s.split()) for _, s in numbered]
+    odd = next(k for k, w in enumerate(widths) if w != widths[0])
+    raise FileFormatError(f"{path}:{numbered[odd][0]}: {widths[odd]} columns where line {numbered[0][0]} has "
+                          f"{widths[0]} (two records on one line?)")
 
 
 def quaternion_tolerance() -> float:
@@ -133,7 +137,7 @@ def _check_rotations(path: Path, R: np.ndarray, linenos: list, tol: float) -> No
     if np.any(bad):
         i = int(np.argmax(bad))
         raise FileFormatError(f"{path}:{linenos[i]}: the rotation block is not orthonormal (|R^T R - I| = {err[i]:.3g}, "
-                              f"det {det[i]:.3g})")
+                              f"det {det[i]:.3g}; at most {tol:g} is rounding)")
 
 
 def read_trajectory(path: str | Path, fmt: str | None = None, timestamps: np.ndarray | None = None,
@@ -157,7 +161,9 @@ def read_trajectory(path: str | Path, fmt: str | None = None, timestamps: np.nda
         table, linenos = _table(path, 12)
         poses = np.tile(np.eye(4), (len(table), 1, 1))
         poses[:, :3, :] = table.reshape(-1, 3, 4)
-        _check_rotations(path, poses[:, :3, :3], linenos, tol)
+        # the quaternion tolerance (0.01) let a rotation off by 0.008 through; its variable still overrides
+        rot_tol = tol if "MAPFUSE_QUATERNION_TOLERANCE" in os.environ else DEFAULT_LIMITS.pose_rotation_tolerance
+        _check_rotations(path, poses[:, :3, :3], linenos, rot_tol)
         stamps = np.arange(len(table), dtype=float) if timestamps is None else np.asarray(timestamps, float)
         if len(stamps) != len(poses):
             raise FileFormatError(f"{path}: {len(poses)} poses but {len(stamps)} timestamps")

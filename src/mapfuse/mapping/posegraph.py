@@ -85,9 +85,9 @@ def read_posegraph(path: str | Path) -> PoseGraph:
     TORO's EDGE2 lists its information as xx xy yy tt xt yt; g2o's EDGE_SE2 as the upper triangle.
     A file without vertices (sphere2500) gets its initial poses by chaining the consecutive edges.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(f"{path}: no such pose-graph file")
+    from mapfuse.io.paths import require_file
+
+    path = require_file(path, "pose-graph file")
     poses: dict[int, np.ndarray] = {}
     edges: list[Edge] = []
     dim = None
@@ -111,8 +111,12 @@ def read_posegraph(path: str | Path) -> PoseGraph:
             raise FileFormatError(f"{path}:{lineno}: {tag} with non-numeric fields") from None
         need = {"VERTEX_SE2": 3, "VERTEX2": 3, "EDGE_SE2": 9, "EDGE2": 9, "VERTEX_SE3:QUAT": 7, "VERTEX3": 6,
                 "EDGE_SE3:QUAT": 28, "EDGE3": 27}[tag]
-        if len(vals) < need or not np.all(np.isfinite(vals[:need])):
-            raise FileFormatError(f"{path}:{lineno}: {tag} needs {need} finite numbers after the ids, got {len(vals)}")
+        if len(vals) < need:
+            raise FileFormatError(f"{path}:{lineno}: {tag} needs {need} numbers after the ids, got {len(vals)}")
+        if not np.all(np.isfinite(vals[:need])):
+            k = int(np.argmax(~np.isfinite(vals[:need])))
+            raise FileFormatError(f"{path}:{lineno}: {tag} value {k + 1} after the ids is {vals[k]!r}, not a "
+                                  "finite number")
         if tag in ("VERTEX_SE2", "VERTEX2"):
             poses[ids[0]] = vals[:3].copy()
         elif tag == "VERTEX_SE3:QUAT":

@@ -104,8 +104,9 @@ def scan_sequence(spec: str, times: str | None = None, cfg: Scans3DConfig | None
 
 
 def read_times(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise InputError(f"{path}: no such times file")
+    from mapfuse.io.paths import require_file
+
+    require_file(path, "times file")
     vals = []
     for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
         tok = line.split()

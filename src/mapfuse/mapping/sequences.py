@@ -97,9 +97,9 @@ def read_carmen(path: str | Path, max_bad_fraction: float = 0.01, max_stamp_back
     less than ``max_stamp_backstep_s`` are host-clock jitter (the Intel log has 631, up to 0.9 s): the
     scans stay in log order and are counted; a larger step back means a spliced or shuffled log: error.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(f"{path}: no such log file")
+    from mapfuse.io.paths import require_file
+
+    path = require_file(path, "log file")
     stamps, ranges, odo, bad = [], [], [], []
     odom_msgs, odom_before = [], []
     beams = None

@@ -41,7 +41,9 @@ class ObstacleConfig:
     reference_altitude: Num = 0.0
     level_spacing: Pos = 0.5  # d, metres
     # tiles (3.3.7): R pixels per metre, D x D pixels per tile, tile (0, 0) centred on the origin
-    resolution: Pos = 20.0  # R
+    # R: 1000 px/m is 1 mm pixels, 50x finer than the 5 cm keyframe voxel: past that an obstacle spans more
+    # than max_tiles_per_polygon tiles and is skipped (1e9 wrote 0 tiles)
+    resolution: Pos = Field(20.0, le=1000)  # R
     tile_size: Int = Field(500, ge=1)  # D
     # obstacles are drawn grown by this many pixels so that rasterising never under-covers them
     inflate_px: NonNeg = 0.75

@@ -3,6 +3,7 @@ mapfuse/OpenCV YAML), writer, and Zhang's chessboard calibration via OpenCV."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,6 +12,8 @@ import numpy as np
 
 from mapfuse import transforms as tf
 from mapfuse.errors import FileFormatError, InputError
+from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
+from mapfuse.io.paths import require_file
 
 
 @dataclass
@@ -38,10 +41,14 @@ class StereoCalibration:
 
     @property
     def baseline(self) -> float:
-        return float(np.linalg.norm(self.T_right_left[:3, 3]))
+        return math.hypot(*map(float, self.T_right_left[:3, 3]))  # no overflow to inf for a 1e305 T
 
 
-DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)  # the lengths OpenCV's distortion models define
+# the lengths OpenCV's distortion models define. Not 0: an empty list in a calibration file is what a broken
+# export or an unfilled template leaves, and reading it as "no distortion" rectifies a real lens wrongly
+# without a word (EuRoC's k1 = -0.28 moves its image corners by tens of pixels); an undistorted camera
+# writes its zeros ([0, 0, 0, 0]), one line
+DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 
 
 def validate_camera(cam: PinholeCamera, source: str, name: str = "camera") -> PinholeCamera:
@@ -54,17 +61,20 @@ def validate_camera(cam: PinholeCamera, source: str, name: str = "camera") -> Pi
     if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
         raise InputError(f"{source}: {name} K is not an upper-triangular pinhole matrix with last row [0 0 1]")
     if cam.dist.size not in DISTORTION_LENGTHS or not np.all(np.isfinite(cam.dist)):
+        zeros = " (an undistorted camera: write [0, 0, 0, 0])" if cam.dist.size == 0 else ""
         raise InputError(f"{source}: {name} has {cam.dist.size} distortion coefficients; OpenCV models take "
-                         f"{', '.join(map(str, DISTORTION_LENGTHS[1:]))} finite values")
+                         f"{', '.join(map(str, DISTORTION_LENGTHS))} finite values{zeros}")
     if min(cam.size) < 0 or (0 in cam.size and max(cam.size) > 0):
         raise InputError(f"{source}: {name} image size {cam.size} is not a width x height (or 0 x 0 if unknown)")
     return cam
 
 
-def validate_stereo(calib: StereoCalibration, source: str, tol: float = 1e-4,
-                    require_baseline: bool = True) -> StereoCalibration:
-    """Both cameras valid, the same image size, T_right_left a rigid motion with a non-zero baseline (the
-    baseline only when ``require_baseline``: a monocular camera's file may hold an identity T_right_left)."""
+def validate_stereo(calib: StereoCalibration, source: str, require_baseline: bool = True,
+                    limits: ReaderLimits = DEFAULT_LIMITS) -> StereoCalibration:
+    """Both cameras valid, the same image size, T_right_left a rigid motion with a non-zero baseline of at most
+    ``limits.max_stereo_baseline`` (non-zero only when ``require_baseline``: a monocular camera's file may
+    hold an identity T_right_left)."""
+    tol = limits.rotation_tolerance
     validate_camera(calib.left, source, "left camera")
     validate_camera(calib.right, source, "right camera")
     if calib.left.size != calib.right.size:
@@ -78,6 +88,9 @@ def validate_stereo(calib: StereoCalibration, source: str, tol: float = 1e-4,
                          f"(|R^T R - I| = {np.abs(R.T @ R - np.eye(3)).max():.3g})")
     if require_baseline and not calib.baseline > 0:
         raise InputError(f"{source}: the stereo baseline is zero: the cameras coincide")
+    if not calib.baseline <= limits.max_stereo_baseline:
+        raise InputError(f"{source}: the stereo baseline {calib.baseline:.3g} is no rig's (at most "
+                         f"{limits.max_stereo_baseline:g} in the file's unit: 10 km in metres, 10 m in mm)")
     return calib
 
 
@@ -109,7 +122,7 @@ def read_euroc_camera(path: str | Path) -> tuple[PinholeCamera, np.ndarray]:
     try:
         fu, fv, cu, cv = d["intrinsics"]
         K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1.0]])
-        cam = PinholeCamera(K, d.get("distortion_coefficients", [0, 0, 0, 0]), tuple(d["resolution"]))
+        cam = PinholeCamera(K, d["distortion_coefficients"], tuple(d["resolution"]))  # no silent zeros
         T_BS = _yaml_matrix(d["T_BS"])
     except KeyError as exc:
         raise FileFormatError(f"{path}: EuRoC camera yaml lacks {exc}") from None
@@ -130,9 +143,7 @@ def read_calibration(path: str | Path, right: str | Path | None = None,
 def _read_calibration(path: str | Path, right: str | Path | None = None) -> StereoCalibration:
     """Read a stereo calibration: a EuRoC cam0 sensor.yaml (+ ``right`` = cam1), a KITTI/ORB-SLAM settings
     yaml (Camera.fx ... Camera.bf, rectified), or a file written by :func:`write_calibration`."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(f"{path}: no such calibration file")
+    path = require_file(path, "calibration file")
     d = _load_yaml(path)
     if "T_BS" in d:
         if right is None:

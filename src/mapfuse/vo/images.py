@@ -12,7 +12,7 @@ import numpy as np
 
 from mapfuse import transforms as tf
 from mapfuse.errors import FileFormatError, InputError
-from mapfuse.sensors.calibration import PinholeCamera, StereoCalibration, read_calibration
+from mapfuse.sensors.calibration import PinholeCamera, StereoCalibration, read_calibration, validate_stereo
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -110,15 +110,16 @@ def _iter_video(path, fps, grey, limit) -> Iterator[tuple[float, np.ndarray]]:
         raise FileFormatError(f"{path}: the video has no readable frame")
 
 
-def read_kitti_calib(path: str | Path, image_size: tuple[int, int] = (0, 0)) -> StereoCalibration:
+def read_kitti_calib(path: str | Path, image_size: tuple[int, int] = (0, 0),
+                     require_baseline: bool = False) -> StereoCalibration:
     """KITTI calib.txt: lines ``P0: 12 numbers`` and ``P1: ...`` (or the same without names). P0 is the
-    left grey camera; the baseline is -P1[0, 3] / P1[0, 0]. Rectified, no distortion."""
+    left grey camera; the baseline is -P1[0, 3] / P1[0, 0]. Rectified, no distortion. Validated as every
+    calibration is (finite pinhole K, a baseline no larger than a rig's; non-zero when ``require_baseline``)."""
+    from mapfuse.io.safe_yaml import read_text_file
+
     path = Path(path)
     rows = {}
-    try:
-        lines = path.read_text().splitlines()
-    except (FileNotFoundError, UnicodeDecodeError):
-        raise FileFormatError(f"{path}: cannot read the calibration file") from None
+    lines = read_text_file(path, "calibration file", 1 << 20).splitlines()
     unnamed = 0
     for lineno, line in enumerate(lines, 1):
         s = line.strip()
@@ -146,7 +147,8 @@ def read_kitti_calib(path: str | Path, image_size: tuple[int, int] = (0, 0)) -> 
     if "P1" in rows:
         P1 = rows["P1"]
         baseline = -(P1[0, 3] - P0[0, 3]) / P1[0, 0]
-    return StereoCalibration(cam, cam, tf.make_transform(None, [-baseline, 0, 0]), rectified=True)
+    calib = StereoCalibration(cam, cam, tf.make_transform(None, [-baseline, 0, 0]), rectified=True)
+    return validate_stereo(calib, str(path), require_baseline=require_baseline)
 
 
 def _looks_kitti(path: Path) -> bool:
@@ -162,11 +164,11 @@ def load_calibration(path: str | Path, right: str | Path | None = None,
                      monocular: bool = False) -> StereoCalibration:
     """Any calibration `mapfuse stereo` reads (EuRoC, KITTI/ORB-SLAM yaml, mapfuse/OpenCV yaml) or a KITTI
     calib.txt; ``monocular`` accepts a file without a stereo baseline."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(f"{path}: no such calibration file")
+    from mapfuse.io.paths import require_file
+
+    path = require_file(path, "calibration file")
     if _looks_kitti(path):
-        return read_kitti_calib(path)
+        return read_kitti_calib(path, require_baseline=not monocular)
     return read_calibration(path, right, require_baseline=not monocular)
 
 
