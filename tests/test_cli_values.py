@@ -9,6 +9,9 @@ from mapfuse.cli.main import main
 BUNNY = "stanford_bunny_scans/reconstruction/bun_zipper_res3.ply"
 TRAJ = "evo_trajectories/freiburg1_xyz-rgbdslam_drift_short.txt"
 KITTI_CALIB = "kitti_odometry_06_frames_pyslam/KITTI04-12.yaml"
+ACES = "laser2d_radish_freiburg_slam_eval/aces.clf.bz2"
+G2O = "laser2d_radish_freiburg_slam_eval/g2o/parking-garage.g2o"
+MONO = "kitti_mono_2x51/KITTI_sequence_1"
 LEFT, RIGHT = "kitti_odometry_06_frames_pyslam/kitti06-12.png", "kitti_odometry_06_frames_pyslam/kitti06-12-R.png"
 
 CASES = [
@@ -28,6 +31,16 @@ CASES = [
     (["georef", "--reference", BUNNY, "--moving", BUNNY, "--trajectory", TRAJ, "--units-per-metre", "nan",
       "-o", "{tmp}/out"], "--units-per-metre"),  # on main: 11 outputs with NaN metrics, then a failure
     (["register", BUNNY, BUNNY, "--pyramid", "1_0"], "--pyramid"),
+    # issue 26: 0 / -1 were falsy or unchecked and ran on everything
+    (["map", ACES, "-o", "{tmp}/out", "--max-scans", "0"], "--max-scans"),
+    (["localize", "--map", BUNNY, ACES, "--max-scans", "0", "-o", "{tmp}/out"], "--max-scans"),
+    (["localize", "--map", BUNNY, ACES, "--initial", "0", "0", "0", "--search-radius", "-1", "-o", "{tmp}/out"],
+     "--search-radius"),
+    (["vo", MONO + "/image_l", "--calib", MONO + "/calib.txt", "--max-frames", "-1", "-o", "{tmp}/out"],
+     "--max-frames"),
+    (["vo", MONO + "/image_l", "--calib", MONO + "/calib.txt", "--fps", "0", "-o", "{tmp}/out"], "--fps"),
+    (["posegraph", G2O, "-o", "{tmp}/o.g2o", "--max-iterations", "-1"], "--max-iterations"),
+    (["posegraph", G2O, "-o", "{tmp}/o.g2o", "--robust", "cauchy", "--robust-scale", "-1"], "--robust-scale"),
 ]
 
 
@@ -91,3 +104,18 @@ def test_help_shows_defaults_of_zero(capsys):
     assert "a switch (default" not in text and "no default (default" not in text and "suppressed (default" not in text
     assert main(["localize", "--help"]) == 0
     assert "(default: 0.0)" in capsys.readouterr().out  # --search-radius
+
+
+def test_values_checked_after_parsing_are_refused_before_any_work(data_dir, tmp_path, capsys):
+    """`obstacles --resolution 1e9` wrote 0 tiles; `stereo --disparity-out d.xyz` failed after the cloud was
+    written: both are one line, exit 2, nothing written."""
+    left, right, calib = (str(data_dir / p) for p in (LEFT, RIGHT, KITTI_CALIB))
+    assert main(["obstacles", "--left", left, "--right", right, "--calib", calib, "--resolution", "1e9",
+                 "-o", str(tmp_path / "obst")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "resolution" in err[0] and "1000" in err[0], err
+    assert main(["stereo", left, right, "--calib", calib, "-o", str(tmp_path / "c.ply"),
+                 "--disparity-out", str(tmp_path / "d.xyz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--disparity-out" in err[0] and "d.xyz" in err[0], err
+    assert list(tmp_path.iterdir()) == []

@@ -252,6 +252,7 @@ def test_deep_yaml_is_refused_without_recursion_error(tmp_path):
     (b"Camera.fx: 707.0912", b"Camera.fx: .nan", "NaN or inf"),
     (b"Camera.fx: 707.0912", b"Camera.fx: 0.0", "focal|unusable"),
     (b"Camera.bf: ", b"Camera.bf: 0.0 #", "baseline is zero"),
+    (b"Camera.bf: ", b"Camera.bf: 1e308 #", r"baseline 1.41e\+305 is no rig's"),  # on main: an inf baseline
 ])
 def test_kitti_calibration_values_are_validated(tmp_path, data_dir, old, new, message):
     p = _copy(data_dir / "kitti_odometry_06_frames_pyslam/KITTI04-12.yaml", tmp_path / "k.yaml")
@@ -268,7 +269,9 @@ def test_mapfuse_calibration_rotation_and_distortion_are_validated(tmp_path, dat
     good = yaml.safe_load((tmp_path / "c.yaml").read_text())
     assert read_calibration(tmp_path / "c.yaml").baseline == pytest.approx(calib.baseline)
     for key, value, message in (("R", (2 * np.eye(3)).tolist(), "not orthonormal"), ("D1", [0.1], "distortion"),
-                                ("T", [0.0, 0.0, 0.0], "baseline is zero")):
+                                ("T", [0.0, 0.0, 0.0], "baseline is zero"),
+                                ("T", [1e308, 0.0, 0.0], "baseline 1e\\+308 is no rig's"),
+                                ("D1", [], r"0 distortion coefficients.*write \[0, 0, 0, 0\]")):
         bad = dict(good, **{key: value})
         (tmp_path / "bad.yaml").write_text(yaml.safe_dump(bad))
         with pytest.raises(InputError, match=message):
@@ -277,7 +280,8 @@ def test_mapfuse_calibration_rotation_and_distortion_are_validated(tmp_path, dat
 
 # ---------------------------------------------------------------- filter chains
 @pytest.mark.parametrize("chain", ["plane_fitting: {k: 0}", "statistical_outlier: {k: -1}",
-                                   "voxel: {size: .nan}", "radius_outlier: {min_neighbors: 2.5}"])
+                                   "voxel: {size: .nan}", "radius_outlier: {min_neighbors: 2.5}",
+                                   "statistical_outlier: {k: .nan}", "keep_closest: {n: .inf}"])
 def test_filter_chain_bad_parameters_exit_2_naming_the_key(tmp_path, data_dir, capsys, chain):
     """On main k=0 / k=-1 aborted the process (SIGABRT) inside the neighbour search."""
     (tmp_path / "f.yaml").write_text(f"filters:\n  - {chain}\n")
@@ -288,3 +292,130 @@ def test_filter_chain_bad_parameters_exit_2_naming_the_key(tmp_path, data_dir, c
     key = chain.split("{")[1].split(":")[0]
     assert f"{key}=" in err[0]
     assert not (tmp_path / "out.ply").exists()
+
+
+@pytest.mark.parametrize("text,message", [
+    ("filters: 5\n", "'filters' must be a list of filters, not int 5"),  # on main: internal error TypeError
+    ("filters:\n  - voxel: {size: 0.004}\nfilters:\n  - voxel: {size: 0.04}\n", ":3: duplicate key 'filters'"),
+    ("filters:\n  - voxel: {size: 0.004, size: 0.04}\n", ":2: duplicate key 'size'"),
+])
+def test_filter_chain_structure_errors_exit_2_naming_the_key(tmp_path, data_dir, capsys, text, message):
+    (tmp_path / "f.yaml").write_text(text)
+    src = data_dir / "stanford_bunny_scans/reconstruction/bun_zipper_res3.ply"
+    rc = main(["filter", str(src), str(tmp_path / "out.ply"), "--config", str(tmp_path / "f.yaml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "out.ply").exists()
+
+
+# ---------------------------------------------------------------- duplicate keys, every YAML
+def test_duplicate_yaml_keys_are_refused_in_calibrations_and_configs(tmp_path, data_dir):
+    """PyYAML keeps the last of two equal keys without a word: an edited copy of Camera.fx silently won."""
+    p = _copy(data_dir / "kitti_odometry_06_frames_pyslam/KITTI04-12.yaml", tmp_path / "k.yaml")
+    lines = p.read_text().splitlines()
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("Camera.fx:"))
+    p.write_text("\n".join(lines[:i + 1] + ["Camera.fx: 500.0"] + lines[i + 1:]) + "\n")
+    for reader in (read_calibration, load_yaml_file):
+        with pytest.raises(FileFormatError, match=rf"k.yaml:{i + 2}: duplicate key 'Camera.fx'"):
+            reader(p)
+    euroc = tmp_path / "mav0"
+    shutil.copytree(data_dir / "euroc_V1_01_micro/mav0/cam0", euroc / "cam0", ignore=shutil.ignore_patterns("data"))
+    shutil.copytree(data_dir / "euroc_V1_01_micro/mav0/cam1", euroc / "cam1", ignore=shutil.ignore_patterns("data"))
+    assert read_calibration(euroc / "cam0/sensor.yaml").baseline == pytest.approx(0.110, abs=1e-3)
+    (euroc / "cam1/sensor.yaml").write_text((euroc / "cam1/sensor.yaml").read_text() + "rate_hz: 30\n")
+    with pytest.raises(FileFormatError, match="duplicate key 'rate_hz'"):
+        read_calibration(euroc / "cam0/sensor.yaml")
+
+
+def test_euroc_empty_distortion_list_is_refused(tmp_path, data_dir):
+    """An empty list was read as zero distortion: EuRoC's k1 = -0.28 lens rectified as a pinhole."""
+    euroc = tmp_path / "mav0"
+    for cam in ("cam0", "cam1"):
+        shutil.copytree(data_dir / f"euroc_V1_01_micro/mav0/{cam}", euroc / cam, ignore=shutil.ignore_patterns("data"))
+    text = (euroc / "cam0/sensor.yaml").read_text()
+    line = next(ln for ln in text.splitlines() if ln.startswith("distortion_coefficients:"))
+    (euroc / "cam0/sensor.yaml").write_text(text.replace(line, "distortion_coefficients: []"))
+    with pytest.raises(InputError, match=r"left camera has 0 distortion coefficients.*\[0, 0, 0, 0\]"):
+        read_calibration(euroc / "cam0/sensor.yaml")
+    (euroc / "cam0/sensor.yaml").write_text(text.replace(line, ""))
+    with pytest.raises(FileFormatError, match="lacks 'distortion_coefficients'"):
+        read_calibration(euroc / "cam0/sensor.yaml")
+
+
+# ---------------------------------------------------------------- header counts below the data
+def test_las_and_laz_with_a_lowered_or_raised_point_count_are_refused(las, tmp_path):
+    """On main a LAZ whose header count was lowered by one gave 14,407 of 14,408 points without a word."""
+    low = _copy(las, tmp_path / "low.las")
+    _poke(low, 107, "<I", 14407)
+    with pytest.raises(FileFormatError, match="longer than its 14407 points"):
+        read_cloud(low)
+    laz = tmp_path / "c.laz"
+    write_cloud(laz, read_cloud(las))
+    assert len(read_cloud(laz)) == 14408
+    for count, message in ((14407, "compressed data holds more"), (7000, "compressed data holds more"),
+                           (14409, "compressed data ends before")):
+        p = _copy(laz, tmp_path / f"{count}.laz")
+        _poke(p, 107, "<I", count)
+        with pytest.raises(FileFormatError, match=f"header says {count} points, .*{message}"):
+            read_cloud(p)
+
+
+# ---------------------------------------------------------------- poses
+def test_kitti_rotation_off_by_0_008_is_refused_with_its_line(tmp_path, data_dir):
+    src = data_dir / "evo_trajectories/KITTI_00_gt.txt"
+    lines = src.read_text().splitlines()[:50]
+    row = np.array(lines[10].split(), float)
+    row[0] *= 1.004  # |R^T R - I| = 0.008: inside the old 0.01 tolerance
+    lines[10] = " ".join(f"{v:.9e}" for v in row)
+    (tmp_path / "k.kitti").write_text("\n".join(lines) + "\n")
+    with pytest.raises(FileFormatError, match=r"k.kitti:11: the rotation block is not orthonormal .*0.00801"):
+        read_trajectory(tmp_path / "k.kitti")
+    assert len(read_trajectory(data_dir / "evo_trajectories/KITTI_00_ORB.txt")) == 4541  # real ones: <= 1.3e-6
+
+
+def test_two_records_spliced_into_one_line_are_refused_with_its_line(tmp_path, data_dir):
+    src = data_dir / "evo_trajectories/freiburg1_xyz-rgbdslam_drift_short.txt"
+    lines = src.read_text().splitlines()
+    i = [k for k, ln in enumerate(lines) if ln.strip() and not ln.startswith("#")][3]
+    (tmp_path / "t.tum").write_text("\n".join(lines[:i] + [lines[i] + " " + lines[i + 1]] + lines[i + 2:]) + "\n")
+    with pytest.raises(FileFormatError, match=rf"t.tum:{i + 1}: 16 columns, expected 8"):
+        read_trajectory(tmp_path / "t.tum")
+    csv = (data_dir / "evo_trajectories/V102_groundtruth.csv").read_text().splitlines()
+    (tmp_path / "g.csv").write_text("\n".join(csv[:5] + [csv[5] + "," + csv[6]] + csv[7:]) + "\n")
+    with pytest.raises(FileFormatError, match=r"g.csv:6: 34 columns where line 2 has 17"):
+        read_trajectory(tmp_path / "g.csv")
+
+
+def test_g2o_non_finite_value_is_named(tmp_path, data_dir):
+    from mapfuse.mapping.posegraph import read_posegraph
+
+    p = _copy(data_dir / "laser2d_radish_freiburg_slam_eval/g2o/parking-garage.g2o", tmp_path / "g.g2o")
+    _edit(p, b"VERTEX_SE3:QUAT 1 4.15448 -0.0665288", b"VERTEX_SE3:QUAT 1 4.15448 nan")
+    with pytest.raises(FileFormatError, match=r"g.g2o:2: VERTEX_SE3:QUAT value 2 after the ids is 'nan', not a finite"):
+        read_posegraph(p)
+
+
+# ---------------------------------------------------------------- missing files: one check, every reader
+def test_every_reader_says_no_such_file(tmp_path):
+    from mapfuse.eval.relations import read_relations
+    from mapfuse.io.las import read_las_geo
+    from mapfuse.mapping.posegraph import read_posegraph
+    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.vo.images import load_calibration
+
+    readers = (read_cloud, read_las_geo, read_trajectory, read_transform, load_yaml_file, read_calibration,
+               load_calibration, read_posegraph, read_carmen, read_relations)
+    for reader in readers:
+        with pytest.raises(FileFormatError, match="missing.txt: no such"):
+            reader(tmp_path / "missing.txt")
+
+
+def test_georef_missing_las_reference_is_no_such_file_exit_2(tmp_path, data_dir, capsys):
+    """On main: "internal error: FileNotFoundError", exit 1 (a missing .ply was already exit 2)."""
+    moving = data_dir / "stanford_bunny_scans/reconstruction/bun_zipper_res3.ply"
+    traj = data_dir / "evo_trajectories/freiburg1_xyz-rgbdslam_drift_short.txt"
+    rc = main(["georef", "--reference", str(tmp_path / "missing.las"), "--moving", str(moving), "--trajectory",
+               str(traj), "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "missing.las: no such LAS/LAZ file" in err[0], err
+    assert not (tmp_path / "out").exists()

@@ -38,7 +38,7 @@ def read_cloud(path: str | Path, fmt: str | None = None) -> PointCloud:
         fmt = "bag"  # a ROS 2 bag is a folder
     fmt = cloud_format(path, fmt)
     if fmt != "bag":
-        require_file(path, "point cloud file")
+        require_file(path)
     elif not path.exists():
         raise FileFormatError(f"{path}: no such file")
     reader = {

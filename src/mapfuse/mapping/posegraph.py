@@ -115,7 +115,7 @@ def read_posegraph(path: str | Path) -> PoseGraph:
             raise FileFormatError(f"{path}:{lineno}: {tag} needs {need} numbers after the ids, got {len(vals)}")
         if not np.all(np.isfinite(vals[:need])):
             k = int(np.argmax(~np.isfinite(vals[:need])))
-            raise FileFormatError(f"{path}:{lineno}: {tag} value {k + 1} after the ids is {vals[k]!r}, not a "
+            raise FileFormatError(f"{path}:{lineno}: {tag} value {k + 1} after the ids is {tok[1 + len(ids) + k]!r}, not a "
                                   "finite number")
         if tag in ("VERTEX_SE2", "VERTEX2"):
             poses[ids[0]] = vals[:3].copy()
