@@ -8,7 +8,7 @@ from mapfuse.cli.common import examples
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("defaults", help="print the default configs as YAML (georef, fine, global registration)",
+    p = sub.add_parser("defaults", help="print the default config tree as YAML (every section, or one)",
                        epilog=examples("mapfuse defaults georef > georef.yaml", "mapfuse defaults all"))
     p.add_argument("which", nargs="?", choices=("georef", "fine", "global", "vo", "obstacles", "lod", "all"), default="all",
                    help="which config to print (default: all)")

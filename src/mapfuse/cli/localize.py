@@ -28,7 +28,7 @@ LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("localize", help="track a 2D laser log or 3D scans in a prior map (the thesis's localisation "
+    p = sub.add_parser("localize", help="track a 2D laser log or 3D scans in a fixed prior map (localisation "
                        "mode)", description=__doc__)
     p.add_argument("scans", nargs="?", help="a CARMEN log (.clf, optionally .gz / .bz2), a folder or glob of 3D "
                    "clouds, an RGB-D folder or a EuRoC mav0 folder (not given with --left / --right)")

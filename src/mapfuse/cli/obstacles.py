@@ -48,8 +48,10 @@ def add_parser(sub) -> None:
     cfg.add_argument("--tile-size", type=int, help="D: tile side in pixels")
     cfg.add_argument("--up", help="world axis that points up: +z (EuRoC, ENU) or, written --up=-y, -y (KITTI camera world)")
     cfg.add_argument("--stripe", type=float, nargs=2, metavar=("LO", "HI"), help="camera-frame heights kept [m]")
-    cfg.add_argument("--min-depth", type=float)
-    cfg.add_argument("--max-depth", type=float)
+    cfg.add_argument("--min-depth", type=float,
+                     help="drop stereo points nearer than this [m] (default: the config's min_depth)")
+    cfg.add_argument("--max-depth", type=float,
+                     help="drop stereo points farther than this [m] (default: the config's max_depth)")
     cfg.add_argument("--scale", type=float, help="image scale factor before matching")
     cfg.add_argument("--voxel", type=float, help="voxel size of the keyframe cloud [m] (0: none)")
     cfg.add_argument("--crs", help="CRS of the poses' frame (e.g. EPSG:32632 after georef), written into the GeoJSON")
