@@ -1,6 +1,6 @@
 """A longer, random (not derandomised) run of the reader property tests than CI does.
 
-    PYTHONPATH=src:tests python bench/fuzz_campaign.py [--examples 150] [--only ply_binary,las]
+    PYTHONPATH=src:tests python bench/suites/fuzz_campaign.py [--examples 150] [--only ply_binary,las]
 
 Same seeds, mutations and checks as tests/test_readers_fuzz.py (typed errors only, deadline per example,
 traced allocation bounded by a multiple of the file size); prints one line per reader and stops at the
@@ -16,7 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(REPO / "src"), str(REPO / "tests")]
 
 

@@ -1,7 +1,7 @@
 """Bench: ACES 2D mapping ablations: the odometry once (cached), then loop search + optimisation per variant.
 
 Run from the repository root:
-  PYTHONPATH=src python bench/mapping2d_ablation.py [--set loops2d.max_rmse=0.05 ...] [--variant NAME ...]
+  PYTHONPATH=src python bench/diagnostics/mapping2d_ablation.py [--set loops2d.max_rmse=0.05 ...] [--variant NAME ...]
 Each --set is a dotted MapConfig key; prints the relation error (all / short < 5 s / long) with and
 without loops and the loop candidates' refusal reasons. The odometry is cached in --cache (pickle) keyed
 by the odometry config, so variants of the loop / graph stages cost only their own time.
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
 
 

@@ -2,7 +2,7 @@
 hand-verified aces.relations) of the wheel-odometry chain and of the chain corrected by the corner rule,
 over 60 scans around each 90 deg corridor turn.
 
-    PYTHONPATH=src python bench/vo_planar_corner.py [--data ../shared/data] [--collapse-ratio 0.7]
+    PYTHONPATH=src python bench/diagnostics/vo_planar_corner.py [--data ../shared/data] [--collapse-ratio 0.7]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from mapfuse.vo.planar_corner import planar_corner_recovery
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "../shared/data"))
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[3] / "shared" / "data"))
     ap.add_argument("--collapse-ratio", type=float, default=PlanarCornerConfig().corner.collapse_ratio)
     ap.add_argument("--prior-sigma", type=float, default=PlanarCornerConfig().prior_translation_sigma_m)
     args = ap.parse_args()

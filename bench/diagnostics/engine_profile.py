@@ -1,6 +1,6 @@
 """Where one fine-registration call spends its time, stage by stage, against small_gicp's stages.
 
-    PYTHONPATH=src python bench/engine_profile.py [--data lidar ...] [--methods gicp fgicp] [--repeats 9]
+    PYTHONPATH=src python bench/diagnostics/engine_profile.py [--data lidar ...] [--methods gicp fgicp] [--repeats 9]
 
 One thread, CPU time (``time.process_time``): on a shared machine CPU time scatters far less than wall
 time. Each stage is timed by wrapping the function that does it during whole ``register`` calls on raw
@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads(1)
@@ -29,7 +29,7 @@ import small_gicp  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import compiled as ck  # noqa: E402
 from mapfuse.registration import factors, fine, kdtree, prepared, register  # noqa: E402
-from run import pairs  # noqa: E402
+from suites.registration import pairs  # noqa: E402
 
 DATA = ("lidar", "bunny bun045->bun000", "bunny top3->bun000")
 _acc: dict[str, list] = {}

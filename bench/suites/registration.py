@@ -1,6 +1,6 @@
 """Benchmarks against the peers users would pick instead (Open3D, small_gicp, KISS-Matcher, evo).
 
-    python bench/run.py --json bench/results.json [--cases fine,global,eval,georef] [--repeats 5] [--poses 20]
+    python bench/suites/registration.py --json bench/results/results.json [--cases fine,global,eval,georef] [--repeats 5] [--poses 20]
 
 Installs nothing: peers come from `pip install ".[bench]"`; a missing peer is reported as missing.
 Every time is a median of interleaved repeats after a warm-up, with all libraries pinned to the same
@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import THREADS, interleaved, peak_memory_of, pin_threads  # noqa: E402
 
 pin_threads()
@@ -27,7 +27,7 @@ import peers  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.io import read_cloud, read_trajectory  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 
 
 def draw_scaled_pose(rng: np.random.Generator, extent: float) -> tuple[np.ndarray, float]:
@@ -325,7 +325,7 @@ def case_georef() -> list[dict]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", default="bench/results.json")
+    ap.add_argument("--json", default="bench/results/results.json")
     ap.add_argument("--cases", default="fine,global,filters,eval,georef")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--poses", type=int, default=20)

@@ -1,8 +1,8 @@
-"""Margins of the low-overlap trust evidence, from bench/low_overlap_evidence.py's JSON lines: the range of
+"""Margins of the low-overlap trust evidence, from bench/diagnostics/low_overlap_evidence.py's JSON lines: the range of
 each number over right answers, and for wrong answers how many pass each check of the stable path
 (trust.low_overlap_admitted) and the closest of those that fail it.
 
-    python bench/low_overlap_evidence.py ... > ev.jsonl; python bench/low_overlap_margins.py ev.jsonl [...]
+    python bench/diagnostics/low_overlap_evidence.py ... > ev.jsonl; python bench/diagnostics/low_overlap_margins.py ev.jsonl [...]
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ cut along a second circle --offset m further out, with their own random point su
 are the ground truth. The first pose is found by global registration (no initial pose), every later
 scan by tracking against the fixed map.
 
-    PYTHONPATH=src /work/venv/bin/python bench/localize3d.py            # 30 map scans, 60 tracked, 30k points
+    PYTHONPATH=src /work/venv/bin/python bench/suites/localize3d.py            # 30 map scans, 60 tracked, 30k points
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -28,7 +29,8 @@ from mapfuse.mapping.mapper3d import map_cloud_3d, map_scans
 from mapfuse.mapping.outputs import time_stats
 from mapfuse.mapping.scan_cuts import cut_scans, loop_path
 
-from mapping3d import environment  # noqa: E402  (bench/ is the script's folder)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: mapping3d's scan environment
+from mapping3d import environment  # noqa: E402
 
 
 def main() -> None:
@@ -40,7 +42,7 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=8.0)
     ap.add_argument("--offset", type=float, default=0.5, help="m, the tracked path outside the mapping path")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default=str(Path(__file__).with_name("localize3d_results.json")))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "localize3d_results.json"))
     args = ap.parse_args()
     load = os.getloadavg()
     env = environment()

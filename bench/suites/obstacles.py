@@ -1,8 +1,8 @@
 """Obstacle level maps: time per keyframe on real 752x480 EuRoC pairs, and update time vs map size on
 a long path through the real keyframes repeated, next to a plain 3D voxel grid and OctoMap.
 
-    PYTHONPATH=src python bench/obstacles/run.py [--pairs 10] [--repeats 3] [--path 2000] [--octomap 600]
-        [--json bench/obstacles/results.json]
+    PYTHONPATH=src python bench/suites/obstacles.py [--pairs 10] [--repeats 3] [--path 2000] [--octomap 600]
+        [--json bench/results/obstacles.json]
 
 Thread count: 2 (OpenCV, small_gicp, BLAS). The machine's load average is recorded with the numbers:
 on a shared machine they are upper bounds.
@@ -143,7 +143,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--path", type=int, default=2000)
     ap.add_argument("--octomap", type=int, default=600, help="keyframes OctoMap integrates (it is the slow one)")
-    ap.add_argument("--json", default=str(Path(__file__).with_name("results.json")))
+    ap.add_argument("--json", default=str(Path(__file__).resolve().parents[1] / "results" / "obstacles.json"))
     args = ap.parse_args()
     cv2.setNumThreads(2)
     calib, pairs, poses = euroc_keyframes(args.pairs)

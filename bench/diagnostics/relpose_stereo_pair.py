@@ -3,7 +3,7 @@ the rectified stereo pair 12 L->R: a yaw theta between the rectified cameras sho
 (the horizontal part is absorbed by the depths), so a least-squares fit of dy over the sub-pixel matches says
 what rotation the pixels themselves support.
 
-    PYTHONPATH=src python bench/relpose_stereo_pair.py [--data ../shared/data]
+    PYTHONPATH=src python bench/diagnostics/relpose_stereo_pair.py [--data ../shared/data]
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def yaw_signature(left: np.ndarray, right: np.ndarray, K: np.ndarray, refine: bo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "../shared/data"))
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[3] / "shared" / "data"))
     d = Path(ap.parse_args().data) / "kitti_odometry_06_frames_pyslam"
     calib = load_calibration(d / "KITTI04-12.yaml")
     gt = read_trajectory(d / "06.txt", "kitti")

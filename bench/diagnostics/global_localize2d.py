@@ -1,8 +1,8 @@
 """Bench: global localisation (no initial pose) of ACES scans 2000+ in the one-pass prior map written by
-bench/localize_aces.py (run that first): the exhaustive search against branch and bound.
+bench/suites/localize_aces.py (run that first): the exhaustive search against branch and bound.
 
 Run from the repository root:
-  PYTHONPATH=src python bench/global_localize2d.py [--map /tmp/mapfuse_bench_localize/prior.ply] [--repeats 3]
+  PYTHONPATH=src python bench/diagnostics/global_localize2d.py [--map /tmp/mapfuse_bench_localize/prior.ply] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
 
 

@@ -1,8 +1,8 @@
 """Registration engine v2 against its peers, ratios in one run (issue 10's speed goals).
 
-    python bench/engine.py [--repeats 7] [--threads 2] [--json bench/engine.json]
-    python bench/engine.py --threads 1     # less sensitive to a busy machine; adds CPU-time medians
-    python bench/engine.py --grid-phases 16 [--seed 0]   # accuracy over voxel-grid phases, no timing
+    python bench/suites/engine.py [--repeats 7] [--threads 2] [--json bench/engine.json]
+    python bench/suites/engine.py --threads 1     # less sensitive to a busy machine; adds CPU-time medians
+    python bench/suites/engine.py --grid-phases 16 [--seed 0]   # accuracy over voxel-grid phases, no timing
 
 Fine registration from 5 deg + 3 voxels off the reference on the real pairs: every mapfuse method vs
 small_gicp GICP (the GICP/FGICP goal: <= 1.0x) and Open3D's symmetric ICP (plane-to-plane: <= 1.0x),
@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import THREADS, interleaved, pin_threads  # noqa: E402
 
 
@@ -48,7 +48,7 @@ import peers  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import FineConfig, PreparedCloud, register  # noqa: E402
 from mapfuse.registration.fine import neighbours_for  # noqa: E402
-from run import DATA, pairs  # noqa: E402
+from suites.registration import DATA, pairs  # noqa: E402
 
 # the LiDAR pair's two references are both registration results (small_gicp's, which `pairs` uses, and
 # fast_gicp's), 0.23 deg / 19 mm apart: errors against both say how much an accuracy gap means

@@ -1,7 +1,7 @@
 """Bench: peak memory of `mapfuse map` against the log length (issue 11: bounded by the local map).
 
 Run from the repository root:
-  PYTHONPATH=src python bench/mapping_memory.py [--log intel] [--scans 1000 4000 13631] [--loops]
+  PYTHONPATH=src python bench/suites/mapping_memory.py [--log intel] [--scans 1000 4000 13631] [--loops]
 Each length runs in its own process (`mapfuse map LOG --max-scans N`), so each peak RSS is that run's
 alone; prints one line per length with the local map's peak size and the keyframe store.
 """
@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
 
 

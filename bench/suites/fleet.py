@@ -1,14 +1,14 @@
 """Fleet benchmarks (issue 16): batch speed-up of 2 workers over 1, per-task scheduler overhead, a 100-job
 synthetic fleet's peak memory per worker, and the largest tiled cloud filtered.
 
-    python bench/fleet.py speedup  [--jobs 8] [--warm] [--moving-points 6000] [--native-threads 2]
+    python bench/suites/fleet.py speedup  [--jobs 8] [--warm] [--moving-points 6000] [--native-threads 2]
                                                           # same jobs on 1 worker, then on 2
-    python bench/fleet.py overhead [--tasks 400]          # empty tasks and one small job: Dask vs in-process
-    python bench/fleet.py fleet    [--jobs 100]           # 100 jobs (the real tiles reused), peak RSS per worker
-    python bench/fleet.py tiled    [--copies 200]         # the real tile repeated on a grid, filtered per tile
+    python bench/suites/fleet.py overhead [--tasks 400]          # empty tasks and one small job: Dask vs in-process
+    python bench/suites/fleet.py fleet    [--jobs 100]           # 100 jobs (the real tiles reused), peak RSS per worker
+    python bench/suites/fleet.py tiled    [--copies 200]         # the real tile repeated on a grid, filtered per tile
         [--from-index --file-side 5] [--spill]              # ... read from LAS files; tiles through files
 
-Every run prints one JSON line (also appended to bench/fleet_results.jsonl) with the load average at the
+Every run prints one JSON line (also appended to bench/results/fleet_results.jsonl) with the load average at the
 start and the end: times taken on a shared machine are inflated by whatever else runs.
 """
 
@@ -24,9 +24,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests"))  # the real-data job builders the tests use
+sys.path.insert(0, str(HERE.parents[1] / "tests"))  # the real-data job builders the tests use
 
-DATA = Path(os.environ.get("MAPFUSE_DATA", HERE.parents[1] / "shared" / "data"))
+DATA = Path(os.environ.get("MAPFUSE_DATA", HERE.parents[2] / "shared" / "data"))
 GEOREF = {"with_scale": False}
 
 
@@ -223,7 +223,7 @@ def main() -> None:
     line = {"case": args.case, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "cpus": os.cpu_count(),
             "loadavg_start": l0, "loadavg_end": load(), "total_s": round(time.perf_counter() - t0, 1), **result}
     print(json.dumps(line))
-    with open(HERE / "fleet_results.jsonl", "a") as fh:
+    with open(HERE.parent / "results" / "fleet_results.jsonl", "a") as fh:
         fh.write(json.dumps(line) + "\n")
 
 

@@ -1,7 +1,7 @@
 """Low-overlap pairs without sensor positions (issue 10, item 6): how often the global stage finds the
 pose, how often it trusts it, and whether it ever trusts a wrong one.
 
-    python bench/low_overlap.py [--poses 5] [--scale] [--clique greedy|full] [--only bunny|lidar|scanners]
+    python bench/suites/low_overlap.py [--poses 5] [--scale] [--clique greedy|full] [--only bunny|lidar|scanners]
                                 [--distances 20 21 22] [--kiss]
 
 Pairs from the real data: bun090 -> bun000 and bun270 -> bun000 (side scans 90 deg apart), crops of the
@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads()
@@ -36,7 +36,7 @@ from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register, register_global  # noqa: E402
 from mapfuse.simulate import random_similarity  # noqa: E402
 import peers  # noqa: E402
-from run import DATA, bunny_pose  # noqa: E402
+from suites.registration import DATA, bunny_pose  # noqa: E402
 
 
 def lidar_crop(overlap_lo=0.15, overlap_hi=0.30):

@@ -1,4 +1,4 @@
-"""Render bench/results.json as the tables of BENCHMARKS.md:  python bench/report.py bench/results.json"""
+"""Render bench/results/results.json as the tables of BENCHMARKS.md:  python bench/suites/report.py bench/results/results.json"""
 
 from __future__ import annotations
 
@@ -90,4 +90,4 @@ def main(path: str) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1] if len(sys.argv) > 1 else "bench/results.json"))
+    sys.exit(main(sys.argv[1] if len(sys.argv) > 1 else "bench/results/results.json"))

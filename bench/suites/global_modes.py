@@ -1,7 +1,7 @@
 """Global registration time per mode (issue 10's global speed goals), printed with the load.
 
-    PYTHONPATH=src python bench/global_modes.py [--repeats 3]      # this version
-    PYTHONPATH=/path/to/other/src python bench/global_modes.py    # the same for another checkout
+    PYTHONPATH=src python bench/suites/global_modes.py [--repeats 3]      # this version
+    PYTHONPATH=/path/to/other/src python bench/suites/global_modes.py    # the same for another checkout
     ... --rigid [--no-peer]     # only the rigid pairs without viewpoints (the KISS-Matcher comparison)
 
 top2 -> bun000 with both scanner positions (rigid, then unknown scale), bun045 -> bun000 and the LiDAR pair
@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads()
@@ -30,7 +30,7 @@ from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
 from mapfuse.simulate import random_similarity  # noqa: E402
-from run import DATA  # noqa: E402
+from suites.registration import DATA  # noqa: E402
 
 SCANNER = (0.0, 0.0, 1.0)
 

@@ -1,8 +1,8 @@
 """Unknown scale without sensor positions: the scale climb against every hypothesis, pose by pose.
 
-    PYTHONPATH=src python bench/global_scale_search.py [--poses 20] [--pairs "bunny bun090->bun000,lidar"]
+    PYTHONPATH=src python bench/diagnostics/global_scale_search.py [--poses 20] [--pairs "bunny bun090->bun000,lidar"]
 
-bench/run.py's pairs and poses (scales in [0.05, 20]) plus two side pairs 90 deg apart (bun090 / bun270 ->
+bench/suites/registration.py's pairs and poses (scales in [0.05, 20]) plus two side pairs 90 deg apart (bun090 / bun270 ->
 bun000, low overlap), each pose solved with ``scale_search="all"`` (hypotheses nearest the prior first, stopping
 at a decisive one) and ``"climb"`` in turn. Printed per pair and search: right (< 5 deg, < 5 % of the extent),
 trusted, trusted and wrong, hypotheses evaluated (mean) and the median wall time of one call.
@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads()
@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from run import DATA, bunny_pose, draw_scaled_pose, pairs  # noqa: E402
+from suites.registration import DATA, bunny_pose, draw_scaled_pose, pairs  # noqa: E402
 
 
 def all_pairs() -> dict:
@@ -46,7 +46,7 @@ def main() -> int:
     args = ap.parse_args()
     wanted = [p for p in args.pairs.split(",") if p]
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, {args.poses} poses")
-    rng = np.random.default_rng(2026)  # bench/run.py's generator, drawn for every pair in its order
+    rng = np.random.default_rng(2026)  # bench/suites/registration.py's generator, drawn for every pair in its order
     for name, (src, tgt, T_gt, _, _) in all_pairs().items():
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         draws = [draw_scaled_pose(rng, extent) for _ in range(args.poses)]

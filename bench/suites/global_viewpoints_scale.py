@@ -1,9 +1,9 @@
 """Global registration with the scanners' positions and an unknown scale: success over random poses.
 
-    PYTHONPATH=src python bench/global_viewpoints_scale.py [--poses 20] [--pairs "bunny top2->bun000,lidar"]
-    PYTHONPATH=/path/to/other/src python bench/global_viewpoints_scale.py ...   # the same for another checkout
+    PYTHONPATH=src python bench/suites/global_viewpoints_scale.py [--poses 20] [--pairs "bunny top2->bun000,lidar"]
+    PYTHONPATH=/path/to/other/src python bench/suites/global_viewpoints_scale.py ...   # the same for another checkout
 
-The poses and scales are those of bench/run.py's global case (same generator, same draws per pair), so the
+The poses and scales are those of bench/suites/registration.py's global case (same generator, same draws per pair), so the
 rows match its "mapfuse (unknown scale, viewpoints)" rows; success as there (rotation < 5 deg, translation
 < 5 % of the target's extent). Also printed: trusted, trusted and wrong, the largest scale error of a
 trusted answer (issue 10 item 7: within 1 %), and the median wall and process CPU time of one call.
@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads()
@@ -28,13 +28,13 @@ import numpy as np  # noqa: E402
 
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from run import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
+from suites.registration import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--poses", type=int, default=20)
-    ap.add_argument("--pairs", default=",".join(VIEWPOINTS), help="comma-separated names of bench/run.py's pairs")
+    ap.add_argument("--pairs", default=",".join(VIEWPOINTS), help="comma-separated names of bench/suites/registration.py's pairs")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a GlobalConfig override for ablations, e.g. --set verify_full_hypotheses=9")
     ap.add_argument("--verbose", action="store_true", help="one line per pose that is not a success")
@@ -53,7 +53,7 @@ def main() -> int:
             return _first(checks, evidence, cfg)
         global_.first_failure = recording
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores, {args.poses} poses")
-    rng = np.random.default_rng(2026)  # bench/run.py's generator: drawn for every pair in its order
+    rng = np.random.default_rng(2026)  # bench/suites/registration.py's generator: drawn for every pair in its order
     for name, (src, tgt, T_gt, _, _) in pairs().items():
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         draws = []

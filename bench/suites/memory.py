@@ -1,6 +1,6 @@
 """Peak memory per million points (or poses) of each reader and command, each in its own process.
 
-    PYTHONPATH=src python bench/memory.py [--points 1000000] [--json bench/memory.json]
+    PYTHONPATH=src python bench/suites/memory.py [--points 1000000] [--json bench/memory.json]
 
 Inputs are written once from real data (the LiDAR scan of lidar_pair_koide_gicp tiled with offsets to the
 requested size; the KITTI 00 ground truth resampled to 1,000,000 poses for eval --spline). Peak = the child
@@ -10,7 +10,7 @@ process that only imports mapfuse.
 Commands whose input is not a cloud are normalised by what they consume instead (per image pair, per 1,000
 laser scans, per 51 frames, per 30 keyframes): ``unit`` in each row says which. georef's reference is the
 demo's 35k-point street map repeated with 1 cm jitter to the requested size (a size test: its accuracy is
-measured in bench/run.py); stereo, vo, map and obstacles read the real images and logs of ../shared/data.
+measured in bench/suites/registration.py); stereo, vo, map and obstacles read the real images and logs of ../shared/data.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data"
 
 

@@ -1,7 +1,7 @@
 """Bench: map the whole ACES log (and the other Radish logs) with `mapfuse map`; relation metric and timings.
 
 Run from the repository root:
-  PYTHONPATH=src python bench/mapping_aces.py [--logs aces intel fr079 mit-csail] [--out /tmp/mapfuse_bench_mapping]
+  PYTHONPATH=src python bench/suites/mapping_aces.py [--logs aces intel fr079 mit-csail] [--out /tmp/mapfuse_bench_mapping]
 Prints one line per log and writes OUT/<log>/ (the full results folder) and OUT/summary.json.
 Timings depend on machine load: the script records `os.getloadavg()` next to them.
 """
@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
 
 

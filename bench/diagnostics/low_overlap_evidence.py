@@ -2,10 +2,10 @@
 min_low_overlap_consensus, min_low_overlap_constraint): one JSON line per answer, right or wrong, with what the
 trust checks read.
 
-    PYTHONPATH=src python bench/low_overlap_evidence.py [--poses 3] [--distances 16 18 20 21 22 24 26]
+    PYTHONPATH=src python bench/diagnostics/low_overlap_evidence.py [--poses 3] [--distances 16 18 20 21 22 24 26]
                                                         [--only disc] [--scale] [--set clique_search=full]
 
-Cases: scanner crops of the LiDAR pair (bench/low_overlap.py, 12 m reach, three lines), its half-space crops
+Cases: scanner crops of the LiDAR pair (bench/suites/low_overlap.py, 12 m reach, three lines), its half-space crops
 ("slab"), top2 / bun090 / bun270 / bun180 / top3 -> bun000, and indoor Kinect frame pairs 1->3, 1->5, 2->5 of
 rgbd_5frames_slambook2, whole and cropped (left / right 45 % of the image). Right: < 2 deg (bunny 3 deg) and < 2 voxels
 (and < 2 % scale); the RGB-D pairs: < 5 deg and < 0.5 m (their reference's scatter). ``rmse_v``: inlier RMSE / target voxel; ``con``: verify.overlap_constraint of the answer
@@ -19,7 +19,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads()
@@ -27,13 +27,13 @@ pin_threads()
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
 
-import low_overlap as lo  # noqa: E402
+from suites import low_overlap as lo  # noqa: E402
 import mapfuse.registration.global_ as global_  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
 from mapfuse.simulate import random_similarity  # noqa: E402
-from run import DATA, bunny_pose  # noqa: E402
+from suites.registration import DATA, bunny_pose  # noqa: E402
 
 _constraint = global_.overlap_constraint
 _last: dict[str, float] = {}

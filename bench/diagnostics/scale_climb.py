@@ -1,12 +1,12 @@
 """The evidence behind the scale climb (global_._climb): unknown scale, both scanner positions.
 
-    PYTHONPATH=src python bench/scale_climb.py scores [--poses 20] [--pairs "bunny top2->bun000"]
-    PYTHONPATH=src python bench/scale_climb.py starts [--poses 8] [--pairs "bunny top2->bun000,lidar"] [--starts=-1,0,2,6,8]
+    PYTHONPATH=src python bench/diagnostics/scale_climb.py scores [--poses 20] [--pairs "bunny top2->bun000"]
+    PYTHONPATH=src python bench/diagnostics/scale_climb.py starts [--poses 8] [--pairs "bunny top2->bun000,lidar"] [--starts=-1,0,2,6,8]
 
 ``scores``: every scale hypothesis evaluated (``scale_search="all"``), per pose the best candidate's
 min(fitness, coverage) of each hypothesis in log-scale order, and which hypothesis the answer came from.
 ``starts``: the climb started at a forced hypothesis index instead of the prior's (-1: the prior's), the
-right / trusted / trusted-wrong counts and how many hypotheses it evaluated. The poses are bench/run.py's.
+right / trusted / trusted-wrong counts and how many hypotheses it evaluated. The poses are bench/suites/registration.py's.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import pin_threads  # noqa: E402
 
 pin_threads()
@@ -25,12 +25,12 @@ import numpy as np  # noqa: E402
 import mapfuse.registration.global_ as G  # noqa: E402
 from mapfuse import transforms as tf  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from run import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
+from suites.registration import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
 
 
 def poses(wanted: list[str], n: int):
-    """(name, src, tgt, T_gt, extent, draws) of bench/run.py's pairs in ``wanted``, with its draws."""
-    rng = np.random.default_rng(2026)  # bench/run.py's generator: drawn for every pair in its order
+    """(name, src, tgt, T_gt, extent, draws) of bench/suites/registration.py's pairs in ``wanted``, with its draws."""
+    rng = np.random.default_rng(2026)  # bench/suites/registration.py's generator: drawn for every pair in its order
     for name, (src, tgt, T_gt, _, _) in pairs().items():
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         draws = [draw_scaled_pose(rng, extent) for _ in range(n)]

@@ -1,7 +1,7 @@
 """Bench: track ACES scans 2000-2999 in the map of scans 1800-2999 (`mapfuse localize`), as the test does.
 
 Run from the repository root:
-  PYTHONPATH=src python bench/localize_aces.py [--out /tmp/mapfuse_bench_localize]
+  PYTHONPATH=src python bench/suites/localize_aces.py [--out /tmp/mapfuse_bench_localize]
 Prints the relation error of the localised track, the odometry's on the same relations, failures, inliers
 and the distance to the mapping's own poses.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
 
 

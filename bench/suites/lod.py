@@ -1,8 +1,8 @@
 """Level-of-detail benchmarks: octree build throughput and peak memory, viewer traversal per zoom level.
 
-    python bench/lod.py build --points 10000000 --input npy [--format potree copc] [--json FILE]
-    python bench/lod.py build --points 100000000 --input npy          # the out-of-core demonstration
-    python bench/lod.py viewer --points 10000000 [--json FILE]        # figure 10's three zoom levels
+    python bench/suites/lod.py build --points 10000000 --input npy [--format potree copc] [--json FILE]
+    python bench/suites/lod.py build --points 100000000 --input npy          # the out-of-core demonstration
+    python bench/suites/lod.py viewer --points 10000000 [--json FILE]        # figure 10's three zoom levels
 
 Input maps are the real building of lidar_urban_las_pdal/sample_c.las repeated with jitter (as the
 issue allows for size tests), written to a temporary file first (npy or las), so the build streams it
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "src"))
 DATA = Path(os.environ.get("MAPFUSE_DATA", ROOT.parent / "shared" / "data"))
 GEN_CHUNK = 5_000_000
