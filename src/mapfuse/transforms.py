@@ -51,7 +51,7 @@ def axis_rotations(ax: float, ay: float, az: float) -> tuple[np.ndarray, ...]:
 
 
 def euler_zyx_to_matrix(ax: float, ay: float, az: float) -> np.ndarray:
-    """R = Rz(az) @ Ry(ay) @ Rx(ax) (the digital-twin paper's Eq. 8)."""
+    """R = Rz(az) @ Ry(ay) @ Rx(ax) (the digital-twin study's Eq. 8, docs/references.md)."""
     Rx, Ry, Rz = axis_rotations(ax, ay, az)[:3]
     return Rz @ Ry @ Rx
 
@@ -165,7 +165,7 @@ def is_valid_transform(T: np.ndarray, tol: float = 1e-6) -> bool:
 
 
 def rotation_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
-    """Angle of R_est R_true^-1 in degrees: acos((trace - 1) / 2) (digital-twin paper, Table I)."""
+    """Angle of R_est R_true^-1 in degrees: acos((trace - 1) / 2) (digital-twin study, Table I)."""
     c = (np.trace(np.asarray(R_est) @ np.asarray(R_true).T) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 

@@ -1,5 +1,6 @@
-"""Trajectory metrics: ATE (translation and rotation), RPE, registration errors, the thesis's accuracy /
-trueness / repeatability over repeated runs, and the windowed distance to a ground-truth spline."""
+"""Trajectory metrics: ATE (translation and rotation), RPE, registration errors, the panoramic-camera
+thesis's accuracy / trueness / repeatability over repeated runs, and the windowed distance to a ground-truth
+spline."""
 
 from __future__ import annotations
 

@@ -57,9 +57,10 @@ def _ema_pass(img: np.ndarray, alpha: float, delta: float, reverse: bool) -> np.
 
 
 def spatial_edge_preserving(depth: np.ndarray, alpha: float = 0.5, delta: float = 20.0, iterations: int = 1) -> np.ndarray:
-    """The 4-pass edge-preserving exponential moving average of the thesis (as in RealSense's spatial filter):
-    left-to-right, right-to-left, top-to-bottom, bottom-to-top, the four results averaged per pixel.
-    ``delta`` is in the depth image's units (the thesis uses 20 with millimetre depth)."""
+    """The 4-pass edge-preserving exponential moving average of the panoramic-camera thesis (as in
+    RealSense's spatial filter): left-to-right, right-to-left, top-to-bottom, bottom-to-top, the four results
+    averaged per pixel.
+    ``delta`` is in the depth image's units (that thesis uses 20 with millimetre depth)."""
     d = _check_depth(depth)
     if not 0 < alpha <= 1:
         raise InputError(f"alpha must be in (0, 1], got {alpha}")

@@ -14,7 +14,7 @@ _AXES = {"x": 0, "y": 1, "z": 2}
 def voxel_grid(cloud: PointCloud, size: float, origin: np.ndarray | None = None) -> PointCloud:
     """One point per occupied voxel: the mean of its points, normals (renormalised) and colours.
 
-    The grid starts at min(P) - size / 2, as in the thesis's Algorithm 1, or at ``origin`` when given
+    The grid starts at min(P) - size / 2, as in the panoramic-camera thesis's Algorithm 1, or at ``origin`` when given
     (a tile of a larger cloud uses the whole cloud's corner); coordinates are taken relative to that
     corner, so projected coordinates keep their precision.
     """

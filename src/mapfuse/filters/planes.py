@@ -34,9 +34,9 @@ def discontinuity_map(points: np.ndarray, normals: np.ndarray, neighbors: np.nda
     |n_a . (p_b - p_a)| <= delta * z_a^2 (depth-dependent precision of a stereo sensor). Eq. 2.5 writes
     |p_a . n_a - p_b . n_b|, which equals it when the normals agree but grows with the distance from the
     origin when they differ slightly; the text asks for the perpendicular component, so that is used.
-    Angle criterion: n_a . n_b >= cos(angle) (the thesis writes <=, which would reject flat surfaces; the
-    text makes clear the normals must agree). ``depth_axis=None`` makes ``delta`` an absolute distance
-    (airborne or surveyed clouds, whose precision does not grow with depth); ``oriented=False`` compares
+    Angle criterion: n_a . n_b >= cos(angle) (the panoramic-camera thesis writes <=, which would reject flat
+    surfaces; the text makes clear the normals must agree). ``depth_axis=None`` makes ``delta`` an absolute
+    distance (airborne or surveyed clouds, whose precision does not grow with depth); ``oriented=False`` compares
     normals up to sign, for clouds with no known sensor position to orient them toward.
     """
     perp = np.abs(np.einsum("nj,nkj->nk", normals, points[neighbors] - points[:, None, :]))

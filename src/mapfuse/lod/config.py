@@ -18,7 +18,8 @@ class LodConfig:
     """A branch of the one config tree (``lod:``): types and ranges checked when it is made, one line
     naming a bad key."""
 
-    node_budget: Int = Field(20_000, ge=1)  # a node with more points than this is split (the paper's point budget)
+    # a node with more points than this is split (the digital-twin study's point budget)
+    node_budget: Int = Field(20_000, ge=1)
     voxel_grid_bits: Int = Field(7, ge=1, le=10)  # inner nodes are voxel averages on a 2^7 = 128 grid over the node's cube
     gapfill_grid_bits: Int = Field(5, ge=1, le=10)  # the coarse gap-fill list: a 2^5 = 32 grid over the node's cube
     chunk_points: Int = Field(3_000_000, ge=1)  # out-of-core: the most points one in-memory partition should hold

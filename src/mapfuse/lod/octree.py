@@ -1,4 +1,4 @@
-"""Out-of-core octree build after the digital-twin paper (section III-D) and Schuetz et al. 2023.
+"""Out-of-core octree build after the digital-twin study (section III-D; docs/references.md) and Schuetz et al. 2023.
 
 Leaves hold the input points; a node is split when it passes the point budget; every inner node holds
 the voxel averages (on a 128^3 grid over its cube) of all input points below it, computed bottom-up

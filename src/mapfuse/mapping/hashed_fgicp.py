@@ -1,7 +1,7 @@
 """FGICP of a scan against a voxel-hashed local map: the correspondence search (the nearest map point
 among the 27 cells around the moved source point) and the FGICP accumulation in one compiled pass.
 
-The cost and its solver are mapfuse's FGICP (registration/factors.py, the digital-twin paper's Eq. 6-8):
+The cost and its solver are mapfuse's FGICP (registration/factors.py, the digital-twin study's Eq. 6-8):
 sum r^T (C_t + R C_s R^T)^-1 r with r = y - (R p + t) and plane covariances C = I - (1 - e) n n^T from
 k-NN normals, each step the minimum of the cost's quadratic model in x = [t, Euler zyx]; the covariance
 of the result is the inverse GICP information of a left perturbation about the source centroid, times

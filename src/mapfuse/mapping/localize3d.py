@@ -1,4 +1,4 @@
-"""Localisation of a 3D scan sequence on a fixed prior map (the thesis's localisation mode, in 3D).
+"""Localisation of a 3D scan sequence on a fixed prior map (the panoramic-camera thesis's localisation mode, in 3D).
 
 The prior map (e.g. the map.ply of `mapfuse map`) is prepared for registration once (PreparedCloud:
 tree and surface covariances) and never changes. The first pose comes from the coarse-to-fine

@@ -17,7 +17,7 @@ import numpy as np
 class ScanContextConfig:
     rings: int = 20
     sectors: int = 60  # 6 deg each
-    max_range: float = 80.0  # m, as the paper for outdoor LiDAR
+    max_range: float = 80.0  # m, as Kim and Kim's Scan Context paper for outdoor LiDAR
     min_points: int = 100
 
 

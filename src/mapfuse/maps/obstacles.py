@@ -91,7 +91,8 @@ class ObstacleMap:
         if len(cloud) > c.neighbors and c.min_neighbors > 0:
             index = NeighborIndex(cloud.points, _SEARCH_THREADS)
             _, d2 = index.knn(cloud.points, 2)
-            resolution = float(np.sqrt(d2[:, 1]).mean())  # the thesis's cloud resolution: mean NN distance
+            # the UAV obstacle-map thesis's cloud resolution: mean NN distance
+            resolution = float(np.sqrt(d2[:, 1]).mean())
             cloud = radius_outlier_removal(cloud, c.radius_factor * resolution, c.min_neighbors, index=index)
         t1 = time.perf_counter()
         times["filter_ms"] = 1e3 * (t1 - t0)

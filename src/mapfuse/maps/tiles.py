@@ -57,8 +57,8 @@ class TileGrid:
         return (key[0] - 0.5) * self.size / self.resolution, (key[1] - 0.5) * self.size / self.resolution
 
     def keys_of_bbox(self, px_min: np.ndarray, px_max: np.ndarray, limit: int | None = None) -> list[tuple[int, int]] | None:
-        """Every tile a pixel bounding rectangle touches (the thesis's corner tiles; all of them when the
-        rectangle is wider than a tile); None when there are more than ``limit``."""
+        """Every tile a pixel bounding rectangle touches (the UAV obstacle-map thesis's corner tiles;
+        all of them when the rectangle is wider than a tile); None when there are more than ``limit``."""
         (i0, j0), (i1, j1) = self.key_of_pixels(np.vstack([px_min, px_max]))
         if limit is not None and (int(i1) - int(i0) + 1) * (int(j1) - int(j0) + 1) > limit:
             return None

@@ -1,4 +1,4 @@
-"""Colour a LiDAR cloud from cameras (digital-twin paper, Eq. 1: RGB_n(X) = I_n(K_n P_n X)), with
+"""Colour a LiDAR cloud from cameras (digital-twin study, Eq. 1: RGB_n(X) = I_n(K_n P_n X)), with
 occlusion handling: in each camera only the nearest point per pixel takes that pixel's colour."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Rigid multi-camera rigs (digital-twin paper, Eqs. 2-3): one frame for all cameras' clouds, and a
+"""Rigid multi-camera rigs (digital-twin study, Eqs. 2-3; docs/references.md): one frame for all cameras' clouds, and a
 trajectory estimated for one camera carried to the others through the fixed extrinsics."""
 
 from __future__ import annotations

@@ -31,7 +31,8 @@ class RecoveryConfig:
     max_depth_m: float = 10.0
     stripe_m: tuple[float, float] | None = None  # keep camera heights (y, down) in this band: drops floor/ceiling
     voxel_m: float = 0.15  # ICP voxel
-    cluster_tolerance_m: float = 0.3  # Euclidean clusters (the paper's segmentation) on the voxelised cloud
+    # Euclidean clusters (the corner-recovery study's segmentation) on the voxelised cloud
+    cluster_tolerance_m: float = 0.3
     min_cluster_points: int = 20  # smaller clusters (SGBM speckles, streaks at depth edges) are dropped
     max_correspondence_m: float = 0.3
     yaw_starts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -40.0, 40.0, -60.0, 60.0)  # ICP starts around the prior
