@@ -141,3 +141,33 @@ def test_potree_core_loads_the_octree(browser, site_10m):
     np.testing.assert_allclose(got["min"], reader.meta["boundingBox"]["min"], atol=1e-6)
     ours = reader.points(reader.nodes[0])["xyz"][:len(got["rootSample"])]
     np.testing.assert_allclose(np.array(got["rootSample"]), ours, atol=1e-3)  # float32 in the browser
+
+
+def test_viewer_draws_each_point_once_when_every_node_is_wanted(browser, data_dir, tmp_path):
+    """The real building (sample_c.las) with every node chosen: the inner nodes' voxel averages give way to the
+    children drawn under them, so the page shows the file's points, not parents and children at once."""
+    from mapfuse.lod.config import LodConfig
+    from mapfuse.lod.output import write_lod
+    from mapfuse.lod.source import LasSource
+    from mapfuse.viewer import export_viewer
+    from mapfuse.viewer.server import make_server
+
+    base = np.concatenate(list(LasSource(data_dir / "lidar_urban_las_pdal/sample_c.las", 10 ** 6).chunks()))
+    result = write_lod(base, tmp_path / "lod", ("potree",), LodConfig(node_budget=2_000))
+    assert result.nodes > 3  # inner nodes exist, or the case shows nothing
+    export_viewer(tmp_path / "site", tmp_path / "lod", {}, "sample_c", 10 ** 6)
+    server = make_server(tmp_path / "site", port=0)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        page = browser.new_page(viewport={"width": WIDTH, "height": HEIGHT})
+        page.goto(f"http://127.0.0.1:{server.server_address[1]}/")
+        page.wait_for_function("window.mapfuse && window.mapfuse.stats.frames > 1", timeout=60_000)
+        page.fill("#sse", "0.01")  # every node in view is wanted
+        stats = settle(page)
+        assert stats["error"] is None
+        assert stats["wanted"] == result.nodes and stats["chosenPoints"] > len(base)  # parents and children loaded
+        assert stats["points"] == len(base)  # ... each point drawn once
+        page.close()
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -1,6 +1,9 @@
 // mapfuse viewer: streams a Potree 2.0 octree (metadata.json, hierarchy.bin, octree.bin), picks nodes by
 // screen-space error under a point budget, draws them with three.js, and fills gaps between the points of
 // frontier nodes with mapfuse's coarse gap-fill cells (gapfill.bin, described in mapfuse-lod.json).
+// mapfuse's inner nodes hold voxel averages of everything below them (replacement, not Potree's additive
+// subsets), so a node draws only the octants whose child is not drawn: the points on screen never exceed the
+// map's own.
 import * as THREE from './three.module.min.js';
 
 const $ = (id) => document.getElementById(id);
@@ -72,7 +75,10 @@ function attributeLayout(meta) {
   return layout;
 }
 
-function decode(buffer, count, layout, meta, cubeMin) {
+// octant of a position about a node's centre, numbered as the hierarchy numbers children (x: 4, y: 2, z: 1)
+const octant = (x, y, z, c) => (x >= c.x ? 4 : 0) + (y >= c.y ? 2 : 0) + (z >= c.z ? 1 : 0);
+
+function decode(buffer, count, layout, meta, cubeMin, center) {
   const view = new DataView(buffer);
   const bpp = layout.bytesPerPoint;
   const pos = new Float32Array(3 * count);
@@ -85,6 +91,7 @@ function decode(buffer, count, layout, meta, cubeMin) {
   const C = layout.rgb ? layout.rgb.offset : -1;
   const L = layout['point source id'] ? layout['point source id'].offset : -1;
   const K = layout.classification ? layout.classification.offset : -1;
+  const perOctant = new Array(8).fill(0);
   for (let i = 0; i < count; i++) {
     const b = i * bpp;
     pos[3 * i] = view.getInt32(b + P, true) * sx + ox;
@@ -97,24 +104,31 @@ function decode(buffer, count, layout, meta, cubeMin) {
     }
     if (L >= 0) label[i] = view.getUint16(b + L, true);
     if (K >= 0) cls[i] = view.getUint8(b + K);
+    perOctant[octant(pos[3 * i], pos[3 * i + 1], pos[3 * i + 2], center)]++;
   }
   const g = new THREE.BufferGeometry();
   g.setAttribute('position', new THREE.BufferAttribute(pos, 3));
   g.setAttribute('rgb', new THREE.BufferAttribute(rgb, 3, true));
   g.setAttribute('label', new THREE.BufferAttribute(label, 1));
   g.setAttribute('cls', new THREE.BufferAttribute(cls, 1));
+  g.userData.perOctant = perOctant;
   return g;
 }
 
 const VERTEX = `
 attribute vec3 rgb; attribute float label; attribute float cls;
-uniform int uMode; uniform float uZMin, uZMax, uSpacing, uProj, uDepthBias, uMaxPx;
+uniform int uMode; uniform float uZMin, uZMax, uSpacing, uProj, uDepthBias, uMaxPx, uHide;
+uniform vec3 uCenter;
 varying vec3 vColor;
 vec3 ramp(float t) {  // blue - cyan - green - yellow - red
   return clamp(vec3(1.5 - abs(4.0 * t - 3.0), 1.5 - abs(4.0 * t - 2.0), 1.5 - abs(4.0 * t - 1.0)), 0.0, 1.0);
 }
 vec3 category(float k) { return 0.3 + 0.7 * fract(sin(vec3(k * 12.9898, k * 78.233, k * 37.719)) * 43758.5453); }
 void main() {
+  // an octant whose child is drawn (bit set in uHide) is left to the child: moved outside the clip volume
+  float oct = (position.x >= uCenter.x ? 4.0 : 0.0) + (position.y >= uCenter.y ? 2.0 : 0.0)
+            + (position.z >= uCenter.z ? 1.0 : 0.0);
+  if (mod(floor(uHide / exp2(oct)), 2.0) >= 1.0) { gl_Position = vec4(2.0, 2.0, 2.0, 1.0); gl_PointSize = 0.0; vColor = vec3(0.0); return; }
   vec4 mv = modelViewMatrix * vec4(position, 1.0);
   gl_Position = projectionMatrix * mv;
   gl_Position.z += uDepthBias * gl_Position.w;
@@ -193,8 +207,9 @@ async function main() {
     uProj: { value: 1 }, uMaxPx: { value: 6 },
   };
   $('budget').value = config.pointBudget || 2000000;
-  const material = (spacing, square) => new THREE.ShaderMaterial({
-    uniforms: { ...shared, uSpacing: { value: spacing }, uDepthBias: { value: square ? 0.002 : 0.0 } },
+  const material = (spacing, square, center) => new THREE.ShaderMaterial({
+    uniforms: { ...shared, uSpacing: { value: spacing }, uDepthBias: { value: square ? 0.002 : 0.0 },
+                uHide: { value: 0 }, uCenter: { value: center } },
     vertexShader: VERTEX, fragmentShader: square ? FRAGMENT_SQUARE : FRAGMENT_ROUND,
   });
 
@@ -228,12 +243,14 @@ async function main() {
     const gap = gapIndex[node.name];
     if (gap) jobs.push(gapfile.read(gap[0], gap[1] * layout.bytesPerPoint));
     Promise.all(jobs).then(([buf, gbuf]) => {
-      node.points = new THREE.Points(decode(buf, node.numPoints, layout, meta, cubeMin), material(node.spacing, false));
+      node.points = new THREE.Points(decode(buf, node.numPoints, layout, meta, cubeMin, node.center),
+                                     material(node.spacing, false, node.center));
       node.points.frustumCulled = false;
       node.points.visible = false;
       pointGroup.add(node.points);
       if (gbuf) {
-        node.gap = new THREE.Points(decode(gbuf, gap[1], layout, meta, cubeMin), material(gap[2], true));
+        node.gap = new THREE.Points(decode(gbuf, gap[1], layout, meta, cubeMin, node.center),
+                                    material(gap[2], true, node.center));
         node.gap.frustumCulled = false;
         node.gap.visible = false;
         pointGroup.add(node.gap);
@@ -320,8 +337,14 @@ async function main() {
       if (n.points) n.points.visible = chosenNow;
       if (n.gap) n.gap.visible = false;
       if (chosenNow && n.points) {
-        drawnNodes++; drawnPoints += n.numPoints;
         n.lastSeen = frame;
+        let hide = 0;  // octants whose child is drawn this frame
+        for (const c of n.children) if (c.chosenFrame === frame && c.points) hide |= 1 << Number(c.name.slice(-1));
+        n.points.material.uniforms.uHide.value = hide;
+        if (n.gap) n.gap.material.uniforms.uHide.value = hide;
+        const own = n.points.geometry.userData.perOctant.reduce((sum, k, o) => sum + ((hide >> o) & 1 ? 0 : k), 0);
+        n.points.visible = own > 0;
+        if (own > 0) { drawnNodes++; drawnPoints += own; }
         // frontier node: a child in view was left out, fill the gaps with the coarse cells
         const open = n.children.some((c) => c.chosenFrame !== frame && frustum.intersectsBox(c.box));
         if (gapOn && n.gap && open) { n.gap.visible = true; gapNodes++; }
