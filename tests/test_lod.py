@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import json
 import os
 
 import numpy as np
@@ -373,3 +374,22 @@ def test_npy_file_streams_to_the_same_tree(tmp_path, bunny_records, bunny_tree):
     assert result.points == len(bunny_records) and result.partitions > 1
     ref = {(n.level, n.prefix): len(r) for n, r in bunny_tree[1]}
     assert {(n.level, n.prefix): len(r) for n, r in sink.nodes} == ref
+
+
+def test_the_inputs_crs_goes_into_potree_and_copc(tmp_path, data_dir):
+    """4_6_crop.las is in EPSG:2903: both LOD formats say so (Potree's 'projection', COPC's WKT VLR); a file
+    without a CRS leaves both empty."""
+    import laspy
+    from pyproj import CRS
+
+    from mapfuse.lod.output import write_lod
+
+    write_lod(data_dir / "lidar_urban_las_pdal/4_6_crop.las", tmp_path / "a", ("copc", "potree"), SMALL, name="m")
+    meta = json.loads((tmp_path / "a/metadata.json").read_text())
+    assert CRS.from_wkt(meta["projection"]).to_epsg() == 2903
+    with laspy.open(str(tmp_path / "a/m.copc.laz")) as fh:
+        assert fh.header.parse_crs().to_epsg() == 2903
+    with laspy.CopcReader.open(str(tmp_path / "a/m.copc.laz")) as reader:
+        assert len(reader.query()) > 0  # the copc info VLR is still where COPC readers look for it
+    write_lod(data_dir / "lidar_urban_las_pdal/sample_c.las", tmp_path / "b", ("potree",), SMALL)
+    assert json.loads((tmp_path / "b/metadata.json").read_text())["projection"] == ""

@@ -47,6 +47,8 @@ class CopcSink(Sink):
         header.generating_software = "mapfuse"
         header.vlrs.append(laspy.VLR("copc", 1, "copc info", bytes(_INFO_SIZE)))
         header.vlrs.append(laspy.vlrs.known.LasZipVlr(self.laz_vlr.record_data()))
+        if self.crs_wkt:  # the input's CRS as the WKT VLR LAS 1.4 asks for (after the copc info VLR)
+            header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(self.crs_wkt))
         header.are_points_compressed = True
         self.header = header
         self.fh = open(self.path, "wb")

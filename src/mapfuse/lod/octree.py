@@ -77,6 +77,8 @@ def node_ijk(level: int, prefix: int) -> np.ndarray:
 class Sink:
     """Receives finished nodes; ``close`` gets every node once the tree is complete."""
 
+    crs_wkt = ""  # the input's coordinate reference system (WKT), set before ``begin``; "" when it has none
+
     def begin(self, cube: Cube, bounds_lo: np.ndarray, bounds_hi: np.ndarray, spacing: float, count: int) -> None:
         pass
 
@@ -215,6 +217,7 @@ class OctreeBuilder:
         spacing = cube.size / 2 ** self.cfg.voxel_grid_bits
         self.progress("start", b.count)
         for s in self.sinks:
+            s.crs_wkt = source.crs_wkt
             s.begin(cube, b.lo, b.hi, spacing, b.count)
         tmp = Path(tempfile.mkdtemp(prefix="mapfuse-lod-", dir=self.workdir))
         try:

@@ -104,7 +104,7 @@ class PotreeSink(Sink):
                                "elementSize": esize, "type": typ, "min": lo, "max": hi})
         meta = {
             "version": "2.0", "name": self.name, "description": "written by mapfuse", "points": int(sum(n.count for n in nodes)),
-            "projection": "", "hierarchy": {"firstChunkSize": len(order) * _HIER.size, "stepSize": 4,
+            "projection": self.crs_wkt, "hierarchy": {"firstChunkSize": len(order) * _HIER.size, "stepSize": 4,
                                             "depth": int(max(n.level for n in nodes))},
             "offset": self.offset.tolist(), "scale": [self.scale] * 3, "spacing": self.spacing,
             "boundingBox": {"min": self.cube.origin.tolist(), "max": cube_hi.tolist()},

@@ -33,6 +33,8 @@ class RecordSource:
 
     name = "points"
 
+    crs_wkt = ""  # coordinate reference system of the coordinates (WKT); "" when the input has none
+
     def __init__(self, read_points: int) -> None:
         self.read_points = read_points
         self._bounds: Bounds | None = None
@@ -92,8 +94,10 @@ class LasSource(RecordSource):
         try:
             with laspy.open(str(path)) as fh:
                 dims = set(fh.header.point_format.dimension_names)
+                crs = fh.header.parse_crs()
         except Exception as exc:  # laspy raises many types for corrupt files
             raise FileFormatError(f"{path}: cannot read as LAS ({type(exc).__name__}: {exc})") from None
+        self.crs_wkt = crs.to_wkt() if crs is not None else ""
         self.has_rgb = {"red", "green", "blue"} <= dims
         self._rgb_peak = 0  # 8-bit colours stored in 16-bit fields are stretched; seen on the bounds pass
 
