@@ -322,6 +322,10 @@ def test_cli_stereo_writes_planner_outputs(tmp_path, data_dir, euroc, capsys):
             assert feat["properties"]["z_min"] == pytest.approx(poly.z_min)
     html = (out / "report.html").read_text()
     assert html.count("<img") == metrics["levels"]["count"]
+    assert "<td>Keyframes / mapped</td><td>2</td>" in html  # readable names, not only the JSON dump
+    for k in lib.level_numbers():  # a figure per level for people, beside the planner's mask
+        fig = cv2.imread(str(out / "levels" / f"level_{k:+d}" / "figure.png"), cv2.IMREAD_COLOR)
+        assert fig is not None and fig.shape[0] > 300 and len(np.unique(fig.reshape(-1, 3), axis=0)) > 10
     assert "keyframes" in capsys.readouterr().out
 
 

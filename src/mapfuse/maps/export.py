@@ -103,6 +103,7 @@ def write_outputs(omap: ObstacleMap, out_dir: str | Path, trajectory_xyz: np.nda
         g = omap.grid
         res_m = 1.0 / g.resolution
         level_files = {}
+        figures: dict[int, bytes] = {}
         for k in omap.level_numbers():
             lo, hi = omap.levels.level_range(k)
             note = f"mapfuse obstacle level {k}: altitude [{lo:g}, {hi:g}) m"
@@ -129,6 +130,12 @@ def write_outputs(omap: ObstacleMap, out_dir: str | Path, trajectory_xyz: np.nda
                 _imwrite(ldir / "level.png", np.where(north_up, 255, 0).astype(np.uint8))
                 (ldir / "level.yaml").write_text(map_server_yaml("level.png", res_m, origin, note))
                 _imwrite(ldir / "contours.png", contour_image(north_up))
+                from mapfuse.maps.report import level_figure
+
+                traj_xy = None if trajectory_xyz is None or not len(trajectory_xyz) else \
+                    omap.to_map(trajectory_xyz)[:, :2]
+                figures[k] = level_figure(omap, k, traj_xy)
+                (ldir / "figure.png").write_bytes(figures[k])  # for people: axes, legend, altitude band
                 entry["stitched"] = {"origin": list(origin), "size_px": [occ.shape[1], occ.shape[0]]}
             else:
                 entry["stitched"] = None  # too large: the tiles are the map
@@ -144,7 +151,7 @@ def write_outputs(omap: ObstacleMap, out_dir: str | Path, trajectory_xyz: np.nda
         (tmp / "config.yaml").write_text(yaml.safe_dump(omap.config.to_dict(), sort_keys=False))
         from mapfuse.maps.report import write_report
 
-        write_report(tmp / "report.html", omap, metrics, trajectory_xyz)
+        write_report(tmp / "report.html", omap, metrics, trajectory_xyz, figures)
     return metrics
 
 
