@@ -82,6 +82,14 @@ def test_defaults_are_the_models_dump_and_load_back(capsys):
     assert tree.mapping == MapConfig()
     # every value derived from the data is None in the defaults
     assert dumped["fine"]["voxel_size"] is None and dumped["global"]["voxel_size"] is None
+    # one way to every branch: `mapfuse defaults X` for each of them, the same as its part of the tree
+    from mapfuse.cli.defaults import SECTIONS
+    from mapfuse.config import BRANCHES
+
+    assert set(SECTIONS) == set(BRANCHES)
+    for section in SECTIONS:
+        assert main(["defaults", section]) == 0
+        assert yaml.safe_load(capsys.readouterr().out) == dumped[section]
 
 
 def test_pipeline_keeps_what_the_user_set_and_reports_what_it_derived(bunny_pair):

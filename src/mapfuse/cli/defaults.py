@@ -7,10 +7,14 @@ import argparse
 from mapfuse.cli.common import examples
 
 
+# the config tree's branches (mapfuse.config.BRANCHES; named here so that the parser imports no pydantic)
+SECTIONS = ("georef", "fine", "global", "vo", "mapping", "obstacles", "lod")
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("defaults", help="print the default config tree as YAML (every section, or one)",
                        epilog=examples("mapfuse defaults georef > georef.yaml", "mapfuse defaults all"))
-    p.add_argument("which", nargs="?", choices=("georef", "fine", "global", "vo", "obstacles", "lod", "all"), default="all",
+    p.add_argument("which", nargs="?", choices=SECTIONS + ("all",), default="all",
                    help="which config to print (default: all)")
     p.set_defaults(func=run)
 

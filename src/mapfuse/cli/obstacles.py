@@ -47,9 +47,8 @@ def add_parser(sub) -> None:
     p.add_argument("--corrected-poses", help="TUM poses after a loop closure: the map is rebuilt from the "
                    "keyframes within rebuild_radius of the newest one")
     p.add_argument("--full-rebuild", action="store_true", help="with --corrected-poses: rebuild from every keyframe")
-    cfg = p.add_argument_group("parameters (override the --config YAML; `mapfuse obstacles --dump-config`)")
+    cfg = p.add_argument_group("parameters (override the --config YAML; every setting: `mapfuse defaults obstacles`)")
     cfg.add_argument("--config", help="YAML with any ObstacleConfig keys")
-    cfg.add_argument("--dump-config", action="store_true", help="print the default config as YAML and exit")
     cfg.add_argument("--level-spacing", type=float, help="d: altitude between levels [m]")
     cfg.add_argument("--resolution", type=float, help="R: pixels per metre")
     cfg.add_argument("--tile-size", type=int, help="D: tile side in pixels")
@@ -171,15 +170,11 @@ def _input_files(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import yaml
 
     from mapfuse.maps import ObstacleMap
     from mapfuse.maps.export import prepare_output, write_outputs
 
     config = _config(args)
-    if args.dump_config:
-        print(yaml.safe_dump(config.to_dict(), sort_keys=False), end="")
-        return 0
     if not args.output:
         raise InputError("-o/--output is required")
     inputs = _input_files(args)
