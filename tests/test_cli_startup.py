@@ -61,3 +61,13 @@ def test_every_argument_of_every_command_has_a_description():
 
     walk(build_parser(), "mapfuse")
     assert not missing, missing
+
+
+def test_first_run_says_it_compiles(monkeypatch, capsys, tmp_path):
+    """Without numba's cache of this install the first command mostly compiles: one line says so."""
+    import mapfuse.cli.main as cli
+
+    for cached, said in ((False, True), (True, False)):
+        monkeypatch.setattr(cli, "kernels_cached", lambda: cached)
+        assert cli.main(["eval", str(tmp_path / "missing.tum"), str(tmp_path / "missing.tum")]) != 0
+        assert ("compiling mapfuse's numba kernels" in capsys.readouterr().err) == said

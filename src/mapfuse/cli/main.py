@@ -8,7 +8,7 @@ import sys
 from mapfuse import __version__
 from mapfuse.cli import (batch, defaults, demo, eval_, filter_, fuse, georef, index, localize, lod, map_, obstacles,
                          posegraph, register, relpose, stereo, tiled, view, vo)
-from mapfuse.cli.common import EXIT_CODES_HELP, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, CliParser, setup_logging
+from mapfuse.cli.common import EXIT_CODES_HELP, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, CliParser, setup_logging, status
 from mapfuse.errors import MapfuseError
 
 
@@ -39,6 +39,20 @@ def _leaf_parsers(sub: argparse._SubParsersAction):
             yield parser
 
 
+def kernels_cached() -> bool:
+    """Whether numba has cached compiled kernels of this install (index files beside the modules, or in
+    NUMBA_CACHE_DIR): without them the first command spends most of its time compiling, which is said."""
+    import os
+    from pathlib import Path
+
+    import mapfuse
+
+    roots = [Path(mapfuse.__file__).parent]
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        roots.append(Path(os.environ["NUMBA_CACHE_DIR"]))
+    return any(next(root.rglob("*.nbi"), None) is not None for root in roots if root.is_dir())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -49,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
+    if args.command != "defaults" and not kernels_cached():
+        status("first run: compiling mapfuse's numba kernels as they are needed (cached: later runs skip this)")
     try:
         return int(args.func(args) or 0)
     except MapfuseError as exc:
