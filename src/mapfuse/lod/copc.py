@@ -23,6 +23,7 @@ from mapfuse.lod.quantize import offset_for, quantize, scale_for
 
 _ENTRY = struct.Struct("<iiiiQii")  # 32 bytes
 _INFO_SIZE = 160
+BATCH_POINTS = 1_000_000  # nodes compressed together: enough chunks for every thread, ~36 MB held
 POINT_FORMAT = 7  # xyz, intensity, returns, flags (synthetic), class, source id, gps time, rgb
 
 
@@ -54,7 +55,11 @@ class CopcSink(Sink):
         self.fh = open(self.path, "wb")
         header.write_to(self.fh)
         self.point_start = header.offset_to_point_data
-        self.compressor = lazrs.LasZipCompressor(self.fh, self.laz_vlr)
+        # one LAZ chunk per node, compressed in parallel batches (the single-threaded compressor was half the
+        # build's time); the threads follow lazrs' own pool (RAYON_NUM_THREADS)
+        self.compressor = lazrs.ParLasZipCompressor(self.fh, self.laz_vlr)
+        self.pending: list[np.ndarray] = []
+        self.pending_points = 0
         self.total = 0
 
     def node(self, node: Node, rec: np.ndarray) -> None:
@@ -72,12 +77,18 @@ class CopcSink(Sink):
         pts["red"], pts["green"], pts["blue"] = rec["red"], rec["green"], rec["blue"]
         if not node.leaf:
             pts["synthetic"] = one
-        if self.entries:  # done() closes the last chunk; closing it here too would add an empty one
-            self.compressor.finish_current_chunk()
-        self.compressor.compress_many(np.frombuffer(pts.array, np.uint8))
+        self.pending.append(np.frombuffer(pts.array, np.uint8).copy())
+        self.pending_points += len(rec)
+        if self.pending_points >= BATCH_POINTS:
+            self._flush()
         ijk = node_ijk(node.level, node.prefix)
         self.entries.append((node.level, int(ijk[0]), int(ijk[1]), int(ijk[2]), len(rec)))
         self.total += len(rec)
+
+    def _flush(self) -> None:
+        if self.pending:
+            self.compressor.compress_chunks(self.pending)
+        self.pending, self.pending_points = [], 0
 
     def abort(self) -> None:
         fh = getattr(self, "fh", None)
@@ -87,6 +98,7 @@ class CopcSink(Sink):
     def close(self, nodes: list[Node]) -> None:
         import lazrs
 
+        self._flush()
         self.compressor.done()
         end = self.fh.tell()
         self.fh.flush()
