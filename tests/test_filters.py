@@ -177,11 +177,35 @@ def test_plane_fitting_on_building(building):
         return float(np.median(np.sqrt(np.maximum(np.linalg.eigvalsh(local_covariances(points, 12))[:, 0], 0))))
 
     assert spread(res.cloud.points[on]) < 0.3 * spread(building.points[on])
-    # seeded by prior labels (as the temporal filter passes them): the regions keep those ids
+    # seeded by prior labels (as the temporal filter passes them): the planes keep those ids
     prior = np.where(on, res.cloud.labels + 100, -1)
     again = plane_fitting(building, k=12, delta=0.1, angle_deg=10.0, min_points=50, depth_axis=None,
                           prior_labels=prior)
-    assert np.all(again.cloud.labels[on][again.cloud.labels[on] >= 0] >= 0)
+    assert set(again.plane_ids[again.counts >= 1000]) == set(res.plane_ids[big] + 100)  # 100, 101, ..., not 0, 1
+    both = (again.cloud.labels >= 0) & on
+    same = again.cloud.labels[both] == prior[both]
+    assert same.mean() > 0.95  # each point keeps the id of the prior plane it was on
+    assert np.array_equal(np.unique(again.cloud.labels[again.cloud.labels >= 0]), np.unique(again.plane_ids))
+
+
+def test_ground_split_into_p_filt_and_p_prior(data_dir):
+    """Fig. 3.13 of the panoramic-camera thesis: the ground plane leaves P_filt (SLAM's input) but stays in
+    P_prior (the temporal filter's seed). Checked against the LAS file's own classes (2 ground, 6 building)."""
+    from mapfuse.filters import ground_mask, split_ground
+
+    c = read_cloud(data_dir / "lidar_urban_las_pdal/sample_c.las")
+    scene = c.select(np.isin(c.labels, (2, 6)))
+    classes = scene.labels.copy()
+    res = plane_fitting(scene, k=12, delta=0.1, angle_deg=10.0, min_points=50, depth_axis=None)
+    ground = ground_mask(res)
+    assert ground.sum() > 500  # the bumpy ground (1,368 points over 1.5 m of height) is only partly one plane
+    assert (classes[ground] == 2).mean() > 0.98  # what is split off is the classified ground ...
+    assert (classes[~ground] == 6).mean() > 0.8  # ... and what stays is mostly the building
+    p_filt, p_prior = split_ground(res)
+    assert len(p_filt) == len(scene) - ground.sum()
+    assert len(p_prior) == int((res.cloud.labels >= 0).sum()) and set(np.unique(p_prior.labels)) <= set(res.plane_ids)
+    with pytest.raises(InputError, match="up"):
+        ground_mask(res, up=(0, 0, 0))
 
 
 def test_segmentation(tile, building):

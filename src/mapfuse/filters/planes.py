@@ -24,6 +24,7 @@ class PlaneFitResult:
     planes: np.ndarray  # (K, 4): a, b, c, d with unit normal, n . x + d = 0
     mean_projection_error: np.ndarray  # (K,) mean |distance| moved per plane
     counts: np.ndarray  # (K,) points per plane
+    plane_ids: np.ndarray  # (K,) the label each plane's points carry: a prior label it was seeded by, else a new one
 
 
 def discontinuity_map(points: np.ndarray, normals: np.ndarray, neighbors: np.ndarray, delta: float,
@@ -89,7 +90,8 @@ def plane_fitting(cloud: PointCloud, k: int = 12, delta: float = 0.01, angle_deg
     (Eqs. 2.7-2.11); points on no plane keep their position and label -1.
 
     ``prior_labels`` (per point, -1 = none), e.g. carried by the temporal filter, seed the labelling: a
-    region containing prior-labelled points takes the most common prior label.
+    plane keeps the id of the prior plane most of its points were on (the thesis's Alg. 3 seeded by the prior
+    planes); other planes get ids above every prior one.
     """
     n = len(cloud)
     if isinstance(k, bool) or int(k) != k or k < 3:
@@ -112,19 +114,13 @@ def plane_fitting(cloud: PointCloud, k: int = 12, delta: float = 0.01, angle_deg
     comp = np.where(cont, comp, -1)
     sizes = np.bincount(comp[comp >= 0], minlength=int(comp.max()) + 1) if (comp >= 0).any() else np.zeros(1, int)
     labels = np.where((comp >= 0) & (sizes[np.maximum(comp, 0)] >= min_points), comp, -1)
+    next_id = 0
     if prior_labels is not None:
         prior_labels = np.asarray(prior_labels)
         if len(prior_labels) != n:
             raise InputError(f"prior_labels has {len(prior_labels)} entries for {n} points")
-        sel = (labels >= 0) & (prior_labels >= 0)
-        if sel.any():  # most common prior label per region (ties: the smaller label)
-            pairs, counts = np.unique(np.column_stack([labels[sel], prior_labels[sel]]), axis=0, return_counts=True)
-            order = np.lexsort((-counts, pairs[:, 0]))
-            first = np.unique(pairs[order, 0], return_index=True)[1]
-            offset = int(max(prior_labels.max(), 0)) + 1
-            lookup = np.arange(labels.max() + 1) + offset  # regions without a prior get fresh ids
-            lookup[pairs[order][first, 0]] = pairs[order][first, 1]
-            labels = np.where(labels >= 0, lookup[np.maximum(labels, 0)], -1)
+        next_id = int(max(prior_labels.max(), -1)) + 1
+    used: set[int] = set()
     uniq = np.unique(labels[labels >= 0])
     if ransac_threshold is not None:
         thr = ransac_threshold
@@ -133,7 +129,7 @@ def plane_fitting(cloud: PointCloud, k: int = 12, delta: float = 0.01, angle_deg
     else:
         thr = 2.0 * delta * float(np.median(np.abs(rel[:, depth_axis]))) ** 2 + 1e-9
     pts = cloud.points.copy()
-    planes, errs, counts = [], [], []
+    planes, errs, counts, ids = [], [], [], []
     out_labels = np.full(n, -1)
     for lab in uniq:
         # a region can hold several planes joined by a gentle fold (a roof ridge): take them out one by one
@@ -149,10 +145,63 @@ def plane_fitting(cloud: PointCloud, k: int = 12, delta: float = 0.01, angle_deg
             nrm, d = plane[:3], plane[3]
             dist = cloud.points[on] @ nrm + d  # Eq. 2.9 (unit normal, so p = d)
             pts[on] = cloud.points[on] - dist[:, None] * nrm  # Eqs. 2.10-2.11
-            out_labels[on] = len(planes)
+            pid = _prior_id(prior_labels, on, used)
+            if pid is None:
+                pid, next_id = next_id, next_id + 1
+            used.add(pid)
+            out_labels[on] = pid
+            ids.append(pid)
             planes.append(plane)
             errs.append(float(np.abs(dist).mean()))
             counts.append(len(on))
             members = members[~inl]
     out = PointCloud(pts, colors=cloud.colors, normals=cloud.normals, intensity=cloud.intensity, labels=out_labels)
-    return PlaneFitResult(out, np.array(planes).reshape(-1, 4), np.array(errs), np.array(counts, dtype=np.int64))
+    return PlaneFitResult(out, np.array(planes).reshape(-1, 4), np.array(errs), np.array(counts, dtype=np.int64),
+                          np.array(ids, dtype=np.int64))
+
+
+def _prior_id(prior_labels: np.ndarray | None, on: np.ndarray, used: set[int]) -> int | None:
+    """The prior plane a new plane continues: the most common prior label among its points (ties: the smaller),
+    unless an earlier plane of this frame already took it."""
+    if prior_labels is None:
+        return None
+    prior = prior_labels[on]
+    prior = prior[prior >= 0]
+    if not len(prior):
+        return None
+    ids, counts = np.unique(prior, return_counts=True)
+    best = int(ids[np.argmax(counts)])
+    return None if best in used else best
+
+
+def ground_mask(result: PlaneFitResult, up=(0.0, 0.0, 1.0), max_tilt_deg: float = 10.0,
+                height_tolerance: float = 0.1) -> np.ndarray:
+    """Per point of ``result.cloud``: on the ground, the lowest plane whose normal lies within
+    ``max_tilt_deg`` of ``up``, or on a level plane within ``height_tolerance`` (m) of it."""
+    up = np.asarray(up, float)
+    if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) == 0:
+        raise InputError(f"up must be a non-zero 3-vector, got {np.asarray(up).tolist()}")
+    up = up / np.linalg.norm(up)
+    labels = result.cloud.labels
+    if not len(result.planes):
+        return np.zeros(len(result.cloud), bool)
+    along = result.planes[:, :3] @ up
+    level = np.abs(along) >= np.cos(np.radians(max_tilt_deg))
+    if not level.any():
+        return np.zeros(len(result.cloud), bool)
+    level_ids = result.plane_ids[level]
+    # each plane's height: the median of its points along up (not its intercept, which for a slightly tilted
+    # plane in projected coordinates lies kilometres away)
+    heights = np.array([np.median(result.cloud.points[labels == pid] @ up) for pid in level_ids])
+    ground_ids = level_ids[heights <= heights.min() + height_tolerance]
+    return np.isin(labels, ground_ids) & (labels >= 0)
+
+
+def split_ground(result: PlaneFitResult, up=(0.0, 0.0, 1.0), max_tilt_deg: float = 10.0,
+                 height_tolerance: float = 0.1) -> tuple[PointCloud, PointCloud]:
+    """The panoramic-camera thesis's two outputs of plane fitting (Fig. 3.13): ``P_filt``, every filtered point
+    but the ground (what SLAM gets), and ``P_prior``, the points on fitted planes, the ground included (what the
+    next frame's temporal filter is seeded with, labels carried). The ground as in :func:`ground_mask`."""
+    ground = ground_mask(result, up, max_tilt_deg, height_tolerance)
+    cloud = result.cloud
+    return cloud.select(np.flatnonzero(~ground)), cloud.select(np.flatnonzero(cloud.labels >= 0))
