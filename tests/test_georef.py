@@ -69,6 +69,9 @@ def test_georef_on_real_scans(real_case):
     reference, moving, traj, gt, T_true, floor = real_case
     r = georeference(reference, moving, traj, gt)
     t = r.metrics["trajectory"]
+    # no guess: "uncorrected" is the SLAM trajectory started on the ground truth's first pose, not its raw frame
+    assert "first matched pose" in t["uncorrected_basis"] and r.uncorrected_basis == "first pose"
+    assert np.allclose(r.trajectory_uncorrected.poses[0], gt.poses[0], atol=1e-6)
     assert t["corrected"]["rmse_m"] < 1.5 * floor + 0.05, (t["corrected"], floor)
     assert t["corrected"]["matched_poses"] == len(traj)
     assert t["improvement"] >= 4.0

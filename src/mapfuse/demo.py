@@ -166,6 +166,8 @@ def paper_table(metrics: dict) -> str:
         f"RMSE horiz. [m]     {u['rmse_horizontal_m']:11.3f} {c['rmse_horizontal_m']:11.3f}",
         f"improvement (RMSE)  {t['improvement']:.1f}x   ({c['matched_poses']} poses matched)",
     ]
+    if "first" in str(t.get("uncorrected_basis", "")):
+        rows.append("(no initial guess: 'Uncorrected' is the trajectory put on the ground truth's first pose)")
     return "\n".join(rows)
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError, RegistrationError
 from mapfuse.eval.association import associate
@@ -82,7 +83,18 @@ class GeorefResult:
     moving_georeferenced: PointCloud
     metrics: dict
     config: GeorefConfig
-    T_initial: np.ndarray  # the user's guess, identity without one ("uncorrected")
+    # where the "uncorrected" trajectory is placed: the user's guess; without one, its first matched pose put on
+    # the ground truth's (a raw SLAM frame compared with geo coordinates would be a number that means nothing);
+    # identity when neither is given
+    T_initial: np.ndarray
+    uncorrected_basis: str = "initial guess"
+
+
+def first_pose_alignment(ground_truth: Trajectory, trajectory: Trajectory, max_dt: float) -> np.ndarray:
+    """T with T @ trajectory's first matched pose == the ground truth there (rigid, scale 1): the trajectory as
+    dead reckoning from a known start, the baseline a geo-referencing without a guess is measured against."""
+    a = associate(ground_truth, trajectory, "interpolate", max_dt)
+    return a.reference.poses[0] @ tf.invert(a.estimate.poses[0])
 
 
 def check_planarity(cloud: PointCloud, name: str, ratio: float = 1e-4) -> None:
@@ -147,7 +159,13 @@ def georeference(reference: PointCloud, moving: PointCloud, trajectory: Trajecto
     if not reg.trustworthy:
         raise RegistrationError(f"registration unreliable: {reg.reason}")
     T = reg.T_target_source
-    T_initial = np.eye(4) if init is None else np.asarray(init, float)
+    basis = "initial guess"
+    if init is not None:
+        T_initial = np.asarray(init, float)
+    elif ground_truth is not None:
+        T_initial, basis = first_pose_alignment(ground_truth, trajectory, cfg.max_dt), "first pose"
+    else:
+        T_initial = np.eye(4)
     corrected = trajectory.transformed(T)
     uncorrected = trajectory.transformed(T_initial)
     moved = moving.transformed(T)
@@ -186,12 +204,14 @@ def georeference(reference: PointCloud, moving: PointCloud, trajectory: Trajecto
             "uncorrected": unc,
             "corrected": cor,
             "improvement": unc["rmse_m"] / max(cor["rmse_m"], 1e-12),
+            "uncorrected_basis": ("the initial guess" if basis == "initial guess" else
+                                  "no guess: the trajectory put on the ground truth's first matched pose (rigid)"),
             "association": "ground truth interpolated at the trajectory stamps",
             "horizontal_phase": f"poses within {cfg.horizontal_phase_tolerance_m} m of the median height",
         }
         metrics["time_per_stage_s"]["evaluation_s"] = time.perf_counter() - t1
     metrics["time_per_stage_s"]["georef_total_s"] = t_reg
-    return GeorefResult(T, reg.scale, reg, corrected, uncorrected, moved, jsonable(metrics), cfg, T_initial)
+    return GeorefResult(T, reg.scale, reg, corrected, uncorrected, moved, jsonable(metrics), cfg, T_initial, basis)
 
 
 def fused_map(reference: PointCloud, moving_georeferenced: PointCloud) -> PointCloud:

@@ -194,7 +194,8 @@ def georef_report(outdir: Path, result, reference, moving, ground_truth=None) ->
     unit = _SHORT_UNITS.get(m["crs"]["unit"], m["crs"]["unit"]) if "crs" in m else \
         ("m" if result.config.units_per_metre == 1 else "reference units")
     before = moving.transformed(result.T_initial).points
-    top_view(outdir / "top_view_before.png", reference.points, before, "before: moving map at the initial guess", origin,
+    top_view(outdir / "top_view_before.png", reference.points, before, "before: moving map at the initial guess" if getattr(result, "uncorrected_basis", "initial guess") ==
+             "initial guess" else "before: moving map placed by its first pose", origin,
              unit)
     top_view(outdir / "top_view_after.png", reference.points, result.moving_georeferenced.points,
              "after: moving map geo-referenced", origin, unit)
