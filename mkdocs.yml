@@ -61,6 +61,7 @@ nav:
   - Commands:
       - Overview: commands/index.md
       - georef: commands/georef.md
+      - anchor: commands/anchor.md
       - demo: commands/demo.md
       - register: commands/register.md
       - eval: commands/eval.md

@@ -1,5 +1,5 @@
 """One configuration tree for every stage (KISS-ICP's habit): ``fine``, ``global``, ``georef``, ``vo``,
-``obstacles``, ``lod`` and ``mapping``.
+``obstacles``, ``lod``, ``mapping`` and ``anchor``.
 
 Each branch is a validated config of its own module (:class:`FineConfig`, :class:`GlobalConfig`,
 :class:`GeorefConfig`), so a YAML file, Python code and ``mapfuse defaults`` all see one schema.
@@ -12,6 +12,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
+from mapfuse.anchor import AnchorConfig
 from mapfuse.errors import InputError
 from mapfuse.georef import GeorefConfig
 from mapfuse.lod.config import LodConfig
@@ -31,10 +32,12 @@ class MapfuseConfig(BaseModel):
     obstacles: ObstacleConfig = Field(default_factory=ObstacleConfig)
     lod: LodConfig = Field(default_factory=LodConfig)
     mapping: MapConfig = Field(default_factory=MapConfig)
+    anchor: AnchorConfig = Field(default_factory=AnchorConfig)
 
 
 BRANCHES = {"fine": FineConfig, "global": GlobalConfig, "georef": GeorefConfig, "vo": VOConfig,
-            "obstacles": ObstacleConfig, "lod": LodConfig, "mapping": MapConfig}
+            "obstacles": ObstacleConfig, "lod": LodConfig, "mapping": MapConfig,
+            "anchor": AnchorConfig}
 
 
 def load_config(data: dict | None, source: str = "config") -> MapfuseConfig:
