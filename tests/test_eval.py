@@ -177,3 +177,30 @@ def test_cli_eval_warns_when_few_poses_match(tmp_path, data_dir, capsys, caplog)
     assert main(["eval", str(d / "KITTI_00_gt.txt"), str(d / "KITTI_00_ORB.txt"), "--format", "kitti",
                  "--assoc", "index"]) == 0
     assert caplog.text.count("try --assoc index") == 1
+
+
+def test_cli_runs_sets_give_the_thesis_deviation_table(tmp_path, data_dir, capsys):
+    """The panoramic-camera thesis's Tables 5.2-5.4 from named sets of runs (one column per set) on TUM fr1_xyz:
+    RGBD-SLAM with ORB-SLAM's keyframes as two runs, and RGBD-SLAM with its drifted copy (the same trajectory
+    moved rigidly: after alignment the runs coincide, so they repeat exactly)."""
+    import json
+
+    from mapfuse.cli.main import main
+
+    d = data_dir / "evo_trajectories"
+    rgbd, orb, drift = (str(d / f"freiburg1_xyz-{n}.txt") for n in ("rgbdslam", "ORB_kf_mono", "rgbdslam_drift"))
+    rc = main(["eval", str(d / "freiburg1_xyz-groundtruth.txt"), "--align", "sim3", "--runs", "two", rgbd, orb,
+               "--runs", "drift", rgbd, drift, "-o", str(tmp_path / "out")])
+    assert rc == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].split()[-2:] == ["two", "drift"] and [ln.split(":")[0] for ln in out[1:6]] == [
+        "Max", "Mean", "Min", "Trueness", "Repeatability"]
+    sets = json.loads((tmp_path / "out/metrics.json").read_text())["sets"]
+    two, same = sets["two"], sets["drift"]
+    t = two["per_sample"]
+    assert t["max_m"] > t["mean_m"] > t["min_m"] > 0
+    assert two["repeatability"]["mean_m"] == pytest.approx(t["max_m"] - t["min_m"], rel=1e-9)
+    assert same["repeatability"]["mean_m"] < 1e-6
+    assert same["per_sample"]["max_m"] == pytest.approx(same["per_sample"]["min_m"], abs=1e-6)
+    assert main(["eval", str(d / "freiburg1_xyz-groundtruth.txt"), "--runs", "one", rgbd]) == 2
+    assert "at least 2 runs" in capsys.readouterr().err

@@ -17,7 +17,8 @@ def add_parser(sub) -> None:
         "mapfuse eval groundtruth.txt estimate.txt --align se3 -o results/",
         "mapfuse eval gt.txt run1.txt run2.txt run3.txt --align sim3 --rpe-delta 10",
         "mapfuse eval KITTI_00_gt.txt KITTI_00_ORB.txt --format kitti --assoc index --gt-times times.txt",
-        "mapfuse eval map_out/trajectory.tum --relations aces.relations"))
+        "mapfuse eval map_out/trajectory.tum --relations aces.relations",
+        "mapfuse eval gt.tum --runs optimised o1.tum o2.tum o3.tum --runs raw r1.tum r2.tum r3.tum   # thesis tables"))
     p.add_argument("ground_truth", help="ground-truth trajectory (TUM, KITTI or EuRoC CSV); with --relations the "
                    "first estimate")
     p.add_argument("estimates", nargs="*", help="one or more estimated trajectories")
@@ -34,6 +35,10 @@ def add_parser(sub) -> None:
     p.add_argument("--gt-times", help="timestamps file for a KITTI ground truth (one per line)")
     p.add_argument("-o", "--output", help="output folder for metrics.json, table.csv and plots (a whole set)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
+    p.add_argument("--runs", nargs="+", action="append", metavar=("NAME", "RUN"),
+                   help="a named set of repeated runs (NAME RUN RUN ...), repeatable: the panoramic-camera thesis's "
+                   "Max / Mean / Min deviation and repeatability table with one column per set (e.g. optimised "
+                   "vs raw filters)")
     p.add_argument("--relations", help="Freiburg relations file (t1 t2 x y z roll pitch yaw): the relation metric of "
                    "Kuemmerle et al. for each trajectory given instead of ATE")
     p.set_defaults(func=run)
@@ -46,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.relations:
         return run_relations(args)
+    if args.runs:
+        return run_sets(args)
     if not args.estimates:
         raise InputError("give at least one estimate after the ground truth (or use --relations)")
     inputs = [args.ground_truth, *args.estimates, args.gt_times]
@@ -94,6 +101,45 @@ def run(args: argparse.Namespace) -> int:
 
         with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as outdir:
             _write_outputs(outdir, args, out, key, buf, results, ests)
+        status(f"wrote results to {args.output}")
+    return 0
+
+
+def run_sets(args: argparse.Namespace) -> int:
+    """Named sets of repeated runs against one ground truth: the thesis's table, one column per set."""
+    from mapfuse.eval import repeated_runs
+    from mapfuse.io import read_trajectory
+    from mapfuse.io.outputs import OutputSet
+
+    if args.estimates:
+        raise InputError("give the runs either as estimates or as --runs sets, not both")
+    sets = {}
+    for group in args.runs:
+        name, files = group[0], group[1:]
+        if name in sets:
+            raise InputError(f"--runs {name}: the set is named twice")
+        if len(files) < 2:
+            raise InputError(f"--runs {name}: a set needs at least 2 runs, got {len(files)}")
+        sets[name] = files
+    inputs = [args.ground_truth, args.gt_times, *(f for files in sets.values() for f in files)]
+    if args.output:
+        OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()
+    times = _read_times(args.gt_times) if args.gt_times else None
+    gt = read_trajectory(args.ground_truth, args.format, timestamps=times)
+    summaries = {name: repeated_runs(gt, [read_trajectory(f, args.format) for f in files], align=args.align,
+                                     max_dt=args.max_dt) for name, files in sets.items()}
+    rows = [("Max", lambda s: s["per_sample"]["max_m"]), ("Mean", lambda s: s["per_sample"]["mean_m"]),
+            ("Min", lambda s: s["per_sample"]["min_m"]), ("Trueness", lambda s: s["trueness"]["mean_m"]),
+            ("Repeatability", lambda s: s["repeatability"]["mean_m"])]
+    width = max(12, *(len(n) for n in sets))
+    lines = ["deviation error [mm]".ljust(16) + "".join(f"{n:>{width + 2}s}" for n in sets)]
+    for label, get in rows:
+        lines.append(f"{label + ':':16s}" + "".join(f"{1e3 * get(s):>{width + 2}.1f}" for s in summaries.values()))
+    print("\n".join(lines))
+    if args.output:
+        with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as outdir:
+            write_json(outdir / "metrics.json", {"sets": {n: {"runs": sets[n], **summaries[n]} for n in sets}})
+            (outdir / "table.txt").write_text("\n".join(lines) + "\n")
         status(f"wrote results to {args.output}")
     return 0
 

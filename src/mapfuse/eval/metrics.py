@@ -178,6 +178,10 @@ def repeated_runs(reference: Trajectory, runs: list[Trajectory], align: str = "s
         "best_run_rmse_m": float(min(run_rmse)),
         "worst_run_rmse_m": float(max(run_rmse)),
         "repeatability_best_worst_m": float(max(run_rmse) - min(run_rmse)),
+        # the panoramic-camera thesis's Tables 5.2-5.3: per sample the largest, mean and smallest error over the
+        # runs, each averaged over the samples (its Table 5.4's mean repeatability is max - min)
+        "per_sample": {"max_m": float(per_run_err.max(axis=0).mean()), "mean_m": float(per_run_err.mean()),
+                       "min_m": float(per_run_err.min(axis=0).mean())},
     })
 
 
