@@ -286,7 +286,7 @@ def test_cli_lod_and_view_export(tmp_path, data_dir, capsys, monkeypatch):
     las = data_dir / "lidar_urban_las_pdal/sample_c.las"
     out = tmp_path / "lod"
     assert main(["lod", str(las), "-o", str(out), "--format", "potree", "copc", "--budget", "2000"]) == 0
-    assert "14408 points" in capsys.readouterr().err
+    assert "14408 points" in capsys.readouterr().out
     assert {"metadata.json", "hierarchy.bin", "octree.bin", "sample_c.copc.laz", "lod-result.json"} <= {
         p.name for p in out.iterdir()}
     with laspy.CopcReader.open(str(out / "sample_c.copc.laz")) as r:

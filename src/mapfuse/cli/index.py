@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mapfuse.cli.common import status, write_json
+from mapfuse.cli.common import write_json
 
 
 def add_parser(sub) -> None:
@@ -24,5 +24,5 @@ def run(args: argparse.Namespace) -> int:
     index = build_index(args.tiles)
     write_json(args.output, index.to_dict())
     copc = sum(t.copc for t in index.tiles)
-    status(f"indexed {len(index.tiles)} tiles ({copc} COPC), {index.point_count} points -> {args.output}")
+    print(f"indexed {len(index.tiles)} tiles ({copc} COPC), {index.point_count} points -> {args.output}")
     return 0

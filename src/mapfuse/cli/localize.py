@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     with OutputSet(out, inputs=inputs, overwrite=args.overwrite) as tmp:
         _write(tmp, args, log_, res, cfg)
-    status(f"{len(log_)} scans localised, median inlier fraction {float(np.median(res.inlier_fraction)):.2f}, "
+    print(f"{len(log_)} scans localised, median inlier fraction {float(np.median(res.inlier_fraction)):.2f}, "
            f"{res.events['registration_failed']} failed; wrote {out}")
     return 0
 
@@ -176,9 +176,9 @@ def run_3d(args: argparse.Namespace, inputs: list) -> int:
               "max_scans": args.max_scans, "odometry3d": to_dict(cfg)["odometry3d"], "localize3d": to_dict(loc_cfg)}
     with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
         metrics = write_localization_3d(tmp, res, seq.stamps, prior.points, config, extra)
-    status(f"{metrics['scans']} scans, {metrics['localised']} localised, {res.events['relocalisations']} "
+    print(f"{metrics['scans']} scans, {metrics['localised']} localised, {res.events['relocalisations']} "
            f"relocalisations; median map fitness {metrics['fitness']['median']:.2f}, "
            f"{metrics['time_per_scan']['median_ms']:.1f} ms per scan (median); wrote {args.output}")
     if "ate" in extra:
-        status(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (no alignment)")
+        print(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (no alignment)")
     return 0

@@ -77,7 +77,7 @@ def build(map_path, out, formats, cfg, overwrite: bool, extra_files: dict[str, s
 def run(args: argparse.Namespace) -> int:
     cfg = lod_config_from_args(args)
     res = build(args.map, args.output, args.format, cfg, args.overwrite)
-    status(f"{res.points} points ({res.dropped_nonfinite} non-finite left out) -> {res.nodes} nodes, "
+    print(f"{res.points} points ({res.dropped_nonfinite} non-finite left out) -> {res.nodes} nodes, "
            f"{res.leaves} leaves, depth {res.depth}, in {res.seconds:.1f} s "
            f"({res.points / max(res.seconds, 1e-9) / 1e6:.2f} M points/s); wrote {args.output}")
     return 0

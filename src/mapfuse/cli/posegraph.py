@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from mapfuse.cli.common import positive_float, positive_int, status, write_json
+from mapfuse.cli.common import positive_float, positive_int, write_json
 
 
 def add_parser(sub) -> None:
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     res = optimize(g, args.method, args.max_iterations, isam2_batch=args.isam2_batch)
     write_g2o(args.output, res.graph)
     s = res.summary()
-    status(f"{s['vertices']} vertices, {s['edges']} edges: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g} "
+    print(f"{s['vertices']} vertices, {s['edges']} edges: cost {s['initial_cost']:.6g} -> {s['final_cost']:.6g} "
            f"({args.method}, {s['iterations']} iterations); wrote {args.output}")
     if args.json:
         write_json(args.json, s)
