@@ -72,6 +72,7 @@ nav:
       - relpose: commands/relpose.md
       - stereo and calibrate: commands/stereo.md
       - filter: commands/filter.md
+      - pipeline: commands/pipeline.md
       - obstacles: commands/obstacles.md
       - lod: commands/lod.md
       - view: commands/view.md

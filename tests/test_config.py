@@ -59,7 +59,7 @@ def test_defaults_are_the_models_dump_and_load_back(capsys):
     assert main(["defaults"]) == 0
     dumped = yaml.safe_load(capsys.readouterr().out)
     assert dumped == defaults()
-    assert set(dumped) == {"fine", "global", "georef", "vo", "obstacles", "lod", "mapping", "anchor"}
+    assert set(dumped) == {"fine", "global", "georef", "vo", "obstacles", "lod", "mapping", "anchor", "pipeline"}
     tree = load_config(dumped)
     assert isinstance(tree, MapfuseConfig)
     assert tree.global_ == GlobalConfig() and tree.fine == FineConfig()

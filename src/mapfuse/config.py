@@ -1,5 +1,5 @@
 """One configuration tree for every stage (KISS-ICP's habit): ``fine``, ``global``, ``georef``, ``vo``,
-``obstacles``, ``lod``, ``mapping`` and ``anchor``.
+``obstacles``, ``lod``, ``mapping``, ``anchor`` and ``pipeline``.
 
 Each branch is a validated config of its own module (:class:`FineConfig`, :class:`GlobalConfig`,
 :class:`GeorefConfig`), so a YAML file, Python code and ``mapfuse defaults`` all see one schema.
@@ -19,6 +19,7 @@ from mapfuse.lod.config import LodConfig
 from mapfuse.mapping.config import MapConfig
 from mapfuse.maps.config import ObstacleConfig
 from mapfuse.registration.config import FineConfig, GlobalConfig, error_line
+from mapfuse.rig_pipeline import RigPipelineConfig
 from mapfuse.vo.config import VOConfig
 
 
@@ -33,11 +34,12 @@ class MapfuseConfig(BaseModel):
     lod: LodConfig = Field(default_factory=LodConfig)
     mapping: MapConfig = Field(default_factory=MapConfig)
     anchor: AnchorConfig = Field(default_factory=AnchorConfig)
+    pipeline: RigPipelineConfig = Field(default_factory=RigPipelineConfig)
 
 
 BRANCHES = {"fine": FineConfig, "global": GlobalConfig, "georef": GeorefConfig, "vo": VOConfig,
             "obstacles": ObstacleConfig, "lod": LodConfig, "mapping": MapConfig,
-            "anchor": AnchorConfig}
+            "anchor": AnchorConfig, "pipeline": RigPipelineConfig}
 
 
 def load_config(data: dict | None, source: str = "config") -> MapfuseConfig:

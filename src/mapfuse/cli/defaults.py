@@ -8,7 +8,7 @@ from mapfuse.cli.common import examples
 
 
 # the config tree's branches (mapfuse.config.BRANCHES; named here so that the parser imports no pydantic)
-SECTIONS = ("georef", "fine", "global", "vo", "mapping", "obstacles", "lod", "anchor")
+SECTIONS = ("georef", "fine", "global", "vo", "mapping", "obstacles", "lod", "anchor", "pipeline")
 
 
 def add_parser(sub) -> None:
