@@ -1,6 +1,7 @@
 """Monocular VO over every KITTI sequence in ../shared/data, mapfuse next to two OpenCV peers, one table.
 
-    PYTHONPATH=src python bench/vo_kitti.py [--repeats 1] [--json bench/vo_results.json] [--only 07]
+    PYTHONPATH=src python bench/vo_kitti.py [--repeats 1] [--json bench/results/vo_kitti.json] [--only 07_160]
+        [--set bundle.window=10 ...] [--candidates mapfuse depth_ratio]
 
 Sequences: kitti_mono_07_160 (KITTI 07 frames 0-159, turns of 96 and 82 deg) and the two kitti_mono_2x51
 sequences (06 frames 0-50 straight; a 98 deg right turn). kitti_odometry_06_frames_pyslam holds five
@@ -23,6 +24,7 @@ and max/min - 1) and frames/s (frames decoded beforehand; threads pinned to MAPF
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -148,11 +150,25 @@ def evaluate(gt: Trajectory, est: Trajectory) -> dict:
             "posed": len(est)}
 
 
-def candidates(frames, calib, gt):
+def make_config(settings) -> VOConfig:
+    """The default config with ``section.key=value`` overrides (values parsed as JSON, else strings)."""
+    cfg = VOConfig()
+    for item in settings or []:
+        key, value = item.split("=", 1)
+        section, name = key.split(".")
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError:
+            pass
+        setattr(getattr(cfg, section), name, value)
+    return cfg
+
+
+def candidates(frames, calib, gt, cfg: VOConfig):
     K = calib.left.K
-    out = {"mapfuse": lambda: run_mono_frames(frames, calib)}
+    out = {"mapfuse": lambda: run_mono_frames(frames, calib, cfg)}
     if "detector" in VOConfig().features.__dataclass_fields__:
-        orb = VOConfig()
+        orb = copy.deepcopy(cfg)
         orb.features.detector = "orb"
         out["mapfuse_orb"] = lambda: run_mono_frames(frames, calib, orb)
     out["opencv_klt_essential_gt_scale"] = lambda: gt_scale_chain(frames, K, gt)
@@ -160,7 +176,7 @@ def candidates(frames, calib, gt):
     return out
 
 
-def run_sequence(name, repeats) -> dict:
+def run_sequence(name, repeats, cfg: VOConfig, only=None) -> dict:
     folder, images, poses = SEQUENCES[name]
     d = DATA / folder
     calib = load_calibration(d / "calib.txt")
@@ -168,7 +184,9 @@ def run_sequence(name, repeats) -> dict:
     frames = list(iter_images(d / images))
     run_mono_frames(frames[:8], calib)  # warm-up: numba kernels loaded
     rec = {"frames": len(frames), "path_m": gt.path_length(), "size": f"{frames[0][1].shape[1]}x{frames[0][1].shape[0]}"}
-    for cand, fn in candidates(frames, calib, gt).items():
+    for cand, fn in candidates(frames, calib, gt, cfg).items():
+        if only and cand not in only:
+            continue
         times, res = [], None
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -207,11 +225,15 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--json")
     ap.add_argument("--only", nargs="*", choices=list(SEQUENCES))
+    ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config overrides for the mapfuse candidates (A/B of one setting)")
+    ap.add_argument("--candidates", nargs="*", help="run only these candidates")
     args = ap.parse_args()
     cv2.setNumThreads(THREADS)
-    out = {"threads": THREADS, "load_average": os.getloadavg(), "sequences": {}}
+    cfg = make_config(args.set)
+    out = {"threads": THREADS, "load_average": os.getloadavg(), "config_overrides": args.set, "sequences": {}}
     for name in args.only or SEQUENCES:
-        out["sequences"][name] = run_sequence(name, args.repeats)
+        out["sequences"][name] = run_sequence(name, args.repeats, cfg, args.candidates)
     out["load_average_after"] = os.getloadavg()
     print(table(out))
     if args.json:

@@ -83,6 +83,22 @@ def test_mono_outputs(mono_runs):
     assert {f["name"] for f in verify_manifest(vo)["files"]} >= {"trajectory.tum", "map.ply", "metrics.json"}
 
 
+def test_mono_metrics_carry_a_per_keyframe_scale_consistency(mono_runs):
+    """metrics.json holds, per keyframe, the log ratio of the map's depths to the poses' baseline: present for
+    the keyframes with enough shared points, and near zero on both real KITTI sequences (measured: at most
+    0.003 straight, 0.06 through the 98 deg turn; a wrong scale bookkeeping gives log ratios of order 1)."""
+    for seq in (1, 2):
+        _, root = mono_runs[seq]
+        m = json.loads((root / "vo/metrics.json").read_text())
+        sc = m["scale_consistency"]
+        assert len(sc["log_ratio"]) == len(sc["keyframe_frames"]) == m["keyframes"]
+        checked = [v for v in sc["log_ratio"] if v is not None]
+        assert len(checked) == sc["checked_keyframes"] >= 0.8 * (m["keyframes"] - sc["span_keyframes"])
+        assert all(np.isfinite(checked))
+        assert sc["max_abs_log_ratio"] == pytest.approx(max(abs(v) for v in checked))
+        assert sc["median_abs_log_ratio"] < 0.02 and sc["max_abs_log_ratio"] < 0.15
+
+
 def test_vo_output_set_refuses_an_earlier_run_unless_overwrite(mono_runs, capsys):
     """The VO folder is a mapfuse output set: a second run into it is refused (nothing changes) unless
     --overwrite, which replaces the whole set."""

@@ -55,6 +55,13 @@ class TriangulationConfig:
     min_parallax_deg: NonNeg = 1.0
     max_reprojection_px: Pos = 2.0
     max_depth_baselines: Pos = 300.0  # points farther than this many baselines carry no translation
+    # new points only from rays within this angle of the optical axis in both keyframes: tracks near the side
+    # borders grow the scale in the turns (bench/vo_kitti.py, ATE % of path, 90 -> 30 deg: KITTI 07_160
+    # 0.64 -> 0.55, the 98 deg turn 0.39 -> 0.18, 06 straight 0.128 -> 0.127; 35 deg and 32 deg help less)
+    max_bearing_deg: Pos = 30.0
+    # ... unless the frame tracks fewer landmarks than this: then the others top the map up (without it 28 deg
+    # loses tracking in 07's first turn; 100 = twice keyframes.min_tracked, where a keyframe is forced anyway)
+    map_tracks_target: Int = Field(100, ge=0)  # new points only from rays within this angle of the optical axis
 
 
 @typed_config
@@ -77,6 +84,10 @@ class BundleConfig:
     huber_px: Pos = 2.0
     max_error_px: Pos = 4.0  # observations above this after BA are dropped
     every: Int = Field(1, ge=1)  # run the local adjustment at every n-th keyframe (speed against accuracy)
+    # metrics.json's per-keyframe scale consistency: map depths against the baseline to the keyframe this
+    # many keyframes back (KITTI at about one keyframe per frame: 5 gives 1.5-5 deg parallax on 07)
+    scale_check_keyframes: Int = Field(5, ge=1)
+    scale_check_min_points: Int = Field(20, ge=1)  # fewer shared points: no estimate for that keyframe
     final_global: Bool = False  # one adjustment over all keyframes at the end (KITTI seq 2: scale drifts, off)
 
 

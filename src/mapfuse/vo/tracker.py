@@ -49,6 +49,7 @@ class VOResult:
     events: list[dict]
     posed: np.ndarray  # frame indices in the trajectory
     trajectory_vo: Trajectory | None = None  # with corner recovery: the uncorrected VO trajectory
+    scale_consistency: dict | None = None  # per keyframe: map depths against the poses' baseline (see FrameTracker)
 
     def metrics(self) -> dict:
         fr = self.frames
@@ -70,6 +71,7 @@ class VOResult:
             "mean_time_per_frame_s": float(times.mean()) if len(times) else 0.0,
             "fps": float(len(times) / max(times.sum(), 1e-9)),
             "events": self.events,
+            **({"scale_consistency": self.scale_consistency} if self.scale_consistency is not None else {}),
         }
 
 
@@ -234,18 +236,51 @@ class FrameTracker:
         if not len(cand):
             return
         T_b = self.kfs[kf].T_cw
+        c_b = -T_b[:3, :3].T @ T_b[:3, 3]
+        found = []  # (birth keyframe, track indices, points, parallax in degrees) per birth keyframe
         for birth in np.unique(self.tracks.birth_kf[cand]):  # one batch per birth keyframe (a handful)
             sel = cand[self.tracks.birth_kf[cand] == birth]
-            X, ok = triangulate(self.K, self.kfs[birth].T_cw, T_b, self.tracks.birth_uv[sel].astype(float),
+            T_a = self.kfs[birth].T_cw
+            X, ok = triangulate(self.K, T_a, T_b, self.tracks.birth_uv[sel].astype(float),
                                 self.tracks.uv[sel].astype(float), self.cfg.triangulation)
-            if not ok.any():
+            if ok.any():
+                ra, rb = X[ok] + T_a[:3, :3].T @ T_a[:3, 3], X[ok] - c_b
+                cos = np.sum(ra * rb, axis=1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+                found.append((int(birth), sel[ok], X[ok], np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
+        if not found:
+            return
+        sel_all = np.concatenate([f[1] for f in found])
+        keep = self._border_selection(self.tracks.birth_uv[sel_all], self.tracks.uv[sel_all],
+                                      np.concatenate([f[3] for f in found]))
+        start = 0
+        for birth, sel, X, _ in found:
+            mine = keep[start:start + len(sel)]
+            start += len(sel)
+            if not mine.any():
                 continue
-            sel, X = sel[ok], X[ok]
+            sel, X = sel[mine], X[mine]
             ids = self._add_landmarks(X, gray, self.tracks.uv[sel])
             self.tracks.lm[sel] = ids
-            self.obs.add(int(birth), ids, self.tracks.birth_uv[sel].astype(float))
+            self.obs.add(birth, ids, self.tracks.birth_uv[sel].astype(float))
             self.obs.add(kf, ids, self.tracks.uv[sel].astype(float))
             self.lms.n_obs[ids] += 2
+
+    def _border_selection(self, uv_birth: np.ndarray, uv: np.ndarray, parallax_deg: np.ndarray) -> np.ndarray:
+        """Which new points to make: those whose rays lie within ``max_bearing_deg`` of the optical axis in
+        both keyframes; the others (near the image's side borders, where the scale grows in the turns) only
+        while the frame has fewer than ``map_tracks_target`` tracks with a landmark, largest parallax first."""
+        tc = self.cfg.triangulation
+        keep = self._within_bearing(uv_birth) & self._within_bearing(uv)
+        room = tc.map_tracks_target - int((self.tracks.lm >= 0).sum()) - int(keep.sum())
+        if room > 0:
+            out = np.flatnonzero(~keep)
+            keep[out[np.argsort(-parallax_deg[out])[:room]]] = True
+        return keep
+
+    def _within_bearing(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels whose ray is within ``max_bearing_deg`` of the optical axis."""
+        x = (uv - self.K[:2, 2]) / np.diag(self.K)[:2]
+        return np.sum(x * x, axis=1) < np.tan(np.radians(self.cfg.triangulation.max_bearing_deg)) ** 2
 
     def _add_landmarks(self, X: np.ndarray, gray: np.ndarray, uv: np.ndarray) -> np.ndarray:
         px = np.clip(np.round(uv).astype(int), 0, [gray.shape[1] - 1, gray.shape[0] - 1])
@@ -314,4 +349,47 @@ class FrameTracker:
         seen = self.lms.alive & (self.lms.n_obs >= 2)
         col = np.repeat(self.lms.color[seen][:, None], 3, axis=1)
         cloud = PointCloud(self.lms.xyz[seen], colors=col, labels=self.lms.n_obs[seen])  # labels: observation count
-        return VOResult(traj, kf_traj, cloud, self.frames, self.events, np.array([f.index for f in posed], int))
+        return VOResult(traj, kf_traj, cloud, self.frames, self.events, np.array([f.index for f in posed], int),
+                        scale_consistency=self._scale_consistency())
+
+    def _scale_consistency(self) -> dict:
+        """Per keyframe k, how well the map's scale agrees with the poses': the points that keyframe k and
+        keyframe j = k - ``scale_check_keyframes`` both observe are triangulated again from their two pixels
+        with the final poses' rotation and a unit baseline; the median ratio of their map depths in j to
+        those depths is the baseline the map implies, divided by the poses' baseline |c_k - c_j| it is 1 for
+        a consistent map. Its log drifts where the points carry one scale and the trajectory another (a
+        monocular map's scale is otherwise unobservable without a reference). Keyframes with fewer than
+        ``scale_check_min_points`` shared points get null."""
+        from mapfuse.vo.twoview import triangulate
+
+        bc = self.cfg.bundle
+        n, span = len(self.kfs), bc.scale_check_keyframes
+        alive = self.lms.alive[self.obs.lm] if len(self.obs.lm) else np.zeros(0, bool)
+        log_ratio: list[float | None] = [None] * n
+        points = [0] * n
+        for k in range(span, n):
+            j = k - span
+            in_j, in_k = (self.obs.kf == j) & alive, (self.obs.kf == k) & alive
+            common, ij, ik = np.intersect1d(self.obs.lm[in_j], self.obs.lm[in_k], return_indices=True)
+            if len(common) < bc.scale_check_min_points:
+                continue
+            T_j, T_k = self.kfs[j].T_cw, self.kfs[k].T_cw
+            T_kj = T_k @ tf.invert(T_j)
+            base = float(np.linalg.norm(T_kj[:3, 3]))
+            if base < 1e-9:
+                continue
+            T_unit = T_kj.copy()
+            T_unit[:3, 3] /= base
+            X, ok = triangulate(self.K, np.eye(4), T_unit, self.obs.uv[in_j][ij], self.obs.uv[in_k][ik],
+                                self.cfg.triangulation)
+            z_map = (self.lms.xyz[common] @ T_j[:3, :3].T + T_j[:3, 3])[:, 2]
+            ok &= z_map > 0
+            if ok.sum() < bc.scale_check_min_points:
+                continue
+            log_ratio[k] = float(np.log(np.median(z_map[ok] / X[ok, 2]) / base))
+            points[k] = int(ok.sum())
+        vals = np.abs([v for v in log_ratio if v is not None])
+        return {"keyframe_frames": [kf.frame for kf in self.kfs], "span_keyframes": span,
+                "log_ratio": log_ratio, "points": points, "checked_keyframes": int(len(vals)),
+                "median_abs_log_ratio": float(np.median(vals)) if len(vals) else None,
+                "max_abs_log_ratio": float(vals.max()) if len(vals) else None}
