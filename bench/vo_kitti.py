@@ -183,7 +183,8 @@ def run_sequence(name, repeats, cfg: VOConfig, only=None) -> dict:
     gt = read_trajectory(d / poses, "kitti")
     frames = list(iter_images(d / images))
     run_mono_frames(frames[:8], calib)  # warm-up: numba kernels loaded
-    rec = {"frames": len(frames), "path_m": gt.path_length(), "size": f"{frames[0][1].shape[1]}x{frames[0][1].shape[0]}"}
+    rec = {"frames": len(frames), "path_m": gt.path_length(),
+           "size": f"{frames[0][1].shape[1]}x{frames[0][1].shape[0]}"}
     for cand, fn in candidates(frames, calib, gt, cfg).items():
         if only and cand not in only:
             continue

@@ -43,6 +43,16 @@ def test_mono_kitti_ate_under_one_percent_of_distance(mono_runs, seq):
     assert m["ate"]["rmse_m"] <= 0.01 * gt.path_length(), m["ate"]
 
 
+@pytest.mark.parametrize("seq", [1, 2])
+def test_mono_kitti_meets_the_scale_goal_on_the_51_frame_sequences(mono_runs, seq):
+    """Issue 29's goal, ATE <= 0.3 % of the path: measured 0.13 % straight and 0.18 % through the 98 deg turn
+    (0.39 % there before new points were kept off the image's side borders, triangulation.max_bearing_deg)."""
+    d, root = mono_runs[seq]
+    gt = read_trajectory(d / "poses.txt", "kitti")
+    m = json.loads((root / "eval/metrics.json").read_text())
+    assert m["ate"]["rmse_m"] <= 0.003 * gt.path_length(), m["ate"]
+
+
 def test_mono_kitti_recovers_the_98_degree_turn(mono_runs):
     d, root = mono_runs[2]
     gt = read_trajectory(d / "poses.txt", "kitti")

@@ -229,7 +229,8 @@ class FrameTracker:
 
     def _triangulate_tracks(self, gray: np.ndarray, kf: int) -> None:
         """Mono new points: tracks without a landmark, born at an earlier keyframe, triangulated between
-        their birth keyframe and this one when parallax and reprojection allow."""
+        their birth keyframe and this one when parallax and reprojection allow; those near the side borders
+        only while the map is thin (``_border_selection``)."""
         from mapfuse.vo.twoview import triangulate
 
         cand = np.flatnonzero((self.tracks.lm < 0) & (self.tracks.birth_kf < kf))
@@ -245,7 +246,8 @@ class FrameTracker:
                                 self.tracks.uv[sel].astype(float), self.cfg.triangulation)
             if ok.any():
                 ra, rb = X[ok] + T_a[:3, :3].T @ T_a[:3, 3], X[ok] - c_b
-                cos = np.sum(ra * rb, axis=1) / np.maximum(np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1), 1e-12)
+                norms = np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1)
+                cos = np.sum(ra * rb, axis=1) / np.maximum(norms, 1e-12)
                 found.append((int(birth), sel[ok], X[ok], np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))))
         if not found:
             return
