@@ -43,6 +43,16 @@ def test_mono_kitti_ate_under_one_percent_of_distance(mono_runs, seq):
     assert m["ate"]["rmse_m"] <= 0.01 * gt.path_length(), m["ate"]
 
 
+@pytest.mark.parametrize("seq", [1, 2])
+def test_mono_kitti_meets_the_scale_goal_on_the_51_frame_sequences(mono_runs, seq):
+    """Issue 29's goal, ATE <= 0.3 % of the path: measured 0.13 % straight and 0.18 % through the 98 deg turn
+    (0.39 % there before new points were kept off the image's side borders, triangulation.max_bearing_deg)."""
+    d, root = mono_runs[seq]
+    gt = read_trajectory(d / "poses.txt", "kitti")
+    m = json.loads((root / "eval/metrics.json").read_text())
+    assert m["ate"]["rmse_m"] <= 0.003 * gt.path_length(), m["ate"]
+
+
 def test_mono_kitti_recovers_the_98_degree_turn(mono_runs):
     d, root = mono_runs[2]
     gt = read_trajectory(d / "poses.txt", "kitti")
@@ -81,6 +91,22 @@ def test_mono_outputs(mono_runs):
     from mapfuse.io.outputs import verify_manifest
 
     assert {f["name"] for f in verify_manifest(vo)["files"]} >= {"trajectory.tum", "map.ply", "metrics.json"}
+
+
+def test_mono_metrics_carry_a_per_keyframe_scale_consistency(mono_runs):
+    """metrics.json holds, per keyframe, the log ratio of the map's depths to the poses' baseline: present for
+    the keyframes with enough shared points, and near zero on both real KITTI sequences (measured: at most
+    0.003 straight, 0.06 through the 98 deg turn; a wrong scale bookkeeping gives log ratios of order 1)."""
+    for seq in (1, 2):
+        _, root = mono_runs[seq]
+        m = json.loads((root / "vo/metrics.json").read_text())
+        sc = m["scale_consistency"]
+        assert len(sc["log_ratio"]) == len(sc["keyframe_frames"]) == m["keyframes"]
+        checked = [v for v in sc["log_ratio"] if v is not None]
+        assert len(checked) == sc["checked_keyframes"] >= 0.8 * (m["keyframes"] - sc["span_keyframes"])
+        assert all(np.isfinite(checked))
+        assert sc["max_abs_log_ratio"] == pytest.approx(max(abs(v) for v in checked))
+        assert sc["median_abs_log_ratio"] < 0.02 and sc["max_abs_log_ratio"] < 0.15
 
 
 def test_vo_output_set_refuses_an_earlier_run_unless_overwrite(mono_runs, capsys):
