@@ -71,3 +71,25 @@ def test_first_run_says_it_compiles(monkeypatch, capsys, tmp_path):
         monkeypatch.setattr(cli, "kernels_cached", lambda: cached)
         assert cli.main(["eval", str(tmp_path / "missing.tum"), str(tmp_path / "missing.tum")]) != 0
         assert ("compiling mapfuse's numba kernels" in capsys.readouterr().err) == said
+
+
+def test_obstacle_help_defaults_are_the_configs():
+    """The help names the config's defaults literally (the parser must not import pydantic): they must agree."""
+    import argparse
+    import re
+
+    from mapfuse.cli.main import build_parser
+    from mapfuse.maps.config import ObstacleConfig
+
+    parser = build_parser()
+    obstacles = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["obstacles"]
+    cfg = ObstacleConfig()
+    checked = 0
+    for action in obstacles._actions:
+        m = re.search(r"default: the config's (\w+), ([^)]+)\)", action.help or "")
+        if m:
+            key, said = m.groups()
+            value = getattr(cfg, key)
+            assert said.split(":")[0] == ("None" if value is None else str(value)), (key, said, value)
+            checked += 1
+    assert checked >= 8
