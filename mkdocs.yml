@@ -73,6 +73,7 @@ nav:
       - stereo and calibrate: commands/stereo.md
       - filter: commands/filter.md
       - pipeline: commands/pipeline.md
+      - colorize: commands/colorize.md
       - obstacles: commands/obstacles.md
       - lod: commands/lod.md
       - view: commands/view.md

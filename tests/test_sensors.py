@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mapfuse import transforms as tf
+from mapfuse.cloud import PointCloud
 from mapfuse.errors import FileFormatError, InputError
 from mapfuse.io import read_trajectory
 from mapfuse.registration import register
@@ -20,6 +21,7 @@ from mapfuse.sensors import (
     propagate_trajectory,
     read_calibration,
     rectify_pair,
+    sharpness,
     sgbm_disparity,
     stereo_to_cloud,
     write_calibration,
@@ -260,3 +262,94 @@ def test_cli_stereo_sequence_into_one_map(tmp_path, data_dir):
     rest = fused.points[len(first):]
     _, d2 = NeighborIndex(first.points).nearest(rest)
     assert np.median(np.sqrt(d2)) < 0.02  # the later frames land on the first one's surfaces
+
+
+def test_colorize_picks_the_camera_that_sees_a_point_best(rgbd):
+    """Frame 3's geometry seen by the four other real frames: every choice colours it close to its own image;
+    'frontal' gives each point the camera whose ray is nearest its axis; a blurred copy of a frame is left out;
+    a mask keeps its pixels from colouring anything."""
+    from mapfuse.sensors.colorize import ColorCamera, colorize_cameras
+
+    K, T_wc, frames = rgbd
+    depth3, color3 = frames[2]
+    cloud = depth_to_cloud(depth3, K, 1000.0, color3, max_depth=7.0, stride=4)
+    cams = [ColorCamera(frames[i][1], K, tf.invert(T_wc[i]) @ T_wc[2]) for i in (0, 1, 3, 4)]
+    errors = {}
+    for choose in ("first", "closest", "frontal"):
+        out, src, rep = colorize_cameras(cloud, cams, choose)
+        seen = src >= 0
+        assert seen.mean() > 0.8 and rep["uncoloured"] == int((~seen).sum())
+        errors[choose] = np.median(np.abs(out.colors[seen] - cloud.colors[seen])) * 255
+    assert max(errors.values()) < 25, errors
+    _, src, _ = colorize_cameras(cloud, cams, "frontal")
+    pc = np.stack([tf.apply(c.T_cam_world, cloud.points) for c in cams])  # cameras x points x 3
+    off_axis = 1 - pc[..., 2] / np.linalg.norm(pc, axis=2)
+    sees = np.stack([colorize_cameras(cloud, [c], "first")[1] == 0 for c in cams])  # each camera on its own
+    chosen = src >= 0
+    assert np.array_equal(chosen, sees.any(axis=0))
+    best_seen = np.where(sees, off_axis, np.inf).min(axis=0)
+    assert np.allclose(off_axis[src[chosen], np.flatnonzero(chosen)], best_seen[chosen])
+    assert len(np.unique(src[chosen])) > 1  # several cameras win somewhere
+    # a blurred copy (Gaussian 9 px) of frame 1 is left out by its sharpness; a mask hides frame 2's lower half
+    blurred = cv2.GaussianBlur(frames[0][1], (0, 0), 9)
+    sharp = [ColorCamera(frames[0][1], K, cams[0].T_cam_world), ColorCamera(blurred, K, cams[0].T_cam_world)]
+    limit = 0.5 * (sharpness(frames[0][1]) + sharpness(blurred))
+    _, src_b, rep_b = colorize_cameras(cloud, sharp[::-1], "first", min_sharpness=limit)
+    assert not rep_b["cameras"][0]["used"] and rep_b["cameras"][0]["coloured"] == 0 and (src_b == 1).any()
+    mask = np.ones(frames[1][1].shape[:2], np.uint8)
+    mask[240:] = 0
+    masked = ColorCamera(frames[1][1], K, cams[1].T_cam_world, mask=mask)
+    _, src_m, _ = colorize_cameras(cloud, [masked], "first")
+    pc1 = tf.apply(cams[1].T_cam_world, cloud.points[src_m == 0])
+    assert len(pc1) > 100 and np.all(pc1[:, 1] / pc1[:, 2] * K[1, 1] + K[1, 2] < 240 + 1)
+
+
+def test_fisheye_projection_is_opencvs():
+    """The Kannala-Brandt model (no fisheye images in ../shared/data: made-up coefficients and points)."""
+    from mapfuse.sensors.colorize import ColorCamera, project
+
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-3, -3, 0.5], [3, 3, 5], (200, 3))
+    K = np.array([[300.0, 0, 320], [0, 300, 240], [0, 0, 1]])
+    D = np.array([0.05, -0.01, 0.002, -0.0005])
+    cam = ColorCamera(np.zeros((480, 640, 3), np.uint8), K, np.eye(4), model="fisheye", distortion=D)
+    theta = np.arctan2(np.linalg.norm(pts[:, :2], axis=1), pts[:, 2])
+    r = theta * (1 + D[0] * theta ** 2 + D[1] * theta ** 4 + D[2] * theta ** 6 + D[3] * theta ** 8)
+    phi = np.arctan2(pts[:, 1], pts[:, 0])
+    expect = np.column_stack([K[0, 0] * r * np.cos(phi) + K[0, 2], K[1, 1] * r * np.sin(phi) + K[1, 2]])
+    assert np.allclose(project(cam, pts), expect, atol=1e-6)
+    with pytest.raises(InputError, match="4 distortion"):
+        project(ColorCamera(cam.image, K, np.eye(4), "fisheye", np.zeros(5)), pts)
+
+
+def test_cli_colorize_writes_the_coloured_cloud(rgbd, tmp_path, capsys):
+    """`mapfuse colorize` on frame 3's geometry with the other four real frames (KITTI-style calib.txt for the
+    Kinect intrinsics): the colours agree with frame 3's own image, and a wrong pose file is refused."""
+    import json
+
+    from mapfuse.cli.main import main
+    from mapfuse.io import read_cloud, write_cloud, write_trajectory
+    from mapfuse.trajectory import Trajectory
+
+    K, T_wc, frames = rgbd
+    cloud = depth_to_cloud(frames[2][0], K, 1000.0, frames[2][1], max_depth=7.0, stride=4).transformed(T_wc[2])
+    truth = cloud.colors.copy()
+    write_cloud(tmp_path / "geometry.ply", PointCloud(cloud.points))
+    (tmp_path / "img").mkdir()
+    for i in (0, 1, 3, 4):
+        cv2.imwrite(str(tmp_path / f"img/{i}.png"), cv2.cvtColor(frames[i][1], cv2.COLOR_RGB2BGR))
+    write_trajectory(tmp_path / "poses.tum", Trajectory(np.arange(4.0), np.stack([T_wc[i] for i in (0, 1, 3, 4)])))
+    (tmp_path / "calib.txt").write_text("P0: 518.0 0 325.5 0 0 519.0 253.5 0 0 0 1 0\n")
+    args = ["colorize", str(tmp_path / "geometry.ply"), "--images", str(tmp_path / "img/*.png"), "--calib",
+            str(tmp_path / "calib.txt"), "--poses", str(tmp_path / "poses.tum"), "-o", str(tmp_path / "out.ply"),
+            "--report", str(tmp_path / "report.json")]
+    assert main(args) == 0
+    assert "points coloured from 4 of 4 images" in capsys.readouterr().out
+    out = read_cloud(tmp_path / "out.ply")
+    seen = np.asarray(out.colors).sum(axis=1) > 0
+    assert seen.mean() > 0.8
+    assert np.median(np.abs(out.colors[seen] - truth[seen])) * 255 < 25
+    assert len(json.loads((tmp_path / "report.json").read_text())["cameras"]) == 4
+    write_trajectory(tmp_path / "three.tum", Trajectory(np.arange(3.0), np.stack(T_wc[:3])))
+    assert main(args[:7] + [str(tmp_path / "three.tum")] + ["-o", str(tmp_path / "bad.ply")]) == 2
+    assert "3 poses for 4 images" in capsys.readouterr().err and not (tmp_path / "bad.ply").exists()
