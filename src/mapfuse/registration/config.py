@@ -247,6 +247,13 @@ class GlobalConfig:
     max_global_scale_change: Fraction = 0.025  # right 0.00004-0.0124 (4 pairs, 120 poses), trusted-wrong 0.055-0.23
     max_trusted_scale_change: Fraction = 0.01  # a trusted Sim(3): refinements from +-scale_probe agree this well
     scale_probe: Fraction = 0.03  # the scale errors seen trusted on a partial room-scale overlap
+    # a trusted Sim(3)'s scale re-read from fixed-scale rigid refinements at these steps (trust.scale_profile): the
+    # overlap-symmetric cost's minimum (a parabola through them) replaces the Sim(3) refinement's scale, which a
+    # partial overlap pulls toward what fits it (3DMatch redkitchen 1 -> 0: +1.15 %, the profile's +0.5-0.8 %)
+    scale_profile_steps: tuple[float, ...] = (-0.02, -0.01, 0.0, 0.01, 0.02)
+    # ... and the answer is trusted only if that minimum lies within this of the refined scale (right answers
+    # 0.2-0.5 % on hotel3 / redkitchen 1 -> 0, the 5 %-off redkitchen 7 -> 0 answers 1.4 %; bench/diagnostics/scale_profile.py)
+    max_trusted_scale_shift: Fraction = 0.01
     # a sensor's positions, given, must lie above the target's lowest surface: a near-flat aerial map
     # fits its flip (surface seen from below) about as well as the truth (urban tile: 96.5 % within 10 ft)
     # (1.0 turns the check off: a session driven mostly under roofs against an airborne map without a floor)

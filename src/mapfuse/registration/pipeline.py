@@ -20,7 +20,8 @@ from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoint
 from mapfuse.registration.fine import gicp_covariance_for, neighbours_for, register, voxel_downsample
 from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
-from mapfuse.registration.trust import free_space, scale_not_pinned, sensor_below_surface
+from mapfuse.registration.trust import (free_space, scale_not_pinned, scale_not_settled, scale_profile,
+                                        sensor_below_surface)
 from mapfuse.registration.visibility import alignment_violation
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,8 @@ class PipelineResult:
     candidates: list[dict] = field(default_factory=list)
     free_space_violation: float | None = None  # at the final pose; None when no viewpoint was given
     derived: dict = field(default_factory=dict)  # fine settings the user left None, as the pipeline set them
+    # with a scale: the overlap-symmetric cost around the refined scale (trust.scale_profile); None: not measured
+    scale_profile: dict | None = None
 
     def to_dict(self) -> dict:
         return jsonable({
@@ -53,6 +56,7 @@ class PipelineResult:
             "candidates": self.candidates,
             "free_space_violation": self.free_space_violation,
             "derived": self.derived,
+            "scale_profile": self.scale_profile,
         })
 
 
@@ -167,10 +171,22 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
                                      up_axis, g_voxel, gcfg)
         if below:
             problems.append(below)
+    profile = None
     if with_scale and not problems:
         unpinned = scale_not_pinned(src, tgt, fine, fcfg, gcfg.scale_probe, gcfg.max_trusted_scale_change)
         if unpinned:
             problems.append(unpinned)
+    if with_scale and not problems and len(gcfg.scale_profile_steps) >= 3:
+        # the scale re-read from evidence a partial overlap does not bias one way (trust.symmetric_overlap_cost)
+        t2 = time.perf_counter()
+        profile = scale_profile(src, tgt, fine.T_target_source, fcfg, gcfg.scale_profile_steps)
+        times["scale_profile_s"] = time.perf_counter() - t2
+        unsettled = scale_not_settled(profile, gcfg.max_trusted_scale_shift)
+        if unsettled:
+            problems.append(unsettled)
+        else:
+            fine = replace(fine, T_target_source=profile.T_target_source,
+                           scale=tf.sim3_decompose(profile.T_target_source)[0])
     trustworthy = not problems
     if problems:
         reason = "; ".join(problems)
@@ -180,7 +196,7 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         reason = "fine fitness above threshold"
     times["total_s"] = time.perf_counter() - t0
     return PipelineResult(fine.T_target_source, fine.scale, trustworthy, reason, chosen, g, fine, times, candidates,
-                          violation, derived)
+                          violation, derived, None if profile is None else profile.to_dict())
 
 
 __all__ = ["register_coarse_to_fine", "PipelineResult"]

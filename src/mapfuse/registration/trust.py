@@ -242,3 +242,86 @@ def sensor_below_surface(positions, target, up_axis: int, voxel: float, cfg: Glo
         return (f"{frac:.0%} of the {tested} sensor positions over the target lie below its surface "
                 f"(max {cfg.max_positions_below_surface:.0%}): the map would be upside down or inside solids")
     return None
+
+
+@dataclass
+class ScaleProfile:
+    """The overlap-symmetric cost of fixed-scale rigid refinements around a similarity's scale
+    (``scale_profile``): ``factors`` multiply the answer's scale, ``costs`` are ``symmetric_overlap_cost``'s."""
+
+    factors: list[float]
+    costs: list[float]
+    best_factor: float | None  # the fitted parabola's minimum; None: the cost does not curve up around the answer
+    T_target_source: np.ndarray | None  # the rigid refinement at best_factor (None with it)
+
+    def to_dict(self) -> dict:
+        return {"factors": self.factors, "costs": self.costs, "best_factor": self.best_factor}
+
+
+def symmetric_overlap_cost(T: np.ndarray, source: np.ndarray, target: np.ndarray, target_index, window: float) -> float:
+    """Mean truncated squared distance ``min(d / window, 1)^2`` source -> target and target -> source, averaged.
+
+    One-sided, a partial overlap rewards a source shrunk into it (more of its points find a partner: the
+    3DMatch hotel3 pair's minimum lies 3 % below the true scale) and target -> source rewards one enlarged over
+    it; the two biases pull apart, their mean is minimal within 0.3-0.8 % of the true scale on the
+    3DMatch pairs where the Sim(3) refinement ends 0.2-1.2 % off (bench/diagnostics/scale_profile.py)."""
+    from mapfuse.geometry.neighbors import NeighborIndex
+
+    moved = tf.apply(T, source)
+    _, d_st = target_index.nearest(moved)
+    _, d_ts = NeighborIndex(moved).nearest(target)
+    w2 = window ** 2
+    return 0.5 * float(np.minimum(d_st / w2, 1.0).mean() + np.minimum(d_ts / w2, 1.0).mean())
+
+
+def scale_profile(source, target, T: np.ndarray, cfg: FineConfig, steps: tuple[float, ...]) -> ScaleProfile:
+    """Rigid refinements (``cfg`` at one level, scale held) started at the scale of ``T`` times ``1 + step``
+    (about the source centroid) for each step, each scored by ``symmetric_overlap_cost`` in ``cfg``'s window
+    on the clouds at ``cfg``'s voxel. A parabola in log-scale through the scores gives the best factor;
+    the answer is refined once more, rigidly, at that scale."""
+    from mapfuse.geometry.neighbors import NeighborIndex
+    from mapfuse.registration.prepared import PreparedCloud
+
+    src = np.asarray(source.original_points if hasattr(source, "original_points") else source, float)
+    tgt = np.asarray(target.original_points if hasattr(target, "original_points") else target, float)
+    s0 = tf.sim3_decompose(T)[0]
+    voxel = cfg.voxel_size or 0.0
+    kw = dict(anchor=cfg.voxel_anchor, k_neighbors=cfg.k_neighbors or 20, normal_radius=cfg.normal_radius,
+              num_threads=cfg.num_threads)
+    src_p = PreparedCloud.prepare(src, voxel / s0, viewpoint=cfg.source_viewpoint, **kw)
+    tgt_p = PreparedCloud.prepare(tgt, voxel, viewpoint=cfg.target_viewpoint, **kw)
+    rigid = replace(cfg, with_scale=False, pyramid_levels=1, voxel_size=None)
+    window = cfg.max_correspondence_distance or 4.0 * max(voxel, 1e-12)
+    centroid = src.mean(axis=0)
+    index = NeighborIndex(tgt_p.original_points)
+    src_pts, tgt_pts = src_p.original_points, tgt_p.original_points
+
+    def refined(factor: float) -> np.ndarray:
+        return register(src_p, tgt_p, init=scale_about(T, factor, centroid), config=rigid).T_target_source
+
+    factors = [1.0 + s for s in steps]
+    costs = [symmetric_overlap_cost(refined(f), src_pts, tgt_pts, index, window) for f in factors]
+    x = np.log(factors)
+    a, b, _ = np.polyfit(x, costs, 2)
+    if a <= 0:
+        return ScaleProfile(factors, costs, None, None)
+    x_best = -b / (2 * a)
+    if not x.min() <= x_best <= x.max():
+        return ScaleProfile(factors, costs, None, None)
+    best = float(np.exp(x_best))
+    return ScaleProfile(factors, costs, best, refined(best))
+
+
+def scale_not_settled(profile: ScaleProfile, max_shift: float) -> str | None:
+    """A trusted Sim(3) needs the overlap-symmetric cost to curve up around its scale and to be minimal
+    within ``max_shift`` of it: otherwise the geometry does not pin the scale to that fraction (the 3DMatch
+    redkitchen 7 -> 0 pair, 29 % overlap: the refinement ends 5 % small, the symmetric cost 1.4 % from it)."""
+    lo, hi = min(profile.factors) - 1.0, max(profile.factors) - 1.0
+    if profile.best_factor is None:
+        return (f"scale not pinned down: the overlap cost does not curve up between {lo:+.0%} and {hi:+.0%} "
+                "of the refined scale")
+    shift = profile.best_factor - 1.0
+    if abs(shift) > max_shift:
+        return (f"scale not pinned down to {max_shift:.0%}: the overlap cost is least {shift:+.1%} from the "
+                "refined scale")
+    return None
