@@ -63,3 +63,21 @@ def test_sim3_on_full_resolution_fragments_is_right_or_refused(data_dir, name):
     src, tgt, T_gt = load_pair(data_dir, name)
     for seed in (11, 12):
         check_scaled(src, tgt, T_gt, seed)
+
+
+@pytest.mark.slow
+def test_p2p_on_a_full_resolution_fragment_converges_or_says_it_stopped(data_dir):
+    """redkitchen 7 -> 0 at full resolution (246 k / 258 k points), default settings as `mapfuse register --method
+    p2p` uses them, from 5 deg / 8 cm off: before, "did not converge within 50 iterations"; a cost still falling
+    now gets more iterations (measured: converged at 63)."""
+    src, tgt, T_gt = load_pair(data_dir, "3dmatch_redkitchen_7_0")
+    start = tf.make_transform(tf.so3_exp(np.radians(5.0) * np.array([0.6, 0.8, 0.0])), [0.06, -0.04, 0.04]) @ T_gt
+    r = register(src, tgt, "p2p", init=start)
+    assert r.converged or r.stopped_improving, r.reason
+    assert r.iterations > 50  # it needed the extension
+    e = tf.transform_errors(r.T_target_source, T_gt)
+    # p2p on this 29 % overlap settles 3.5 deg from the benchmark's pose (GICP 2.3 deg; the ground truth itself is
+    # good to about a degree): closer than the start, and never worse
+    assert e["rotation_error_deg"] < 4.5 and e["translation_error"] < 0.3, e
+    d = r.to_dict()
+    assert "stopped_improving" in d and d["reason"]

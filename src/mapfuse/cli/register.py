@@ -29,7 +29,7 @@ def add_parser(sub) -> None:
     p.add_argument("--voxel", type=nonnegative_float, help="voxel size for downsampling (target units); 0 disables")
     p.add_argument("--max-distance", type=MAX_DISTANCE, help="maximum correspondence distance, (0, 1e9] "
                    "(default: from the voxel size)")
-    p.add_argument("--max-iterations", type=positive_int, default=50, help="ICP iterations at most (default 50)")
+    p.add_argument("--max-iterations", type=positive_int, help="ICP iterations at most (default: 50, and up to 150 more while the cost still falls)")
     p.add_argument("--kernel", choices=KERNELS, help="robust kernel (default: none; cauchy with --global)")
     p.add_argument("--kernel-scale", type=positive_float, help="robust kernel width (default: from the data)")
     p.add_argument("--pyramid", type=positive_int, help="coarse-to-fine voxel pyramid levels (default: 1; 3 with --global)")
@@ -80,12 +80,15 @@ def run(args: argparse.Namespace) -> int:
     else:
         fine_res = register(src, tgt, init=init, config=fine)
         out = fine_res.to_dict()
-        trusted = fine_res.converged and not fine_res.degenerate
+        # a cost that stopped falling (the lowest-cost pose returned) is an answer, not a refusal
+        trusted = (fine_res.converged or fine_res.stopped_improving) and not fine_res.degenerate
+        if fine_res.stopped_improving:
+            status(f"note: {fine_res.reason}")
         if fine_res.degenerate:
             refusal = DegenerateGeometryError(
                 f"registration unreliable: the geometry leaves {len(fine_res.degenerate_directions)} "
                 "direction(s) unconstrained (a plane or a line?)")
-        elif not fine_res.converged:
+        elif not fine_res.converged and not fine_res.stopped_improving:
             refusal = RegistrationError(f"registration did not converge within {fine_res.iterations} iterations")
     # flatten the headline fields so every result file has them at the top level
     headline = fine_res.to_dict()

@@ -107,7 +107,15 @@ class FineConfig:
     method: Method = "gicp"
     with_scale: Bool = False
     max_correspondence_distance: Optional[Pos] = None  # None: 4 x voxel (or resolution)
-    max_iterations: Int = Field(50, ge=1)
+    # None: 50, and a cost still falling past them gets up to extra_iterations_while_improving more, improving_window
+    # at a time (p2p from 5 deg on the full-resolution 3DMatch redkitchen 7 -> 0 fragment: 63 iterations; before,
+    # "did not converge within 50"); a number given is a hard limit (verification's 15-iteration refinements)
+    max_iterations: Optional[Int] = Field(None, ge=1)
+    extra_iterations_while_improving: Int = Field(150, ge=0)
+    improving_window: Int = Field(10, ge=1)
+    # "still falling": the truncated cost dropped by more than this (relative) over the window; a cost flatter than
+    # that ends the iteration with the lowest-cost pose and ``stopped_improving`` in the result
+    improving_tolerance: Pos = 1e-4
     rotation_tolerance_rad: Optional[Pos] = None  # None: 1e-3 (p2p 1e-4: its fixed-point steps crawl)
     translation_tolerance: Optional[Pos] = None  # None: 1e-2 x voxel (or resolution); p2p 1e-3 x
     kernel: Optional[Kernel] = None  # None: "none" alone, "cauchy" in the coarse-to-fine pipeline

@@ -51,6 +51,7 @@ STOP_TOLERANCES_OTHER = (1e-3, 1e-2)
 # (refinements from 3 % above and below must agree within 1 %) needs the tight stop: the looser one left a
 # real urban tile's probes 2.1 % apart (tests/test_output_sets.py)
 STOP_TOLERANCES_SIM3 = (1e-4, 1e-3)
+DEFAULT_MAX_ITERATIONS = 50  # FineConfig.max_iterations None: 50, extended while the cost still falls
 # a pose scale this close to 1 sizes the source's voxels as 1 does (a 1e-6 change of a voxel moves no sample
 # that matters, while an incommensurate lattice reassigns every voxel face's points)
 RIGID_SCALE_TOLERANCE = 1e-6
@@ -143,12 +144,30 @@ def _check_cloud(name: str, pts: np.ndarray) -> None:
         raise InputError(f"{name} cloud has {len(pts)} points; registration needs at least 3")
 
 
+def _improving(energies: list[float], window: int, tolerance: float) -> bool:
+    """The truncated cost fell by more than ``tolerance`` (relative) over the last ``window`` iterations."""
+    if len(energies) <= window:
+        return True
+    before = energies[-window - 1]
+    return before - min(energies[-window:]) > tolerance * max(before, 1e-300)
+
+
 def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, rot_tol: float, trans_tol: float, scale0: float,
              lvl_dist: float):
-    """Steps from T until the increment is below tolerance; returns (T, iterations, converged)."""
+    """Steps from T until the increment is below tolerance; returns (T, iterations, converged, stopped_improving).
+
+    At ``max_iterations`` (not given: DEFAULT_MAX_ITERATIONS) a cost still falling gets more,
+    ``improving_window`` at a time up to ``extra_iterations_while_improving`` (only when not given); an iteration stopped with a flat cost returns the lowest-cost pose
+    seen (Anderson-accelerated p2p oscillates about its minimum by more than the stop tolerance)."""
     need = max(cfg.min_correspondences, factor.dof)
     accel = AndersonAccelerator(cfg.anderson_memory) if factor.name == "p2p" and cfg.anderson_memory > 0 else None
-    for it in range(1, cfg.max_iterations + 1):
+    limit = cfg.max_iterations or DEFAULT_MAX_ITERATIONS
+    cap = limit + (cfg.extra_iterations_while_improving if cfg.max_iterations is None else 0)
+    energies: list[float] = []
+    best_energy, best_T = np.inf, T
+    it = 0
+    while True:
+        it += 1
         T_new = factor.step(T)
         m = int(factor.valid.sum())
         if m < need:
@@ -159,15 +178,25 @@ def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, rot_tol: float, tra
             raise RegistrationError("the solve produced a non-finite transform")
         if factor.dof == 7 and not 1e-6 < tf.sim3_decompose(T_new)[0] / scale0 < 1e6:
             raise RegistrationError("the scale estimate diverged (the clouds barely overlap?)")
+        # the truncated cost at T, from the search the step just made
+        energy = float(np.minimum(factor.d2, lvl_dist ** 2).mean())
+        energies.append(energy)
+        if energy < best_energy:
+            best_energy, best_T = energy, T
         drot, dtrans = pose_step(T_new, T)
         if drot < rot_tol and dtrans < trans_tol:
-            return T_new, it, True
-        if accel is not None:
-            # the truncated cost at T (from the search the step just made) accepts or rejects the last jump
-            energy = float(np.minimum(factor.d2, lvl_dist ** 2).mean())
+            return T_new, it, True, False
+        if it >= limit:
+            if limit < cap and _improving(energies, cfg.improving_window, cfg.improving_tolerance):
+                limit = min(limit + cfg.improving_window, cap)
+            else:
+                break
+        if accel is not None:  # the cost at T accepts or rejects the last jump
             T_new = accel.next(T, T_new, energy)
         T = T_new
-    return T, cfg.max_iterations, False
+    if not _improving(energies, cfg.improving_window, cfg.improving_tolerance):
+        return best_T, it, False, True
+    return T_new, it, False, False
 
 
 def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud | np.ndarray | PreparedCloud,
@@ -254,10 +283,16 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
                                   gicp_covariance=cfg.gicp_covariance, num_threads=cfg.num_threads)
         factor = make_factor(cfg.method, src_l, tgt_l, settings)
         T_c = tf.translation_matrix(-tgt_l.offset) @ T_w @ tf.translation_matrix(src_l.offset)
-        T_c, iters, converged = _iterate(factor, T_c, cfg, rot_tol, trans_tol, scale0, lvl_dist)
+        T_c, iters, converged, stalled = _iterate(factor, T_c, cfg, rot_tol, trans_tol, scale0, lvl_dist)
         total_iters += iters
         T_w = tf.translation_matrix(tgt_l.offset) @ T_c @ tf.translation_matrix(-src_l.offset)
-    reason = "increment below tolerance" if converged else "max iterations reached"
+    if converged:
+        reason = "increment below tolerance"
+    elif stalled:
+        reason = (f"stopped improving: the cost fell less than {cfg.improving_tolerance:g} (relative) over the last "
+                  f"{cfg.improving_window} of {iters} iterations; the lowest-cost pose is returned")
+    else:
+        reason = "max iterations reached"
 
     # final statistics on the finest level, in its centred frame; once converged the last search's
     # correspondences (one step below tolerance away) are kept instead of searching again
@@ -292,6 +327,7 @@ def register(source: PointCloud | np.ndarray | PreparedCloud, target: PointCloud
         iterations=total_iters,
         converged=converged,
         reason=reason,
+        stopped_improving=bool(stalled and not converged),
         time_s=time.perf_counter() - t0,
         covariance=cov,
         covariance_order=["rx", "ry", "rz", "tx", "ty", "tz"] + (["log_scale"] if factor.dof == 7 else []),

@@ -157,7 +157,7 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         problems.append(f"global registration unreliable: {g.reason}")
     if fine.fitness < min_fitness:
         problems.append(f"fine fitness {fine.fitness:.3f} below {min_fitness}")
-    if not fine.converged:
+    if not fine.converged and not fine.stopped_improving:
         problems.append(f"fine registration did not converge ({fine.reason})")
     if fine.degenerate:
         problems.append(f"geometry leaves {len(fine.degenerate_directions)} direction(s) unconstrained")

@@ -51,6 +51,8 @@ class RegistrationResult:
     voxel_size: float = 0.0
     max_correspondence_distance: float = 0.0
     covariance_point: np.ndarray | None = None  # the point the perturbation rotates about; None: the origin
+    # not converged, but the cost stopped falling: the pose is the lowest-cost one the iteration reached
+    stopped_improving: bool = False
 
     def covariance_at(self, point) -> np.ndarray:
         """The covariance re-expressed for a perturbation about ``point`` (target frame; zeros: the origin)."""
@@ -91,6 +93,7 @@ class RegistrationResult:
             "num_correspondences": self.num_correspondences,
             "iterations": self.iterations,
             "converged": self.converged,
+            "stopped_improving": self.stopped_improving,
             "reason": self.reason,
             "time_s": self.time_s,
             "covariance": self.covariance,
