@@ -159,7 +159,8 @@ def fine_rows(pairs: dict, draws: int, repeats: int, threads: int) -> list[dict]
                     cands[f"open3d {kind}"] = (lambda fn=fn, init=init: fn(src, tgt, init))
             res = interleaved(cands, repeats=repeats)
             for label, rec in res.items():
-                d = per.setdefault(label, {"times": [], "r": [], "t": [], "iters": [], "converged": [], "error": None})
+                d = per.setdefault(label, {"times": [], "r": [], "t": [], "iters": [], "converged": [], "stopped": [],
+                                           "error": None})
                 if rec["error"]:
                     d["error"] = rec["error"]
                     continue
@@ -172,6 +173,7 @@ def fine_rows(pairs: dict, draws: int, repeats: int, threads: int) -> list[dict]
                 if hasattr(v, "iterations"):
                     d["iters"].append(v.iterations)
                     d["converged"].append(bool(v.converged))
+                    d["stopped"].append(bool(getattr(v, "stopped_improving", False)))
         base = per.get("small_gicp GICP", {}).get("times")
         for label, d in per.items():
             row = {"case": "fine", "data": name, "method": label, "voxel": voxel, "window": window,
@@ -183,7 +185,8 @@ def fine_rows(pairs: dict, draws: int, repeats: int, threads: int) -> list[dict]
                 if base:
                     row["x_small_gicp_gicp"] = float(np.median(np.array(d["times"]) / np.array(base)))
                 if d["iters"]:
-                    row.update(iterations=int(np.max(d["iters"])), converged=f"{sum(d['converged'])}/{len(d['converged'])}")
+                    row.update(iterations=int(np.max(d["iters"])), converged=f"{sum(d['converged'])}/{len(d['converged'])}",
+                               stopped_improving=int(sum(d["stopped"])))
             rows.append(row)
         if not peers.available("open3d"):
             rows.append({"case": "fine", "data": name, "method": "open3d", "error": "missing (not importable)"})
@@ -283,16 +286,16 @@ def print_tables(rows: list[dict]) -> None:
     fine = [r for r in rows if r["case"] == "fine"]
     if fine:
         print("| pair | method | time [ms] | / small_gicp GICP | median err_r [deg] | max err_r | median err_t [m] | "
-              "max err_t | iterations (max) | converged |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
+              "max err_t | iterations (max) | converged | stopped improving |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in fine:
             if r.get("error") and "median_r_deg" not in r:
-                print(f"| {r['data']} | {r['method']} | {r['error']} ||||||||")
+                print(f"| {r['data']} | {r['method']} | {r['error']} |||||||||")
                 continue
             x = r.get("x_small_gicp_gicp")
             print(f"| {r['data']} | {r['method']} | {r['time_ms']:.1f} | {'' if x is None else f'{x:.2f}x'} | "
                   f"{r['median_r_deg']:.3f} | {r['max_r_deg']:.3f} | {r['median_t']:.4f} | {r['max_t']:.4f} | "
-                  f"{r.get('iterations', '')} | {r.get('converged', '')} |")
+                  f"{r.get('iterations', '')} | {r.get('converged', '')} | {r.get('stopped_improving', '')} |")
     glob = [r for r in rows if r["case"] == "global"]
     if glob:
         print("\n| pair | method | right | trusted | trusted wrong | trusted scale > 1 % off | max trusted scale err | "

@@ -253,25 +253,52 @@ class ScaleProfile:
     costs: list[float]
     best_factor: float | None  # the fitted parabola's minimum; None: the cost does not curve up around the answer
     T_target_source: np.ndarray | None  # the rigid refinement at best_factor (None with it)
+    weights: tuple[float, float] = (0.5, 0.5)  # of source -> target and target -> source (overlap_weights)
 
     def to_dict(self) -> dict:
-        return {"factors": self.factors, "costs": self.costs, "best_factor": self.best_factor}
+        return {"factors": self.factors, "costs": self.costs, "best_factor": self.best_factor,
+                "weights": list(self.weights)}
 
 
-def symmetric_overlap_cost(T: np.ndarray, source: np.ndarray, target: np.ndarray, target_index, window: float) -> float:
-    """Mean truncated squared distance ``min(d / window, 1)^2`` source -> target and target -> source, averaged.
+def _truncated(d2: np.ndarray, window: float) -> np.ndarray:
+    return np.minimum(d2 / window ** 2, 1.0)
 
-    One-sided, a partial overlap rewards a source shrunk into it (more of its points find a partner: the
-    3DMatch hotel3 pair's minimum lies 3 % below the true scale) and target -> source rewards one enlarged over
-    it; the two biases pull apart, their mean is minimal within 0.3-0.8 % of the true scale on the
-    3DMatch pairs where the Sim(3) refinement ends 0.2-1.2 % off (bench/diagnostics/scale_profile.py)."""
+
+def overlap_distances(T: np.ndarray, source: np.ndarray, target: np.ndarray, target_index) -> tuple[np.ndarray, np.ndarray]:
+    """Squared nearest-neighbour distances source -> target and target -> source, after ``T``."""
     from mapfuse.geometry.neighbors import NeighborIndex
 
     moved = tf.apply(T, source)
     _, d_st = target_index.nearest(moved)
     _, d_ts = NeighborIndex(moved).nearest(target)
-    w2 = window ** 2
-    return 0.5 * float(np.minimum(d_st / w2, 1.0).mean() + np.minimum(d_ts / w2, 1.0).mean())
+    return d_st, d_ts
+
+
+def overlap_weights(d_st: np.ndarray, d_ts: np.ndarray, window: float) -> tuple[float, float]:
+    """Weights of the two directions of ``symmetric_overlap_cost``: each direction is biased by the points of its
+    own cloud outside the overlap (they pull the scale toward what lets them in), so source -> target gets the
+    target's non-overlap fraction and target -> source the source's. A source inside the target (a local map
+    in a wide reference, fitness ~1) is then scored source -> target alone, a mutual partial overlap both ways
+    about equally."""
+    fitness = float((d_st <= window ** 2).mean())
+    coverage = float((d_ts <= window ** 2).mean())
+    out_s, out_t = 1.0 - fitness, 1.0 - coverage
+    if out_s + out_t <= 1e-9:
+        return 0.5, 0.5
+    return out_t / (out_s + out_t), out_s / (out_s + out_t)
+
+
+def symmetric_overlap_cost(T: np.ndarray, source: np.ndarray, target: np.ndarray, target_index, window: float,
+                           weights: tuple[float, float] = (0.5, 0.5)) -> float:
+    """Mean truncated squared distance ``min(d / window, 1)^2`` source -> target and target -> source, weighted
+    (``overlap_weights``).
+
+    One-sided, a partial overlap rewards a source shrunk into it (more of its points find a partner: the
+    3DMatch hotel3 pair's minimum lies 3 % below the true scale) and target -> source rewards one enlarged over
+    it; the two biases pull apart, their mean is minimal within 0.3-0.8 % of the true scale on the
+    3DMatch pairs where the Sim(3) refinement ends 0.2-1.2 % off (bench/diagnostics/scale_profile.py)."""
+    d_st, d_ts = overlap_distances(T, source, target, target_index)
+    return float(weights[0] * _truncated(d_st, window).mean() + weights[1] * _truncated(d_ts, window).mean())
 
 
 def scale_profile(source, target, T: np.ndarray, cfg: FineConfig, steps: tuple[float, ...]) -> ScaleProfile:
@@ -299,17 +326,18 @@ def scale_profile(source, target, T: np.ndarray, cfg: FineConfig, steps: tuple[f
     def refined(factor: float) -> np.ndarray:
         return register(src_p, tgt_p, init=scale_about(T, factor, centroid), config=rigid).T_target_source
 
+    weights = overlap_weights(*overlap_distances(T, src_pts, tgt_pts, index), window)
     factors = [1.0 + s for s in steps]
-    costs = [symmetric_overlap_cost(refined(f), src_pts, tgt_pts, index, window) for f in factors]
+    costs = [symmetric_overlap_cost(refined(f), src_pts, tgt_pts, index, window, weights) for f in factors]
     x = np.log(factors)
     a, b, _ = np.polyfit(x, costs, 2)
     if a <= 0:
-        return ScaleProfile(factors, costs, None, None)
+        return ScaleProfile(factors, costs, None, None, weights)
     x_best = -b / (2 * a)
     if not x.min() <= x_best <= x.max():
-        return ScaleProfile(factors, costs, None, None)
+        return ScaleProfile(factors, costs, None, None, weights)
     best = float(np.exp(x_best))
-    return ScaleProfile(factors, costs, best, refined(best))
+    return ScaleProfile(factors, costs, best, refined(best), weights)
 
 
 def scale_not_settled(profile: ScaleProfile, max_shift: float) -> str | None:
