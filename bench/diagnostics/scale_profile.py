@@ -44,33 +44,31 @@ def main():
             s_true = tf.sim3_decompose(true)[0]
             e = tf.transform_errors(r.T_target_source, true)
             print(f"{name} pose {k}: trusted {r.trustworthy} ({r.reason[:90]}); global scale err "
-                  f"{tf.sim3_decompose(g.T_target_source)[0] / s_true - 1:+.4f}, fine {r.scale / s_true - 1:+.4f}, "
+                  f"{tf.sim3_decompose(g.T_target_source)[0] / s_true - 1:+.4f}, Sim(3) refinement "
+                  f"{(r.scale_profile or {}).get('refined_scale', r.scale) / s_true - 1:+.4f}, answer {r.scale / s_true - 1:+.4f}, "
                   f"rot {e['rotation_error_deg']:.2f} deg", flush=True)
             gv = g.voxel_size_target
             fcfg = FineConfig(method="gicp", with_scale=False, voxel_size=gv / 2, max_correspondence_distance=gv,
                               pyramid_levels=1, kernel="cauchy", kernel_scale=gv / 2, gicp_covariance="normalised")
             c = moved.mean(axis=0)
-            from scipy.spatial import cKDTree
+            from mapfuse.geometry.neighbors import NeighborIndex
             from mapfuse.geometry.voxel import voxel_downsample
+            from mapfuse.registration.trust import overlap_distances, overlap_weights
+
             td = voxel_downsample(tgt, gv / 2)
             sd = voxel_downsample(moved, gv / 2 / r.scale)
-            tt = cKDTree(td)
-            m0 = tf.apply(r.T_target_source, sd)
-            core_s = tt.query(m0)[0] < gv / 2
-            core_t = cKDTree(m0).query(td)[0] < gv / 2
+            index = NeighborIndex(td)
+            w = gv
+            wst, wts = overlap_weights(*overlap_distances(r.T_target_source, sd, td, index), w)
             line = []
             for f in (0.96, 0.97, 0.98, 0.99, 1.0, 1.01, 1.02, 1.03, 1.04):
-                T0 = scale_about(r.T_target_source, f, c)
-                q = register(moved, tgt, init=T0, config=fcfg)
-                w = q.max_correspondence_distance
-                cost = q.fitness * q.inlier_rmse ** 2 + (1 - q.fitness) * w ** 2
-                ms = tf.apply(q.T_target_source, sd)
-                d_st = tt.query(ms)[0]
-                d_ts = cKDTree(ms).query(td)[0]
-                a = np.minimum(d_st[core_s] / w, 2) ** 2
-                b = np.minimum(d_ts[core_t] / w, 2) ** 2
-                line.append(f"{q.scale / s_true - 1:+.3f}:{a.mean():.5f}/{b.mean():.5f}/{(a.mean() + b.mean()) / 2:.5f}")
-            print("   scale_err:st/ts/sym " + "  ".join(line), flush=True)
+                q = register(moved, tgt, init=scale_about(r.T_target_source, f, c), config=fcfg)
+                d_st, d_ts = overlap_distances(q.T_target_source, sd, td, index)
+                a = np.minimum(d_st / w ** 2, 1).mean()
+                b = np.minimum(d_ts / w ** 2, 1).mean()
+                line.append(f"{q.scale / s_true - 1:+.3f}:{a:.4f}/{b:.4f}/{wst * a + wts * b:.4f}")
+            print(f"   weights {wst:.2f}/{wts:.2f}")
+            print("   true scale error: source->target / target->source / weighted " + "  ".join(line), flush=True)
 
 
 if __name__ == "__main__":

@@ -254,10 +254,11 @@ class ScaleProfile:
     best_factor: float | None  # the fitted parabola's minimum; None: the cost does not curve up around the answer
     T_target_source: np.ndarray | None  # the rigid refinement at best_factor (None with it)
     weights: tuple[float, float] = (0.5, 0.5)  # of source -> target and target -> source (overlap_weights)
+    refined_scale: float | None = None  # the Sim(3) refinement's scale, which the factors multiply
 
     def to_dict(self) -> dict:
-        return {"factors": self.factors, "costs": self.costs, "best_factor": self.best_factor,
-                "weights": list(self.weights)}
+        return {"refined_scale": self.refined_scale, "factors": self.factors, "costs": self.costs,
+                "best_factor": self.best_factor, "weights": list(self.weights)}
 
 
 def _truncated(d2: np.ndarray, window: float) -> np.ndarray:
@@ -332,12 +333,12 @@ def scale_profile(source, target, T: np.ndarray, cfg: FineConfig, steps: tuple[f
     x = np.log(factors)
     a, b, _ = np.polyfit(x, costs, 2)
     if a <= 0:
-        return ScaleProfile(factors, costs, None, None, weights)
+        return ScaleProfile(factors, costs, None, None, weights, s0)
     x_best = -b / (2 * a)
     if not x.min() <= x_best <= x.max():
-        return ScaleProfile(factors, costs, None, None, weights)
+        return ScaleProfile(factors, costs, None, None, weights, s0)
     best = float(np.exp(x_best))
-    return ScaleProfile(factors, costs, best, refined(best), weights)
+    return ScaleProfile(factors, costs, best, refined(best), weights, s0)
 
 
 def scale_not_settled(profile: ScaleProfile, max_shift: float) -> str | None:
