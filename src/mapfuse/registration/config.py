@@ -107,7 +107,15 @@ class FineConfig:
     method: Method = "gicp"
     with_scale: Bool = False
     max_correspondence_distance: Optional[Pos] = None  # None: 4 x voxel (or resolution)
-    max_iterations: Int = Field(50, ge=1)
+    # None: 50, and a cost still falling past them gets up to extra_iterations_while_improving more, improving_window
+    # at a time (p2p from 5 deg on the full-resolution 3DMatch redkitchen 7 -> 0 fragment: 63 iterations; before,
+    # "did not converge within 50"); a number given is a hard limit (verification's 15-iteration refinements)
+    max_iterations: Optional[Int] = Field(None, ge=1)
+    extra_iterations_while_improving: Int = Field(150, ge=0)
+    improving_window: Int = Field(10, ge=1)
+    # "still falling": the truncated cost dropped by more than this (relative) over the window; a cost flatter than
+    # that ends the iteration with the lowest-cost pose and ``stopped_improving`` in the result
+    improving_tolerance: Pos = 1e-4
     rotation_tolerance_rad: Optional[Pos] = None  # None: 1e-3 (p2p 1e-4: its fixed-point steps crawl)
     translation_tolerance: Optional[Pos] = None  # None: 1e-2 x voxel (or resolution); p2p 1e-3 x
     kernel: Optional[Kernel] = None  # None: "none" alone, "cauchy" in the coarse-to-fine pipeline
@@ -247,6 +255,13 @@ class GlobalConfig:
     max_global_scale_change: Fraction = 0.025  # right 0.00004-0.0124 (4 pairs, 120 poses), trusted-wrong 0.055-0.23
     max_trusted_scale_change: Fraction = 0.01  # a trusted Sim(3): refinements from +-scale_probe agree this well
     scale_probe: Fraction = 0.03  # the scale errors seen trusted on a partial room-scale overlap
+    # a trusted Sim(3)'s scale re-read from fixed-scale rigid refinements at these steps (trust.scale_profile): the
+    # overlap-symmetric cost's minimum (a parabola through them) replaces the Sim(3) refinement's scale, which a
+    # partial overlap pulls toward what fits it (3DMatch redkitchen 1 -> 0: +1.15 %, the profile's +0.5-0.8 %)
+    scale_profile_steps: tuple[float, ...] = (-0.02, -0.01, 0.0, 0.01, 0.02)
+    # ... and the answer is trusted only if that minimum lies within this of the refined scale (right answers
+    # 0.2-0.5 % on hotel3 / redkitchen 1 -> 0, the 5 %-off redkitchen 7 -> 0 answers 1.4 %; bench/diagnostics/scale_profile.py)
+    max_trusted_scale_shift: Fraction = 0.01
     # a sensor's positions, given, must lie above the target's lowest surface: a near-flat aerial map
     # fits its flip (surface seen from below) about as well as the truth (urban tile: 96.5 % within 10 ft)
     # (1.0 turns the check off: a session driven mostly under roofs against an airborne map without a floor)

@@ -242,3 +242,115 @@ def sensor_below_surface(positions, target, up_axis: int, voxel: float, cfg: Glo
         return (f"{frac:.0%} of the {tested} sensor positions over the target lie below its surface "
                 f"(max {cfg.max_positions_below_surface:.0%}): the map would be upside down or inside solids")
     return None
+
+
+@dataclass
+class ScaleProfile:
+    """The overlap-symmetric cost of fixed-scale rigid refinements around a similarity's scale
+    (``scale_profile``): ``factors`` multiply the answer's scale, ``costs`` are ``symmetric_overlap_cost``'s."""
+
+    factors: list[float]
+    costs: list[float]
+    best_factor: float | None  # the fitted parabola's minimum; None: the cost does not curve up around the answer
+    T_target_source: np.ndarray | None  # the rigid refinement at best_factor (None with it)
+    weights: tuple[float, float] = (0.5, 0.5)  # of source -> target and target -> source (overlap_weights)
+    refined_scale: float | None = None  # the Sim(3) refinement's scale, which the factors multiply
+
+    def to_dict(self) -> dict:
+        return {"refined_scale": self.refined_scale, "factors": self.factors, "costs": self.costs,
+                "best_factor": self.best_factor, "weights": list(self.weights)}
+
+
+def _truncated(d2: np.ndarray, window: float) -> np.ndarray:
+    return np.minimum(d2 / window ** 2, 1.0)
+
+
+def overlap_distances(T: np.ndarray, source: np.ndarray, target: np.ndarray, target_index) -> tuple[np.ndarray, np.ndarray]:
+    """Squared nearest-neighbour distances source -> target and target -> source, after ``T``."""
+    from mapfuse.geometry.neighbors import NeighborIndex
+
+    moved = tf.apply(T, source)
+    _, d_st = target_index.nearest(moved)
+    _, d_ts = NeighborIndex(moved).nearest(target)
+    return d_st, d_ts
+
+
+def overlap_weights(d_st: np.ndarray, d_ts: np.ndarray, window: float) -> tuple[float, float]:
+    """Weights of the two directions of ``symmetric_overlap_cost``: each direction is biased by the points of its
+    own cloud outside the overlap (they pull the scale toward what lets them in), so source -> target gets the
+    target's non-overlap fraction and target -> source the source's. A source inside the target (a local map
+    in a wide reference, fitness ~1) is then scored source -> target alone, a mutual partial overlap both ways
+    about equally."""
+    fitness = float((d_st <= window ** 2).mean())
+    coverage = float((d_ts <= window ** 2).mean())
+    out_s, out_t = 1.0 - fitness, 1.0 - coverage
+    if out_s + out_t <= 1e-9:
+        return 0.5, 0.5
+    return out_t / (out_s + out_t), out_s / (out_s + out_t)
+
+
+def symmetric_overlap_cost(T: np.ndarray, source: np.ndarray, target: np.ndarray, target_index, window: float,
+                           weights: tuple[float, float] = (0.5, 0.5)) -> float:
+    """Mean truncated squared distance ``min(d / window, 1)^2`` source -> target and target -> source, weighted
+    (``overlap_weights``).
+
+    One-sided, a partial overlap rewards a source shrunk into it (more of its points find a partner: the
+    3DMatch hotel3 pair's minimum lies 3 % below the true scale) and target -> source rewards one enlarged over
+    it; the two biases pull apart, their mean is minimal within 0.3-0.8 % of the true scale on the
+    3DMatch pairs where the Sim(3) refinement ends 0.2-1.2 % off (bench/diagnostics/scale_profile.py)."""
+    d_st, d_ts = overlap_distances(T, source, target, target_index)
+    return float(weights[0] * _truncated(d_st, window).mean() + weights[1] * _truncated(d_ts, window).mean())
+
+
+def scale_profile(source, target, T: np.ndarray, cfg: FineConfig, steps: tuple[float, ...]) -> ScaleProfile:
+    """Rigid refinements (``cfg`` at one level, scale held) started at the scale of ``T`` times ``1 + step``
+    (about the source centroid) for each step, each scored by ``symmetric_overlap_cost`` in ``cfg``'s window
+    on the clouds at ``cfg``'s voxel. A parabola in log-scale through the scores gives the best factor;
+    the answer is refined once more, rigidly, at that scale."""
+    from mapfuse.geometry.neighbors import NeighborIndex
+    from mapfuse.registration.prepared import PreparedCloud
+
+    src = np.asarray(source.original_points if hasattr(source, "original_points") else source, float)
+    tgt = np.asarray(target.original_points if hasattr(target, "original_points") else target, float)
+    s0 = tf.sim3_decompose(T)[0]
+    voxel = cfg.voxel_size or 0.0
+    kw = dict(anchor=cfg.voxel_anchor, k_neighbors=cfg.k_neighbors or 20, normal_radius=cfg.normal_radius,
+              num_threads=cfg.num_threads)
+    src_p = PreparedCloud.prepare(src, voxel / s0, viewpoint=cfg.source_viewpoint, **kw)
+    tgt_p = PreparedCloud.prepare(tgt, voxel, viewpoint=cfg.target_viewpoint, **kw)
+    rigid = replace(cfg, with_scale=False, pyramid_levels=1, voxel_size=None)
+    window = cfg.max_correspondence_distance or 4.0 * max(voxel, 1e-12)
+    centroid = src.mean(axis=0)
+    index = NeighborIndex(tgt_p.original_points)
+    src_pts, tgt_pts = src_p.original_points, tgt_p.original_points
+
+    def refined(factor: float) -> np.ndarray:
+        return register(src_p, tgt_p, init=scale_about(T, factor, centroid), config=rigid).T_target_source
+
+    weights = overlap_weights(*overlap_distances(T, src_pts, tgt_pts, index), window)
+    factors = [1.0 + s for s in steps]
+    costs = [symmetric_overlap_cost(refined(f), src_pts, tgt_pts, index, window, weights) for f in factors]
+    x = np.log(factors)
+    a, b, _ = np.polyfit(x, costs, 2)
+    if a <= 0:
+        return ScaleProfile(factors, costs, None, None, weights, s0)
+    x_best = -b / (2 * a)
+    if not x.min() <= x_best <= x.max():
+        return ScaleProfile(factors, costs, None, None, weights, s0)
+    best = float(np.exp(x_best))
+    return ScaleProfile(factors, costs, best, refined(best), weights, s0)
+
+
+def scale_not_settled(profile: ScaleProfile, max_shift: float) -> str | None:
+    """A trusted Sim(3) needs the overlap-symmetric cost to curve up around its scale and to be minimal
+    within ``max_shift`` of it: otherwise the geometry does not pin the scale to that fraction (the 3DMatch
+    redkitchen 7 -> 0 pair, 29 % overlap: the refinement ends 5 % small, the symmetric cost 1.4 % from it)."""
+    lo, hi = min(profile.factors) - 1.0, max(profile.factors) - 1.0
+    if profile.best_factor is None:
+        return (f"scale not pinned down: the overlap cost does not curve up between {lo:+.0%} and {hi:+.0%} "
+                "of the refined scale")
+    shift = profile.best_factor - 1.0
+    if abs(shift) > max_shift:
+        return (f"scale not pinned down to {max_shift:.0%}: the overlap cost is least {shift:+.1%} from the "
+                "refined scale")
+    return None
