@@ -48,6 +48,29 @@ class Odometry3DConfig:
     convergence_rotation_deg: Pos = 0.05
     # a registration is accepted only when it explains the scan
     min_fitness: Fraction = 0.3
+    # the reach of the first, coarse level (one scan point per cell of factor x voxel, matched within the
+    # cell): a prediction 10-19 deg off moves a point at 10 m by 1.6-3.3 m, beyond the fine level's 27
+    # cells of one voxel; hku2 scan 20 (0.38 m voxel, constant velocity 1.4 m off): 2 stays off, 3-6 recover
+    coarse_factor: Pos = 3.0
+    # each scan is also registered from the last pose (no motion): hand-held keyframes turn a median 7 deg
+    # a step and reverse, and constant velocity is then further off than standing still
+    zero_motion_hypothesis: Bool = True
+    # the judge a wrong alignment cannot fake: the fraction of the scan within factor x voxel of the map
+    # (the registrations' own fitness counts within their reach, where a scan slid 1.4 m still fits 0.47).
+    # hku2 scan 20: the true pose 0.64, the alignment 1.4 m off 0.31
+    tight_fitness_factor: Pos = 0.5
+    # a scan is doubtful (kept out of the map, bridged with a large covariance) below this tight fitness,
+    # or below doubtful_ratio x the median of the last usual_fitness_scans trusted scans. hku2: correct
+    # steps fit 0.34 (min) / 0.66 (5th pct) / 0.95 (median), against a map of one keyframe 0.35-0.53;
+    # alignments 1 m off 0.31-0.49 where the median was ~0.95
+    min_tight_fitness: Fraction = 0.2
+    doubtful_ratio: Fraction = 0.5
+    # the median over this many trusted scans is also where the predictions' search stops early: a result
+    # as good as the usual needs no other start (each start is a registration)
+    usual_fitness_scans: Int = Field(10, ge=1)
+    # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
+    # starts at the last pose), with a warning and a line in metrics.json
+    lost_after: Int = Field(3, ge=1)
     failed_sigma_m: Pos = 0.5  # m: a failed registration's stand-in prediction is this uncertain ...
     failed_sigma_deg: Pos = 5.0  # ... and this in rotation
     # global registration (features, no guess) against the local map: "always" for sequences whose

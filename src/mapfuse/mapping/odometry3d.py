@@ -32,7 +32,7 @@ from mapfuse.registration.kdtree import KdTree
 from mapfuse.mapping.config3d import Odometry3DConfig
 from mapfuse.mapping.deskew import deskew, normalized_stamps
 from mapfuse.mapping.hashed_fgicp import HashedTarget, register_hashed_fgicp
-from mapfuse.mapping.local_map import MapCovariances, MapNormals, VoxelHashMap
+from mapfuse.mapping.local_map import MapCovariances, MapNormals, VoxelHashMap, voxel_keys
 from mapfuse.mapping.point_hash import PointHash
 from mapfuse.registration import FineConfig, GlobalConfig, PreparedCloud, register, register_coarse_to_fine
 
@@ -56,6 +56,9 @@ class Odometry3DResult:
     max_range: float = 0.0
     thresholds: np.ndarray | None = None  # the correspondence threshold each scan used
     stage_s: dict = field(default_factory=dict)  # wall seconds per stage, summed over the scans
+    # [first, last] scan of each run of lost_after or more doubtful scans in a row (tracking lost: the pose
+    # stood at the last trusted one, not predicted forward)
+    lost_spans: list = field(default_factory=list)
 
 
 class AdaptiveThreshold:
@@ -78,6 +81,27 @@ class AdaptiveThreshold:
         if self.n == 0:
             return self.initial
         return float(np.clip(3.0 * np.sqrt(self.sse / self.n), self.minimum, self.maximum))
+
+
+def orthonormalized(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation replaced by the nearest rotation matrix (SVD): products of poses lose
+    orthogonality in the last bits each time, and unchecked the error doubles with each scan (GICP's poses
+    reached a non-positive determinant after ~300 scans)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] = -U[:, -1]
+        R = U @ Vt
+    out = np.array(T, dtype=float, copy=True)
+    out[:3, :3] = R
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def one_per_cell(points: np.ndarray, cell: float) -> np.ndarray:
+    """Indices of the first point in each occupied cubic cell of ``cell`` (ascending)."""
+    _, first = np.unique(voxel_keys(points, cell), return_index=True)
+    return np.sort(first)
 
 
 def _is_identity(T: np.ndarray) -> bool:
@@ -140,7 +164,11 @@ class Odometry3D:
         self.thresholds: list[float] = []
         self.events = {"global_registrations": 0, "global_untrusted": 0, "registration_failed": 0, "degenerate": 0,
                        "low_fitness": 0, "not_converged": 0,
-                       "skipped_scans": 0, "deskewed_scans": 0, "kept_out_of_map": 0}
+                       "skipped_scans": 0, "deskewed_scans": 0, "kept_out_of_map": 0, "doubtful": 0,
+                       "tracking_lost": 0}
+        self.failures_in_a_row = 0
+        self.lost_spans: list[list[int]] = []  # [first, last] scan of each run of lost_after+ doubtful scans
+        self._trusted_fitness: list[float] = []
         self.max_map_points = 0
         self.map: VoxelHashMap | None = None
         self._target: PreparedCloud | None = None
@@ -153,6 +181,7 @@ class Odometry3D:
         self.hashed = self.cfg.method == "fgicp"
         self._map_normals = MapNormals(self.cfg.k_neighbors, self.cfg.refresh_map_normals)
         self._htarget: HashedTarget | None = None
+        self._ctarget: HashedTarget | None = None  # the same map hashed at the coarse level's cell
         self.stage_s = dict.fromkeys(("deskew_crop", "downsample", "source_prep", "registration", "map_insert",
                                       "map_prep"), 0.0)
 
@@ -182,8 +211,8 @@ class Odometry3D:
         t0 = time.perf_counter()
         if not self.poses:
             raise InputError("the first scan of the sequence is unusable")
-        inc = self.delta if prior_increment is None else prior_increment
-        self.poses.append(self.poses[-1] @ inc)
+        inc = self._forward_increment(prior_increment)
+        self.poses.append(orthonormalized(self.poses[-1] @ inc))
         self.covs.append(_failed_covariance(self.cfg))
         self.thresholds.append(self.threshold.value)
         self.events["skipped_scans"] += 1
@@ -197,7 +226,7 @@ class Odometry3D:
         stamps_raw = cloud.timestamps if isinstance(cloud, PointCloud) else None
         if self.map is None:
             self._init(pts)
-        inc = self.delta if prior_increment is None else prior_increment
+        inc = self._forward_increment(prior_increment)
         s = normalized_stamps(pts, stamps_raw, cfg.deskew)
         if s is not None and self.poses and not _is_identity(inc):
             pts = deskew(pts, s, inc)
@@ -214,40 +243,126 @@ class Odometry3D:
         if not self.poses:  # the first scan defines the map frame
             pose, cov, ok = np.eye(4), np.diag([1e-8] * 3 + [1e-8] * 3), True
         else:
-            pred = self.poses[-1] @ inc
+            pred = orthonormalized(self.poses[-1] @ inc)
             thr = self.threshold.value
-            pose, cov, ok = self._register(map_pts, pred, thr)  # the registration's cloud is cut from the map's
+            pose, cov, ok = self._register(map_pts, self._predictions(pred), thr)
             if ok:  # a fallback's zero correction would shrink the threshold towards the next failure
                 self.threshold.update(tf.invert(pred) @ pose, tf.invert(self.poses[-1]) @ pose)
+            self._count_failure(not ok)
+        pose = orthonormalized(pose)
         self.thresholds.append(self.threshold.value)
         i = len(self.poses)
         if self.poses:
-            self.delta = tf.invert(self.poses[-1]) @ pose
+            self.delta = orthonormalized(tf.invert(self.poses[-1]) @ pose)
         self.poses.append(pose)
         self.covs.append(cov)
         rel = tf.invert(self._last_kf) @ pose
         if not self.keyframes or np.linalg.norm(rel[:3, 3]) >= self.kf_distance or \
                 np.degrees(_angle(rel)) >= cfg.keyframe_angle_deg:
-            if ok:  # a scan at its prediction only would corrupt the map every later scan registers against
+            if ok:  # a doubtful scan would corrupt the map every later scan registers against
                 self._insert(i, map_pts, pose)
             else:
                 self.events["kept_out_of_map"] += 1
         self.times.append(time.perf_counter() - t0)
         return pose
 
-    def _register(self, pts: np.ndarray, pred: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray, bool]:
-        """``pts``: the scan at the map's insertion voxel (finer than either registration needs)."""
+    # ------------------------------------------------------------ predictions and their judgement
+    def _forward_increment(self, prior_increment: np.ndarray | None) -> np.ndarray:
+        """The motion predicted for the next scan: the prior's, else the last one (constant velocity), but
+        none at all once ``lost_after`` scans in a row failed: their motion is not known, and repeating it
+        runs the pose away while the scans stay out of the map."""
+        if prior_increment is not None:
+            return prior_increment
+        return np.eye(4) if self.failures_in_a_row >= self.cfg.lost_after else self.delta
+
+    def _predictions(self, pred: np.ndarray) -> list[np.ndarray]:
+        """Where the registration starts: the prediction and, unless it is that already, no motion since the
+        last pose (hand-held keyframes turn ~7 deg a step and reverse: constant velocity is then the worse one)."""
+        out = [pred]
+        if self.cfg.zero_motion_hypothesis and not np.allclose(pred, self.poses[-1], atol=1e-9):
+            out.append(self.poses[-1].copy())
+        return out
+
+    def _count_failure(self, failed: bool) -> None:
+        i = len(self.poses)
+        if not failed:
+            self.failures_in_a_row = 0
+            return
+        self.failures_in_a_row += 1
+        if self.failures_in_a_row == self.cfg.lost_after:
+            log.warning("scan %d: %d registrations in a row doubtful: the motion is no longer predicted forward",
+                        i, self.failures_in_a_row)
+            self.lost_spans.append([i - self.cfg.lost_after + 1, i])
+            self.events["tracking_lost"] += 1
+        elif self.failures_in_a_row > self.cfg.lost_after:
+            self.lost_spans[-1][1] = i
+
+    def _register(self, pts: np.ndarray, preds: list[np.ndarray], thr: float) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``pts``: the scan at the map's insertion voxel (finer than either registration needs). Trusted only
+        when the best start's tight fitness says the scan fits as this sequence's scans usually do."""
         cfg = self.cfg
         if cfg.global_registration == "always":
-            found = self._register_global(pts, pred)
+            found = self._register_global(pts, preds[0])
             if found is not None:
                 return (*found, True)
-        pose, cov, ok = self._register_local(pts, pred, thr)
-        if not ok and cfg.global_registration == "on_failure":
-            found = self._register_global(pts, pred)
+        t0 = time.perf_counter()
+        try:
+            src = self._prepare_source(pts)
+        except MapfuseError as exc:
+            return self._failed(exc, preds[0])
+        self.stage_s["source_prep"] += time.perf_counter() - t0
+        fit, pose, cov, ok = self._best_start(src, preds, thr)
+        usual = self._usual_tight_fitness()
+        floor = cfg.min_tight_fitness if usual is None else max(cfg.min_tight_fitness, cfg.doubtful_ratio * usual)
+        trusted = ok and fit >= floor
+        if ok and not trusted:
+            self.events["doubtful"] += 1
+        if not trusted and cfg.global_registration == "on_failure":
+            found = self._register_global(pts, preds[0])
             if found is not None:
-                return (*found, True)
-        return pose, cov, ok
+                found_fit = self._tight_fitness(src[0], found[0])
+                if found_fit >= max(fit, floor):
+                    self._trusted_fitness.append(found_fit)
+                    return (*found, True)
+        if trusted:
+            self._trusted_fitness.append(fit)
+            return pose, cov, True
+        return pose, _failed_covariance(cfg), False
+
+    def _best_start(self, src: tuple, preds: list[np.ndarray], thr: float):
+        """(tight fitness, pose, covariance, registered) of the best registration from the predictions; the
+        best prediction itself where none registers."""
+        probe = src[0]
+        best_fit, best_pose = max(((self._tight_fitness(probe, p), p) for p in preds), key=lambda fp: fp[0])
+        best_cov, best_ok = _failed_covariance(self.cfg), False
+        for pred in preds:
+            pose, cov, ok = self._register_local(src, pred, thr)
+            if not ok:
+                continue
+            fit = self._tight_fitness(probe, pose)
+            if fit > best_fit or not best_ok:
+                best_fit, best_pose, best_cov, best_ok = fit, pose, cov, True
+        return best_fit, best_pose, best_cov, best_ok
+
+    def _usual_tight_fitness(self) -> float | None:
+        """The median tight fitness of the last trusted scans (None before there are enough): how well this
+        sequence's scans fit its map (overlap and noise differ between sensors and places)."""
+        recent = self._trusted_fitness[-self.cfg.usual_fitness_scans:]
+        return float(np.median(recent)) if len(recent) >= self.cfg.usual_fitness_scans else None
+
+    def _tight_fitness(self, probe: np.ndarray, pose: np.ndarray) -> float:
+        """Fraction of ``probe`` (sensor frame) within ``tight_fitness_factor`` voxels of the map at ``pose``."""
+        reach = self.cfg.tight_fitness_factor * self.voxel
+        world = tf.apply(pose, probe)
+        if self.hashed:
+            if self._htarget is None:
+                return 0.0
+            _, d2 = self._htarget.hash.nearest(world, reach)
+        else:
+            if self._target is None:
+                return 0.0
+            _, d2 = self._target.tree.nearest(world - self._target.offset)
+        return float(np.mean(d2 <= reach * reach))
 
     def _register_global(self, pts: np.ndarray, pred: np.ndarray):
         """Coarse-to-fine against the local map, the prediction one more start; None unless trusted."""
@@ -272,51 +387,59 @@ class Odometry3D:
             return None
         return r.T_target_source, body_covariance(r.fine_result, r.T_target_source)
 
-    def _register_local(self, pts: np.ndarray, pred: np.ndarray, thr: float):
-        if self.hashed:
-            return self._register_hashed(pts, pred, thr)
+    def _prepare_source(self, pts: np.ndarray) -> tuple:
+        """The scan as the registrations read it, once for all predictions: (points at the source voxel,
+        their normals (FGICP) or the PreparedCloud (GICP, point-to-plane), the indices of one point per
+        coarse cell)."""
         cfg = self.cfg
-        t0 = time.perf_counter()
-        src = PreparedCloud.prepare(pts, cfg.source_voxel_factor * self.voxel, k_neighbors=cfg.k_neighbors,
-                                    num_threads=cfg.num_threads)
-        try:
-            if len(src) < max(cfg.k_neighbors, MIN_SCAN_POINTS // 5):
-                raise InputError(f"{len(src)} points after downsampling")
-            if cfg.method != "p2plane":  # (p2plane needs no source surface) timed apart from the iterations
-                src.raw_normals
-            t1 = time.perf_counter()
-            self.stage_s["source_prep"] += t1 - t0
-            r = register(src, self._target, init=pred, config=self._fine_config(thr))
-            self.stage_s["registration"] += time.perf_counter() - t1
-        except MapfuseError as exc:
-            return self._failed(exc, pred)
-        return self._judge(r, pred)
-
-    def _register_hashed(self, pts: np.ndarray, pred: np.ndarray, thr: float):
-        cfg = self.cfg
-        t0 = time.perf_counter()
         v = cfg.source_voxel_factor * self.voxel
-        src = compiled_voxel_downsample(pts, v)
-        try:
+        if self.hashed:
+            src = compiled_voxel_downsample(pts, v)
             if len(src) < max(cfg.k_neighbors, MIN_SCAN_POINTS // 5):
                 raise InputError(f"{len(src)} points after downsampling")
             if self._htarget is None or len(self._htarget) < cfg.k_neighbors:
                 raise InputError(f"the local map has {0 if self._htarget is None else len(self._htarget)} points")
-            scan_hash = PointHash(src, cfg.normal_cell_factor * v, cfg.num_threads)
-            normals = scan_hash.normals(np.arange(len(src)), cfg.k_neighbors)[0]
-            t1 = time.perf_counter()
-            self.stage_s["source_prep"] += t1 - t0
-            r = register_hashed_fgicp(
-                src, normals, self._htarget, pred, max_distance=thr, epsilon=cfg.fgicp_epsilon,
-                max_iterations=cfg.max_iterations,
-                translation_tolerance=cfg.convergence_translation_factor * self.voxel,
-                rotation_tolerance_rad=float(np.deg2rad(cfg.convergence_rotation_deg)),
-                degeneracy_ratio=cfg.degeneracy_ratio, min_correspondences=cfg.min_correspondences,
-                num_threads=cfg.num_threads)
-            self.stage_s["registration"] += time.perf_counter() - t1
+            extra = PointHash(src, cfg.normal_cell_factor * v, cfg.num_threads).normals(np.arange(len(src)),
+                                                                                     cfg.k_neighbors)[0]
+        else:
+            extra = PreparedCloud.prepare(pts, v, k_neighbors=cfg.k_neighbors, num_threads=cfg.num_threads)
+            src = extra.original_points  # (PreparedCloud keeps its points centred)
+            if len(src) < max(cfg.k_neighbors, MIN_SCAN_POINTS // 5):
+                raise InputError(f"{len(src)} points after downsampling")
+            if cfg.method != "p2plane":  # (p2plane needs no source surface)
+                extra.raw_normals
+        return src, extra, one_per_cell(src, cfg.coarse_factor * self.voxel)
+
+    def _register_local(self, src: tuple, pred: np.ndarray, thr: float):
+        """Coarse to fine from ``pred``: one point per coarse cell matched within the coarse cell (the reach a
+        prediction 10-19 deg off needs), then the whole scan within ``thr``. (Fine only, from the same
+        predictions, never fit better by more than 0.02 on hku2: 266 scans, bench/mapping3d.py.)"""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        coarse = cfg.coarse_factor * self.voxel
+        try:
+            if self.hashed:
+                pts, normals, sub = src
+                start = self._fgicp(pts[sub], normals[sub], self._ctarget, pred, coarse).T_target_source
+                r = self._fgicp(pts, normals, self._htarget, start, thr)
+            else:
+                start = register(src[1], self._target, init=pred, config=self._fine_config(coarse)).T_target_source
+                r = register(src[1], self._target, init=start, config=self._fine_config(thr))
         except MapfuseError as exc:
             return self._failed(exc, pred)
+        finally:
+            self.stage_s["registration"] += time.perf_counter() - t0
         return self._judge(r, pred)
+
+    def _fgicp(self, pts: np.ndarray, normals: np.ndarray, target: HashedTarget, init: np.ndarray, reach: float):
+        cfg = self.cfg
+        return register_hashed_fgicp(
+            pts, normals, target, init, max_distance=reach, epsilon=cfg.fgicp_epsilon,
+            max_iterations=cfg.max_iterations,
+            translation_tolerance=cfg.convergence_translation_factor * self.voxel,
+            rotation_tolerance_rad=float(np.deg2rad(cfg.convergence_rotation_deg)),
+            degeneracy_ratio=cfg.degeneracy_ratio, min_correspondences=cfg.min_correspondences,
+            num_threads=cfg.num_threads)
 
     def _failed(self, exc: MapfuseError, pred: np.ndarray):
         log.info("scan %d: registration failed (%s); the prediction stands in", len(self.poses), exc)
@@ -375,6 +498,10 @@ class Odometry3D:
             hashed = PointHash(self.map.points, self.voxel, cfg.num_threads)
             normals = self._map_normals.update(hashed, self.map.points, n_old, kept, removed)
             self._htarget = HashedTarget(hashed, normals)
+            # one map point per voxel: the coarse level's cells would otherwise hold ~100 points each
+            sub = one_per_cell(self.map.points, self.voxel)
+            self._ctarget = HashedTarget(PointHash(self.map.points[sub], cfg.coarse_factor * self.voxel,
+                                                   cfg.num_threads), normals[sub])
             self.stage_s["map_prep"] += time.perf_counter() - t1
             return
         self._target = PreparedCloud(self.map.points, k_neighbors=cfg.k_neighbors, num_threads=cfg.num_threads,
@@ -393,4 +520,4 @@ class Odometry3D:
         return Odometry3DResult(np.array(self.poses), np.array(self.covs), np.array(self.keyframes, int),
                                 self.keyframe_points, np.array(self.times), dict(self.events), self.max_map_points,
                                 getattr(self, "voxel", 0.0), getattr(self, "max_range", 0.0),
-                                np.array(self.thresholds), dict(self.stage_s))
+                                np.array(self.thresholds), dict(self.stage_s), [list(s) for s in self.lost_spans])

@@ -26,6 +26,7 @@ def metrics_3d(result: Mapping3DResult) -> dict:
                   "by_proximity": int(sum(c.source == "proximity" for c in loops))},
         "optimisation": opt.summary() if opt is not None else None,
         "events": odo.events,
+        "tracking_lost": odo.lost_spans,  # [first, last] scan of each run the motion could not be followed
         "skipped_scans": result.skipped,
         "max_local_map_points": odo.max_map_points,
         "voxel_size": odo.voxel_size,
