@@ -65,8 +65,7 @@ class Odometry3DConfig:
     # alignments 1 m off 0.31-0.49 where the median was ~0.95
     min_tight_fitness: Fraction = 0.2
     doubtful_ratio: Fraction = 0.5
-    # the median over this many trusted scans is also where the predictions' search stops early: a result
-    # as good as the usual needs no other start (each start is a registration)
+    # the median over this many trusted scans is the usual fitness
     usual_fitness_scans: Int = Field(10, ge=1)
     # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
     # starts at the last pose), with a warning and a line in metrics.json
@@ -101,9 +100,27 @@ class Loop3DConfig:
     search_radius: Optional[Pos] = None  # m; None: 10 voxels
     drift_per_metre: NonNeg = 0.05
     max_candidates: Int = Field(3, ge=1)  # verified per query
-    # verification by registration (the trust checks)
-    min_fitness: Fraction = 0.5
-    max_rmse_factor: Pos = 0.65  # inlier RMSE <= factor x voxel (voxel centroids: ~0.5 when aligned)
+    # verification by registration (the trust checks). Measured on hku2 (lidar3d_fastlio_keyframes, 534
+    # candidates against optimized_poses.txt: 273 right within 0.4 m / 1.5 deg, 261 wrong by > 1 m or 5 deg):
+    # fitness and inlier RMSE overlap (right 0.10-0.96 / 0.24-0.38 m, wrong 0.03-0.88 / 0.27-0.52 m, voxel
+    # 0.38 m), so they only screen; the decision is the estimate, reverse and tight-fitness checks below
+    min_fitness: Fraction = 0.3
+    max_rmse_factor: Pos = 1.1  # inlier RMSE <= factor x voxel: every right hku2 loop was <= 1.0 voxel
+    # the verified pose may differ from the pose estimate by the drift the odometry can have gathered between
+    # the two keyframes (drift_per_metre x the path between them) plus this many voxels: hku2's right loops
+    # differ by <= 0.17 m (95 %), its wrong ones (slides along the hall, 1.3-5 m) by >= 1.25 m; 2 voxels
+    # let one wrong hkumb loop through (1.35 m off, voxel 0.77 m)
+    max_estimate_change_factor: Pos = 1.0
+    # registered the other way round (candidate onto query, from the inverse), the loop must come back to
+    # itself within factor x voxel and max_reverse_deg: right hku2 loops 0.03 m / 0.13 deg median (0.26 m /
+    # 0.62 deg at 95 %), wrong ones 0.47 m / 2.1 deg
+    max_reverse_factor: Pos = 0.5
+    max_reverse_deg: Pos = 1.0
+    # the fraction of the query within tight_fitness_factor x voxel of the candidate's points (its map voxel
+    # scan), which a slid alignment cannot fake as the matching distance of the registration's fitness
+    # allows: right hku2 loops 0.36 median, wrong 0.06
+    tight_fitness_factor: Pos = 0.5
+    min_tight_fitness: Fraction = 0.2
     correspondence_factor: Pos = 2.0  # final matching distance = factor x voxel
     coarse_factor: Pos = 6.0  # a first pass at factor x voxel pulls the estimate in
     free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails

@@ -4,9 +4,11 @@ A candidate pair (query keyframe k, older keyframe j) comes from Scan Context (r
 then the column-shift distance, whose best shift gives the yaw between the scans) or from the pose
 estimate (j's position within a search radius that grows with the travel since j). Every candidate is
 registered scan-to-scan (a wide pass, then a tight one) and accepted only when the trust checks pass:
-fitness and inlier RMSE at the tight threshold, no unconstrained direction, and (sensors at their frame
-origins) no aligned points in space a sensor saw empty. Accepted loops enter the pose graph with a
-robust kernel, so a false loop that passes cannot drag the graph alone.
+fitness and inlier RMSE at the matching threshold (a screen only), no unconstrained direction, a pose
+within the drift the odometry can have gathered since the candidate (plus a few voxels), the reverse
+registration coming back to the same pose, enough of the query within half a voxel of the candidate's
+points, and (sensors at their frame origins) no aligned points in space a sensor saw empty. Accepted
+loops enter the pose graph with a robust kernel, so a false loop that passes cannot drag the graph alone.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from mapfuse.mapping.odometry3d import body_covariance
 from mapfuse.mapping.scan_context import ScanContext, ScanContextConfig, scan_context, scan_context_distance, \
     shift_to_yaw
 from mapfuse.registration import FineConfig, PreparedCloud, register
+from mapfuse.registration.kdtree import KdTree
 from mapfuse.registration.visibility import alignment_violation
 
 log = logging.getLogger(__name__)
@@ -72,6 +75,7 @@ class LoopDetector3D:
                                         max_range=float(cfg.sc_max_range or max_range), min_points=cfg.sc_min_points)
         self.descriptors: dict[int, ScanContext] = {}
         self._prepared: dict[int, PreparedCloud] = {}
+        self._trees: dict[int, KdTree] = {}  # of each keyframe's points as given (the tight fitness's target)
 
     def describe(self, k: int, points: np.ndarray) -> None:
         if self.cfg.scan_context:
@@ -123,10 +127,18 @@ class LoopDetector3D:
                     out[j] = (j, "proximity", None, tf.invert(est[j]) @ est[k])
         return list(out.values())
 
+    def _tree(self, k: int, points: np.ndarray) -> KdTree:
+        if k not in self._trees:
+            self._trees[k] = KdTree(np.asarray(points, float), self.num_threads)
+        return self._trees[k]
+
     def verify(self, k: int, j: int, pts_k: np.ndarray, pts_j: np.ndarray, T0: np.ndarray, source: str,
-               sc_distance: float | None, T_est: np.ndarray) -> LoopCheck3D:
+               sc_distance: float | None, T_est: np.ndarray, travel: float | None = None) -> LoopCheck3D:
+        """``T_est``: the pose estimate's T_j_k; ``travel``: the path between the two (m), which bounds how far
+        the verified pose may be from the estimate (None: not checked, e.g. no estimate at all)."""
         cfg = self.cfg
         chk = LoopCheck3D(int(k), int(j), source, sc_distance)
+        tree_j = self._tree(j, pts_j)
         src, tgt = self._cloud(k, pts_k), self._cloud(j, pts_j)
         pts_k, pts_j = src.original_points, tgt.original_points
         fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=cfg.verify_k_neighbors,
@@ -150,6 +162,20 @@ class LoopDetector3D:
             problems.append(f"inlier RMSE {r.inlier_rmse:.4g} above {cfg.max_rmse_factor * self.voxel:.4g}")
         if r.degenerate:
             problems.append(f"geometry leaves {len(r.degenerate_directions)} direction(s) unconstrained")
+        if travel is not None and not problems:
+            allowed = cfg.max_estimate_change_factor * self.voxel + cfg.drift_per_metre * travel
+            chk.extra["allowed_change_m"] = float(allowed)
+            if chk.estimate_change_m > allowed:
+                problems.append(f"{chk.estimate_change_m:.3g} m from the pose estimate (drift allows {allowed:.3g})")
+        if not problems:
+            reach = cfg.tight_fitness_factor * self.voxel
+            _, d2 = tree_j.nearest(tf.apply(T, pts_k), reach)
+            tight = float(np.mean(np.isfinite(d2)))
+            chk.extra["tight_fitness"] = tight
+            if tight < cfg.min_tight_fitness:
+                problems.append(f"{tight:.0%} of the scan within {reach:.3g} m (need {cfg.min_tight_fitness:.0%})")
+        if not problems:
+            problems += self._reverse_check(chk, src, tgt, T, fine)
         if cfg.free_space and not problems:
             v = alignment_violation(T, pts_k, pts_j, np.zeros(3), np.zeros(3), tolerance=cfg.free_space_tolerance_factor * self.voxel)
             chk.free_space_violation = float(v)
@@ -160,6 +186,23 @@ class LoopDetector3D:
         if chk.accepted:
             chk.covariance = body_covariance(r, T).tolist()
         return chk
+
+    def _reverse_check(self, chk: LoopCheck3D, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
+                       fine: FineConfig) -> list[str]:
+        """The candidate registered onto the query from the inverse: a loop at a true pose comes back to it, one
+        slid into a local minimum along repeated structure mostly does not."""
+        cfg = self.cfg
+        try:
+            rr = register(tgt, src, init=tf.invert(T), config=fine,
+                          max_correspondence_distance=cfg.correspondence_factor * self.voxel)
+        except MapfuseError as exc:
+            return [f"reverse registration failed: {exc}"]
+        E = T @ rr.T_target_source
+        dt, dr = float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.linalg.norm(tf.so3_log(E[:3, :3]))))
+        chk.extra["reverse_disagreement_m"], chk.extra["reverse_disagreement_deg"] = dt, dr
+        if dt > cfg.max_reverse_factor * self.voxel or dr > cfg.max_reverse_deg:
+            return [f"the reverse registration disagrees by {dt:.3g} m / {dr:.2g} deg"]
+        return []
 
 
 def path_travel(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

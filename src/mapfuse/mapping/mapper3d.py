@@ -180,7 +180,7 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
         accepted = []
         for j, source, d, T0 in det.candidates(int(k), old, est, dist):
             chk = det.verify(int(k), j, odo.keyframe_points[int(k)], odo.keyframe_points[j], T0, source, d,
-                             tf.invert(est[j]) @ est[k])
+                             tf.invert(est[j]) @ est[k], float(dist[k] - dist[j]))
             checks.append(chk)
             if chk.accepted:
                 cov = np.array(chk.covariance) * lc.covariance_inflation
