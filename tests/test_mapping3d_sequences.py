@@ -80,3 +80,37 @@ def test_motion_that_cannot_be_followed_stops_the_pose_and_says_so(environment, 
     assert away.max() <= lost_after * step + 0.1
     np.testing.assert_allclose(est[12 + lost_after:, :3, 3], est[12 + lost_after - 1, :3, 3][None].repeat(
         len(est) - 12 - lost_after, 0), atol=0.05)
+
+
+def _kitti_poses(path) -> np.ndarray:
+    P = np.loadtxt(path).reshape(-1, 3, 4)
+    return np.concatenate([P, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (len(P), 1, 1))], axis=1)
+
+
+@pytest.mark.slow
+def test_hand_held_keyframes_with_their_loop_against_the_slam_reference(data_dir):
+    """hku2: 266 real solid-state keyframes of a hand-held walk (58.5 m, turning 7 deg a step and reversing)
+    with the defaults of `mapfuse map`: ATE against the SLAM reference (FAST-LIO2 + SC-PGO, ~2 cm locally),
+    the start-end loop found and no loop accepted that the reference contradicts. Measured: ATE 0.113 m
+    (odometry 0.102 m; was 9.1 m before the robust odometry; KISS-ICP 0.83 m with its defaults, 0.49 m at a
+    0.5 m voxel), 218 loops right, 0 wrong."""
+    from mapfuse.eval import ate
+    from mapfuse.io import read_cloud
+    from mapfuse.mapping.config import MapConfig
+    from mapfuse.mapping.mapper3d import map_scans
+    from mapfuse.trajectory import Trajectory
+
+    seq = data_dir / "lidar3d_fastlio_keyframes/hku2"
+    ref = _kitti_poses(seq / "optimized_poses.txt")
+    stamps = np.loadtxt(seq / "times.txt")
+    scans = ((read_cloud(p), None) for p in sorted((seq / "Scans").glob("*.pcd")))
+    res = map_scans(scans, stamps, MapConfig())
+    assert ate(Trajectory(stamps, ref), Trajectory(stamps, res.poses), align="se3").rmse_m < 0.2
+    assert ate(Trajectory(stamps, ref), Trajectory(stamps, res.odometry_poses), align="se3").rmse_m < 0.2
+    accepted = [c for c in res.loops if c.accepted]
+    for c in accepted:  # right loops are within 0.25 m / 1 deg of the reference's (itself ~0.2 m off there)
+        E = tf.invert(tf.invert(ref[c.candidate]) @ ref[c.query]) @ np.array(c.relative_pose)
+        assert np.linalg.norm(E[:3, 3]) < 1.0 and np.degrees(np.linalg.norm(tf.so3_log(E[:3, :3]))) < 5.0
+    n = len(ref)
+    assert any(min(c.query, c.candidate) < 0.1 * n and max(c.query, c.candidate) > 0.9 * n for c in accepted)
+    assert res.odometry.lost_spans == []
