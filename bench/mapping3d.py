@@ -10,6 +10,7 @@ process's CPU time per scan (median, all threads: less inflated by a busy machin
 
     PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py            # 60 scans, 30k points
     PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py --scans 120 --method gicp
+    PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py --real   # every real keyframe sequence (mapping3d_real.py)
 """
 
 from __future__ import annotations
@@ -89,6 +90,13 @@ def run_kiss(scans, max_range: float, threads: int):
 
 
 def main() -> None:
+    import sys
+
+    if "--real" in sys.argv:  # the real keyframe sequences of ../shared/data (bench/mapping3d_real.py)
+        sys.argv.remove("--real")
+        from mapping3d_real import main as real_main
+
+        return real_main()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scans", type=int, default=60)
     ap.add_argument("--points", type=int, default=30000)

@@ -10,6 +10,8 @@ is wrong when its relative pose is more than LOOP_WRONG_M or LOOP_WRONG_DEG from
 the reference is only good to ~0.2 m / 0.5 deg across its own loops, README 3<->262).
 
     PYTHONPATH=src:/tmp/kiss_site nice -n 10 /work/main/.venv/bin/python bench/mapping3d_real.py
+    (or bench/mapping3d.py --real ...; kiss-icp 1.3.0 was installed with
+     pip install --no-deps --target /tmp/kiss_site kiss-icp pydantic-settings python-dotenv natsort)
     ... bench/mapping3d_real.py --only hku2 --skip-kiss --set odometry3d.coarse_factor=4
 """
 
@@ -119,7 +121,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", nargs="*", default=None, help="sequence names (folder names)")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--kiss-voxels", default="0.25,0.5", help="voxels tried beside KISS-ICP's default")
+    ap.add_argument("--kiss-voxels", default="0.5", help="voxels tried beside KISS-ICP's default (0.5 m was the best of "
+                    "0.25 / 0.5 / 1 on both sequences; 0.25 m: 4.2 and 9.5 m ATE at ~0.6 s a scan)")
     ap.add_argument("--skip-kiss", action="store_true")
     ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE", help="MapConfig overrides")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "mapping3d.json"))
