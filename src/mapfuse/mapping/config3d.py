@@ -67,6 +67,10 @@ class Odometry3DConfig:
     doubtful_ratio: Fraction = 0.5
     # the median over this many trusted scans is the usual fitness
     usual_fitness_scans: Int = Field(10, ge=1)
+    # a prediction that fits this share of the usual before any registration is close: it alone is registered,
+    # without the coarse level (smooth motion: the cut-scan bench's CPU per scan 31.7 -> see BENCHMARKS;
+    # hand-held keyframes' predictions fit 0.26-0.6 where the usual is 0.99, so they keep every start)
+    close_prediction_ratio: Fraction = 0.9
     # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
     # starts at the last pose), with a warning and a line in metrics.json
     lost_after: Int = Field(3, ge=1)

@@ -333,10 +333,17 @@ class Odometry3D:
         """(tight fitness, pose, covariance, registered) of the best registration from the predictions; the
         best prediction itself where none registers."""
         probe = src[0]
-        best_fit, best_pose = max(((self._tight_fitness(probe, p), p) for p in preds), key=lambda fp: fp[0])
+        fits = [self._tight_fitness(probe, p) for p in preds]
+        best_fit, best_pose = max(zip(fits, preds), key=lambda fp: fp[0])
         best_cov, best_ok = _failed_covariance(self.cfg), False
+        usual = self._usual_tight_fitness()
+        coarse_first = True
+        if usual is not None and fits[0] >= self.cfg.close_prediction_ratio * usual:
+            # the prediction fits as the scans usually do before any registration: it is close, and
+            # neither another start nor the coarse level's reach is needed (smooth motion: the cut-scan case)
+            preds, coarse_first = preds[:1], False
         for pred in preds:
-            pose, cov, ok = self._register_local(src, pred, thr)
+            pose, cov, ok = self._register_local(src, pred, thr, coarse_first)
             if not ok:
                 continue
             fit = self._tight_fitness(probe, pose)
@@ -389,8 +396,8 @@ class Odometry3D:
 
     def _prepare_source(self, pts: np.ndarray) -> tuple:
         """The scan as the registrations read it, once for all predictions: (points at the source voxel,
-        their normals (FGICP) or the PreparedCloud (GICP, point-to-plane), the indices of one point per
-        coarse cell)."""
+        their normals (FGICP) or the PreparedCloud (GICP, point-to-plane), a function giving the indices of
+        one point per coarse cell)."""
         cfg = self.cfg
         v = cfg.source_voxel_factor * self.voxel
         if self.hashed:
@@ -408,9 +415,16 @@ class Odometry3D:
                 raise InputError(f"{len(src)} points after downsampling")
             if cfg.method != "p2plane":  # (p2plane needs no source surface)
                 extra.raw_normals
-        return src, extra, one_per_cell(src, cfg.coarse_factor * self.voxel)
+        cell, cache = cfg.coarse_factor * self.voxel, {}
 
-    def _register_local(self, src: tuple, pred: np.ndarray, thr: float):
+        def coarse_indices() -> np.ndarray:  # only when a coarse level runs (FGICP): a close prediction needs none
+            if "sub" not in cache:
+                cache["sub"] = one_per_cell(src, cell)
+            return cache["sub"]
+
+        return src, extra, coarse_indices
+
+    def _register_local(self, src: tuple, pred: np.ndarray, thr: float, coarse_first: bool = True):
         """Coarse to fine from ``pred``: one point per coarse cell matched within the coarse cell (the reach a
         prediction 10-19 deg off needs), then the whole scan within ``thr``. (Fine only, from the same
         predictions, never fit better by more than 0.02 on hku2: 266 scans, bench/mapping3d.py.)"""
@@ -419,11 +433,16 @@ class Odometry3D:
         coarse = cfg.coarse_factor * self.voxel
         try:
             if self.hashed:
-                pts, normals, sub = src
-                start = self._fgicp(pts[sub], normals[sub], self._ctarget, pred, coarse).T_target_source
+                pts, normals, coarse_indices = src
+                if coarse_first:
+                    sub = coarse_indices()
+                    start = self._fgicp(pts[sub], normals[sub], self._ctarget, pred, coarse).T_target_source
+                else:
+                    start = pred
                 r = self._fgicp(pts, normals, self._htarget, start, thr)
             else:
-                start = register(src[1], self._target, init=pred, config=self._fine_config(coarse)).T_target_source
+                start = register(src[1], self._target, init=pred, config=self._fine_config(coarse)).T_target_source \
+                    if coarse_first else pred
                 r = register(src[1], self._target, init=start, config=self._fine_config(thr))
         except MapfuseError as exc:
             return self._failed(exc, pred)
