@@ -130,6 +130,10 @@ class Loop3DConfig:
     free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
     max_free_space_violation: Fraction = 0.08
     # the verification's own registration (scan to scan at the odometry voxel)
+    # the clouds registered: factor x the odometry voxel. 0.5 (bench/mapping3d_real.py's loop search on the
+    # same odometry): hkumb 338 loops right instead of 296, ATE 0.143 instead of 0.185 m, but hku2 accepted a
+    # wrong loop (86 -> 115, 1.3 m: it confirmed the odometry's one slid scan)
+    verify_voxel_factor: Pos = 1.0
     verify_k_neighbors: Int = Field(10, ge=3)  # the odometry's k: both clouds are at its voxel
     verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
     verify_tolerance_factor: Pos = 1e-3  # x voxel: a loop edge is one registration, refined further than a step

@@ -87,7 +87,7 @@ class LoopDetector3D:
     def _cloud(self, k: int, points: np.ndarray) -> PreparedCloud:
         if k not in self._prepared:
             # at the odometry's voxel: the loop's accuracy needs no more, the verification's time does
-            self._prepared[k] = PreparedCloud.prepare(points, self.voxel, k_neighbors=self.cfg.verify_k_neighbors,
+            self._prepared[k] = PreparedCloud.prepare(points, self.cfg.verify_voxel_factor * self.voxel, k_neighbors=self.cfg.verify_k_neighbors,
                                                     num_threads=self.num_threads)
         return self._prepared[k]
 
