@@ -91,8 +91,8 @@ def _kitti_poses(path) -> np.ndarray:
 def test_hand_held_keyframes_with_their_loop_against_the_slam_reference(data_dir):
     """hku2: 266 real solid-state keyframes of a hand-held walk (58.5 m, turning 7 deg a step and reversing)
     with the defaults of `mapfuse map`: ATE against the SLAM reference (FAST-LIO2 + SC-PGO, ~2 cm locally),
-    the start-end loop found and no loop accepted that the reference contradicts. Measured: ATE 0.113 m
-    (odometry 0.102 m; was 9.1 m before the robust odometry; KISS-ICP 0.83 m with its defaults, 0.49 m at a
+    the start-end loop found and no loop accepted that the reference contradicts. Measured: ATE 0.106 m
+    (odometry 0.095 m; was 9.1 m before the robust odometry; KISS-ICP 0.83 m with its defaults, 0.49 m at a
     0.5 m voxel), 218 loops right, 0 wrong."""
     from mapfuse.eval import ate
     from mapfuse.io import read_cloud

@@ -68,7 +68,7 @@ class Odometry3DConfig:
     # the median over this many trusted scans is the usual fitness
     usual_fitness_scans: Int = Field(10, ge=1)
     # a prediction that fits this share of the usual before any registration is close: it alone is registered,
-    # without the coarse level (smooth motion: the cut-scan bench's CPU per scan 31.7 -> see BENCHMARKS;
+    # without the coarse level (smooth motion: the cut-scan bench, bench/mapping3d.py: CPU 31.7 -> 20.7 ms a scan;
     # hand-held keyframes' predictions fit 0.26-0.6 where the usual is 0.99, so they keep every start)
     close_prediction_ratio: Fraction = 0.9
     # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
