@@ -48,6 +48,32 @@ class Odometry3DConfig:
     convergence_rotation_deg: Pos = 0.05
     # a registration is accepted only when it explains the scan
     min_fitness: Fraction = 0.3
+    # the reach of the first, coarse level (one scan point per cell of factor x voxel, matched within the
+    # cell): a prediction 10-19 deg off moves a point at 10 m by 1.6-3.3 m, beyond the fine level's 27
+    # cells of one voxel; hku2 scan 20 (0.38 m voxel, constant velocity 1.4 m off): 2 stays off, 3-6 recover
+    coarse_factor: Pos = 3.0
+    # each scan is also registered from the last pose (no motion): hand-held keyframes turn a median 7 deg
+    # a step and reverse, and constant velocity is then further off than standing still
+    zero_motion_hypothesis: Bool = True
+    # the judge a wrong alignment cannot fake: the fraction of the scan within factor x voxel of the map
+    # (the registrations' own fitness counts within their reach, where a scan slid 1.4 m still fits 0.47).
+    # hku2 scan 20: the true pose 0.64, the alignment 1.4 m off 0.31
+    tight_fitness_factor: Pos = 0.5
+    # a scan is doubtful (kept out of the map, bridged with a large covariance) below this tight fitness,
+    # or below doubtful_ratio x the median of the last usual_fitness_scans trusted scans. hku2: correct
+    # steps fit 0.34 (min) / 0.66 (5th pct) / 0.95 (median), against a map of one keyframe 0.35-0.53;
+    # alignments 1 m off 0.31-0.49 where the median was ~0.95
+    min_tight_fitness: Fraction = 0.2
+    doubtful_ratio: Fraction = 0.5
+    # the median over this many trusted scans is the usual fitness
+    usual_fitness_scans: Int = Field(10, ge=1)
+    # a prediction that fits this share of the usual before any registration is close: it alone is registered,
+    # without the coarse level (smooth motion: the cut-scan bench, bench/mapping3d.py: CPU 31.7 -> 20.7 ms a scan;
+    # hand-held keyframes' predictions fit 0.26-0.6 where the usual is 0.99, so they keep every start)
+    close_prediction_ratio: Fraction = 0.9
+    # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
+    # starts at the last pose), with a warning and a line in metrics.json
+    lost_after: Int = Field(3, ge=1)
     failed_sigma_m: Pos = 0.5  # m: a failed registration's stand-in prediction is this uncertain ...
     failed_sigma_deg: Pos = 5.0  # ... and this in rotation
     # global registration (features, no guess) against the local map: "always" for sequences whose
@@ -78,14 +104,36 @@ class Loop3DConfig:
     search_radius: Optional[Pos] = None  # m; None: 10 voxels
     drift_per_metre: NonNeg = 0.05
     max_candidates: Int = Field(3, ge=1)  # verified per query
-    # verification by registration (the trust checks)
-    min_fitness: Fraction = 0.5
-    max_rmse_factor: Pos = 0.65  # inlier RMSE <= factor x voxel (voxel centroids: ~0.5 when aligned)
+    # verification by registration (the trust checks). Measured on hku2 (lidar3d_fastlio_keyframes, 534
+    # candidates against optimized_poses.txt: 273 right within 0.4 m / 1.5 deg, 261 wrong by > 1 m or 5 deg):
+    # fitness and inlier RMSE overlap (right 0.10-0.96 / 0.24-0.38 m, wrong 0.03-0.88 / 0.27-0.52 m, voxel
+    # 0.38 m), so they only screen; the decision is the estimate, reverse and tight-fitness checks below
+    min_fitness: Fraction = 0.3
+    max_rmse_factor: Pos = 1.1  # inlier RMSE <= factor x voxel: every right hku2 loop was <= 1.0 voxel
+    # the verified pose may differ from the pose estimate by the drift the odometry can have gathered between
+    # the two keyframes (drift_per_metre x the path between them) plus this many voxels: hku2's right loops
+    # differ by <= 0.17 m (95 %), its wrong ones (slides along the hall, 1.3-5 m) by >= 1.25 m; 2 voxels
+    # let one wrong hkumb loop through (1.35 m off, voxel 0.77 m)
+    max_estimate_change_factor: Pos = 1.0
+    # registered the other way round (candidate onto query, from the inverse), the loop must come back to
+    # itself within factor x voxel and max_reverse_deg: right hku2 loops 0.03 m / 0.13 deg median (0.26 m /
+    # 0.62 deg at 95 %), wrong ones 0.47 m / 2.1 deg
+    max_reverse_factor: Pos = 0.5
+    max_reverse_deg: Pos = 1.0
+    # the fraction of the query within tight_fitness_factor x voxel of the candidate's points (its map voxel
+    # scan), which a slid alignment cannot fake as the matching distance of the registration's fitness
+    # allows: right hku2 loops 0.36 median, wrong 0.06
+    tight_fitness_factor: Pos = 0.5
+    min_tight_fitness: Fraction = 0.2
     correspondence_factor: Pos = 2.0  # final matching distance = factor x voxel
     coarse_factor: Pos = 6.0  # a first pass at factor x voxel pulls the estimate in
     free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
     max_free_space_violation: Fraction = 0.08
     # the verification's own registration (scan to scan at the odometry voxel)
+    # the clouds registered: factor x the odometry voxel. 0.5 (bench/mapping3d_real.py's loop search on the
+    # same odometry): hkumb 338 loops right instead of 296, ATE 0.143 instead of 0.185 m, but hku2 accepted a
+    # wrong loop (86 -> 115, 1.3 m: it confirmed the odometry's one slid scan)
+    verify_voxel_factor: Pos = 1.0
     verify_k_neighbors: Int = Field(10, ge=3)  # the odometry's k: both clouds are at its voxel
     verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
     verify_tolerance_factor: Pos = 1e-3  # x voxel: a loop edge is one registration, refined further than a step
