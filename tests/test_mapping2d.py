@@ -77,7 +77,8 @@ def test_corrupt_line_is_skipped_and_counted(data_dir, tmp_path):
     assert len(log) == 199 and log.skipped_lines == [51]
 
 
-def test_too_many_corrupt_lines_or_stamps_going_back_is_an_error(data_dir, tmp_path):
+def test_too_many_corrupt_lines_or_no_known_laser_is_an_error_stamps_going_back_a_warning(data_dir, tmp_path,
+                                                                                           caplog):
     lines = _first_flaser_lines(data_dir, 50)
     bad = [line[:40] for line in lines]
     with pytest.raises(FileFormatError, match="corrupt"):
@@ -85,10 +86,76 @@ def test_too_many_corrupt_lines_or_stamps_going_back_is_an_error(data_dir, tmp_p
     tok = lines[20].split()
     tok[-3] = str(float(tok[-3]) - 100.0)  # ipc_timestamp 100 s before its predecessor
     lines[20] = " ".join(tok)
-    with pytest.raises(FileFormatError, match="go back"):
-        read_carmen(_write_log(tmp_path / "back.clf", lines))
-    with pytest.raises(FileFormatError, match="no valid FLASER"):
-        read_carmen(_write_log(tmp_path / "empty.clf", ["# nothing", "PARAM a 1 nohost 0"]))
+    with caplog.at_level("WARNING"):
+        back = read_carmen(_write_log(tmp_path / "back.clf", lines))
+    assert len(back) == 50 and back.stamp_backsteps == 1 and "mapped in log order" in caplog.text
+    assert back.stamps[20] == float(tok[-3])  # kept in file order, not sorted
+    with pytest.raises(FileFormatError, match=r"no laser message of a known kind.*the log holds PARAM \(2\), ODOM \(1\)"):
+        read_carmen(_write_log(tmp_path / "empty.clf", ["# nothing", "PARAM a 1 nohost 0", "PARAM b 2 nohost 0",
+                                                          "ODOM 0 0 0 0 0 0 1.0 nohost 1.0"]))
+
+
+def _first_lines(data_dir, name, kind, n):
+    out = []
+    with bz2.open(data_dir / LOGS / name, "rt") as fh:
+        for line in fh:
+            if line.startswith(kind):
+                out.append(line.split())
+                if len(out) == n:
+                    break
+    return out
+
+
+def _placed(points, pose):
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return points @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
+def test_robotlaser_scans_carry_their_own_field_and_the_laser_offset(data_dir):
+    """fr-clinic's ROBOTLASER1 lines: the scan points in the robot frame, placed at the log's robot pose, are
+    the raw beams (the line's own start angle and resolution) placed at the log's laser pose."""
+    log = read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2")
+    assert log.kind == "ROBOTLASER1" and len(log) == 6917
+    np.testing.assert_allclose(np.median(log.laser_offset, axis=0), [0.22, 0.0, 0.0], atol=1e-4)  # README: 0.22 m
+    lines = _first_lines(data_dir, "fr-clinic_robotlaser.clf.bz2", "ROBOTLASER1", 1500)
+    checked = 0
+    for i in (0, 1, 2, 3, 700, 1499):  # the laser interleaves four start angles; a moving robot at 700, 1499
+        tok = lines[i]
+        start, res, n = float(tok[2]), float(tok[4]), int(tok[8])
+        r = np.array(tok[9:9 + n], dtype=float)
+        k = 10 + n + int(tok[9 + n])
+        laser, robot = np.array(tok[k:k + 3], dtype=float), np.array(tok[k + 3:k + 6], dtype=float)
+        assert log.stamps[i] == float(tok[-3]) and np.allclose(log.odometry[i], robot)
+        ok = (r > 0.05) & (r < 40.0)
+        a = start + res * np.arange(n)[ok]
+        raw = _placed(np.column_stack([r[ok] * np.cos(a), r[ok] * np.sin(a)]), laser)
+        np.testing.assert_allclose(_placed(log.points(i, 0.05, 40.0), log.odometry[i]), raw, atol=1e-5)
+        checked += len(raw)
+    assert checked > 500 and np.hypot(*log.odometry[1499, :2]) > 5.0
+
+
+def test_rawlaser_and_old_flaser_lines_read_as_the_same_scans(data_dir, tmp_path):
+    """RAWLASER1 (no pose: the last ODOM message is the robot's) and FLASER lines without host and logger
+    stamp, written from the first real lines of fr-clinic and ACES, read as those scans."""
+    robot = read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2").subset(slice(0, 60))
+    raw_lines = []
+    for tok in _first_lines(data_dir, "fr-clinic_robotlaser.clf.bz2", "ROBOTLASER1", 60):
+        n = int(tok[8])
+        k = 10 + n + int(tok[9 + n])
+        stamp = float(tok[-3])
+        raw_lines.append(" ".join(["ODOM", *tok[k + 3:k + 6], "0 0 0", repr(stamp - 0.01), "host", "0"]))
+        raw_lines.append(" ".join(["RAWLASER1", *tok[1:k], *tok[-3:]]))
+    raw = read_carmen(_write_log(tmp_path / "raw.clf", raw_lines))
+    assert raw.kind == "RAWLASER1" and raw.laser_offset is None
+    np.testing.assert_array_equal(raw.stamps, robot.stamps)
+    np.testing.assert_allclose(raw.odometry, robot.odometry)
+    np.testing.assert_allclose(raw.points(5, 0.05, 40.0), robot.points_laser_frame(5, 0.05, 40.0))
+    aces = read_carmen(data_dir / LOGS / "aces.clf.bz2").subset(slice(0, 30))
+    old = [" ".join(tok[:-2]) for tok in _first_lines(data_dir, "aces.clf.bz2", "FLASER", 30)]
+    got = read_carmen(_write_log(tmp_path / "old.clf", old))
+    np.testing.assert_array_equal(got.stamps, aces.stamps)
+    np.testing.assert_array_equal(got.ranges, aces.ranges)
+    np.testing.assert_array_equal(got.odometry, aces.odometry)
 
 
 def test_bz2_log_without_newlines_is_refused_before_it_is_held_whole(data_dir, tmp_path):
@@ -144,7 +211,8 @@ def test_loops_are_found_verified_and_do_not_hurt(aces_mapped, aces_relations):
     assert lc.rotation["mean_deg"] <= odo.rotation["mean_deg"] + 0.02
 
 
-@pytest.mark.parametrize("name,beams", [("intel", 180), ("fr079", 360), ("mit-csail", 361)])
+@pytest.mark.parametrize("name,beams", [("intel", 180), ("fr079", 360), ("mit-csail", 361),
+                                        ("fr-clinic_robotlaser", 181)])
 def test_other_freiburg_logs_map_without_error(data_dir, name, beams):
     log = read_carmen(data_dir / LOGS / f"{name}.clf.bz2").subset(slice(0, 400))
     assert log.ranges.shape[1] == beams

@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         if args.max_scans < 2:
             raise InputError("--max-scans must be at least 2")
         log_ = log_.subset(slice(0, args.max_scans))
-    status(f"{src.name}: {len(log_)} scans, {log_.ranges.shape[1]} beams")
+    status(f"{src.name}: {len(log_)} {log_.kind} scans, {log_.beams} beams")
     from tqdm import tqdm
 
     with tqdm(total=len(log_), desc="odometry", unit="scan", disable=args.no_progress or None) as bar:

@@ -96,6 +96,9 @@ def metrics_2d(result, log_) -> dict:
         "optimisation": opt.summary() if opt is not None else None,
         "events": {**odo.events, "corrupt_log_lines": len(log_.skipped_lines),
                    "stamp_backsteps": log_.stamp_backsteps},
+        "laser": {"message": log_.kind, "beams": log_.beams,
+                  "offset_from_robot": (None if log_.laser_offset is None
+                                        else [round(float(v), 4) for v in np.median(log_.laser_offset, axis=0)])},
         "max_local_map_points": odo.max_map_points,
         "keyframe_scans_mb": odo.scan_points.nbytes / 2 ** 20 if hasattr(odo.scan_points, "nbytes") else None,
     }

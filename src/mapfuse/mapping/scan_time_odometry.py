@@ -24,8 +24,10 @@ def odometry_at_scan_stamps(log: LaserLog, max_gap_s: float, window: int = 3, re
     first whose stamps bracket the scan's stamp and lie at most ``max_gap_s`` apart is interpolated
     (yaw along the shorter arc). With ``return_mask`` the count is the (N,) mask of interpolated scans.
     """
-    out = log.odometry.copy()
     msgs, before = log.odom_messages, log.odom_before
+    if log.odometry is None:
+        return None, (np.zeros(len(log), dtype=bool) if return_mask else 0)
+    out = log.odometry.copy()
     if msgs is None or before is None or len(msgs) < 2:
         return out, (np.zeros(len(out), dtype=bool) if return_mask else 0)
     t = log.stamps
