@@ -18,7 +18,7 @@ from mapfuse.mapping.sequences import read_carmen
 from mapfuse.trajectory import Trajectory
 
 LOGS = "laser2d_radish_freiburg_slam_eval"
-ACES_SUBSET = 3000  # scans: the first loop of the log (the whole log is mapped in bench/mapping_aces.py)
+ACES_SUBSET = 3000  # scans: the first loop of the log (the whole log is mapped in bench/mapping2d.py)
 
 
 @pytest.fixture(scope="session")
@@ -111,10 +111,15 @@ def _placed(points, pose):
     return points @ np.array([[c, s], [-s, c]]) + pose[:2]
 
 
-def test_robotlaser_scans_carry_their_own_field_and_the_laser_offset(data_dir):
+@pytest.fixture(scope="module")
+def fr_clinic(data_dir):
+    return read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2")
+
+
+def test_robotlaser_scans_carry_their_own_field_and_the_laser_offset(data_dir, fr_clinic):
     """fr-clinic's ROBOTLASER1 lines: the scan points in the robot frame, placed at the log's robot pose, are
     the raw beams (the line's own start angle and resolution) placed at the log's laser pose."""
-    log = read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2")
+    log = fr_clinic
     assert log.kind == "ROBOTLASER1" and len(log) == 6917
     np.testing.assert_allclose(np.median(log.laser_offset, axis=0), [0.22, 0.0, 0.0], atol=1e-4)  # README: 0.22 m
     lines = _first_lines(data_dir, "fr-clinic_robotlaser.clf.bz2", "ROBOTLASER1", 1500)
@@ -134,10 +139,10 @@ def test_robotlaser_scans_carry_their_own_field_and_the_laser_offset(data_dir):
     assert checked > 500 and np.hypot(*log.odometry[1499, :2]) > 5.0
 
 
-def test_rawlaser_and_old_flaser_lines_read_as_the_same_scans(data_dir, tmp_path):
+def test_rawlaser_and_old_flaser_lines_read_as_the_same_scans(data_dir, fr_clinic, aces, tmp_path):
     """RAWLASER1 (no pose: the last ODOM message is the robot's) and FLASER lines without host and logger
     stamp, written from the first real lines of fr-clinic and ACES, read as those scans."""
-    robot = read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2").subset(slice(0, 60))
+    robot = fr_clinic.subset(slice(0, 60))
     raw_lines = []
     for tok in _first_lines(data_dir, "fr-clinic_robotlaser.clf.bz2", "ROBOTLASER1", 60):
         n = int(tok[8])
@@ -150,7 +155,7 @@ def test_rawlaser_and_old_flaser_lines_read_as_the_same_scans(data_dir, tmp_path
     np.testing.assert_array_equal(raw.stamps, robot.stamps)
     np.testing.assert_allclose(raw.odometry, robot.odometry)
     np.testing.assert_allclose(raw.points(5, 0.05, 40.0), robot.points_laser_frame(5, 0.05, 40.0))
-    aces = read_carmen(data_dir / LOGS / "aces.clf.bz2").subset(slice(0, 30))
+    aces = aces.subset(slice(0, 30))
     old = [" ".join(tok[:-2]) for tok in _first_lines(data_dir, "aces.clf.bz2", "FLASER", 30)]
     got = read_carmen(_write_log(tmp_path / "old.clf", old))
     np.testing.assert_array_equal(got.stamps, aces.stamps)
@@ -567,3 +572,45 @@ def test_branch_and_bound_finds_the_exhaustive_searchs_best(data_dir, aces_mappe
                                    _flaser_slice(data_dir, "intel", 0, 20)))
     with pytest.raises(InputError, match="global localisation"):
         global_localize(intel, m, Odometry2DConfig(), g)
+
+
+def _with_wrong_loop(res, offset_m: float, robust: str):
+    """The mapped graph from its odometry poses, with one wrong loop between two keyframes 500 keyframes
+    apart: their relative pose in the map shifted by ``offset_m`` along the first one's heading (a look-alike
+    stretch of corridor), with the confidence of the map's first true loop."""
+    from mapfuse.mapping.planar_icp import between
+    from mapfuse.mapping.posegraph import Edge, PoseGraph
+
+    kfs = res.odometry.keyframes
+    a, b = int(kfs[300]), int(kfs[800])
+    true_loop = next(e for e in res.graph.edges if e.kind == "loop")
+    wrong = Edge(a, b, between(res.poses[a], res.poses[b]) + np.array([offset_m, 0.0, 0.0]),
+                 true_loop.information.copy(), "loop", robust, true_loop.robust_scale)
+    poses = {i: res.odometry_poses[i].copy() for i in range(len(res.odometry_poses))}
+    return PoseGraph(2, poses, [*res.graph.edges, wrong]), wrong
+
+
+def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
+    """On the ACES map of the first 3,000 scans: a wrong loop 6 m off is removed after the optimisation and
+    the map is as without it; one 3 m off lies within what 1,300 scans of odometry allow (the residual check
+    cannot see it), and forced in it breaks the map: the map-quality check flags that, not the good map."""
+    from mapfuse.mapping.map_quality2d import map_quality_2d
+    from mapfuse.mapping.mapper2d import optimise_with_loop_check
+    from mapfuse.mapping.posegraph import optimize
+
+    log, res = aces_mapped
+    cfg = MapConfig()
+    assert res.quality is not None and not res.quality["poor"], res.quality
+    graph, wrong = _with_wrong_loop(res, 6.0, cfg.loops2d.robust_kernel)
+    opt, removed = optimise_with_loop_check(graph, cfg, [])
+    assert removed == 1 and all(e is not wrong for e in graph.edges)
+    checked = np.array([opt.graph.poses[i] for i in range(len(log))])
+    assert np.hypot(*(checked[:, :2] - res.poses[:, :2]).T).max() < 0.01
+    forced, _ = _with_wrong_loop(res, 3.0, "none")
+    broken = optimize(forced)
+    broken_poses = np.array([broken.graph.poses[i] for i in range(len(log))])
+    assert np.hypot(*(broken_poses[:, :2] - res.poses[:, :2]).T).max() > 2.0
+    q = map_quality_2d(log, broken_poses, res.odometry.keyframes, cfg.quality2d, cfg.odometry2d.min_range,
+                       cfg.odometry2d.max_range)
+    assert q["poor"] and "broken" in q["warning"], q
+    assert q["worst_window_conflict_fraction"] > 2 * res.quality["worst_window_conflict_fraction"]

@@ -104,6 +104,15 @@ class Loop2DConfig:
     # drift (their residual starts at ~85 sigma), 10 keeps them (long relations 0.15 -> 0.06 m), 30 lets bad ones pull
     robust_scale: float = 10.0
     covariance_inflation: float = 4.0  # loops are weighted less than their registration claims
+    # consistency: measured on ACES and mit-csail with the Cauchy kernel alone, the accepted loops' residuals
+    # after the final optimisation are <= 5 sigma for the true ones and 430-560 sigma (2.1-2.8 m off) for the
+    # five wrong ones the kernel held off; the gates sit between, far from both
+    consistency_updates: int = 3  # iSAM2 updates after a query's loops enter, before their residual is read
+    # a new loop still this many sigmas off after those updates: the odometry and the earlier loops refuse it
+    max_entry_residual_sigmas: float = 50.0
+    max_final_residual_sigmas: float = 20.0  # after the batch solution: removed, and the graph solved again
+    removal_fraction_of_worst: float = 0.5  # each round removes the loops above this fraction of the worst
+    max_removed_loops: int = 50  # then the map is what it is (the quality check says how good)
 
 
 @dataclass
@@ -134,6 +143,30 @@ class GlobalLocalization2DConfig:
 
 
 @dataclass
+class MapQualityConfig:
+    """The map-quality check (map_quality2d): scan endpoints in cells that other scans saw through."""
+
+    # occupancy cell; twice the written map's voxel: a good map's walls are a few cm thick (pose noise), so a
+    # wall's hits and the rays that stop just short of it share no cell
+    cell_m: float = 0.10
+    # rays stop this far short of their endpoint: a ray grazing a wall at a shallow angle crosses the wall's
+    # cells just before it hits (measured: at 1 cell the good maps' conflict fraction doubles)
+    ray_margin_m: float = 0.30
+    own_wall_cells: int = 2  # cells around a scan's own endpoints where its rays clear nothing
+    max_ray_m: float = 30.0  # longer rays are skipped: at 1-deg beams they are 0.5 m apart, a sparse test
+    min_free_rays: int = 2  # a cell seen through once may be a person walking by
+    # a cell counts as free when this many times more rays crossed it than ended in it: glass, railings and
+    # chairs are hit by some rays and seen through by others (ACES good map: 12% of the points at 1, 4.6% at 4)
+    free_to_hit_ratio: float = 4.0
+    max_scans: int = 1500  # the scans checked, evenly spread over the keyframes (bounds the time)
+    window_scans: int = 50  # consecutive checked scans in a window (a stretch of a few metres)
+    # the map is flagged poor above these; measured with the defaults (bench/mapping2d.py): the good maps of
+    # all five Freiburg logs stay below them, a map broken by one injected wrong loop goes above
+    max_conflict_fraction: float = 0.05
+    max_window_conflict_fraction: float = 0.20
+
+
+@dataclass
 class PoseGraphConfig:
     max_iterations: int = 100
     relative_error_tol: float = 1e-8
@@ -157,6 +190,7 @@ class MapConfig:
     odometry2d: Odometry2DConfig = field(default_factory=Odometry2DConfig)
     loops2d: Loop2DConfig = field(default_factory=Loop2DConfig)
     posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    quality2d: MapQualityConfig = field(default_factory=MapQualityConfig)
     map_voxel: float = 0.05  # m, voxel of the written map
     # 3D scan sequences (mapping/config3d.py); map_voxel3d None: the odometry's voxel
     odometry3d: Odometry3DConfig = field(default_factory=Odometry3DConfig)

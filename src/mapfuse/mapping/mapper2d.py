@@ -16,6 +16,7 @@ import numpy as np
 
 from mapfuse.mapping.config import MapConfig
 from mapfuse.mapping.loops2d import LoopCheck, submap, verify_loop
+from mapfuse.mapping.map_quality2d import map_quality_2d
 from mapfuse.mapping.odometry2d import Odometry2DResult, run_odometry2d
 from mapfuse.mapping.planar_icp import between, compose, wrap
 from mapfuse.mapping.posegraph import Edge, OptimizationResult, PoseGraph, optimize
@@ -35,6 +36,8 @@ class Mapping2DResult:
     graph: PoseGraph
     optimization: OptimizationResult | None
     timings_s: dict = field(default_factory=dict)
+    loops_removed_after_optimisation: int = 0
+    quality: dict | None = None  # map_quality2d's verdict on the final map
 
 
 def _relative_information(cov_world: np.ndarray, yaw_prev: float, floor_m: float, floor_rad: float) -> np.ndarray:
@@ -80,48 +83,106 @@ def _path_length(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poses[:, :2], axis=0).T))])
 
 
-def search_loops(odo: Odometry2DResult, graph: PoseGraph, cfg: MapConfig) -> list[LoopCheck]:
-    """Online loop search over the keyframes: iSAM2 keeps the estimate current as loops are accepted."""
-    import gtsam
+class _OnlineGraph:
+    """iSAM2 over the growing pose graph: odometry edges as vertices arrive, loops added and removed by edge.
 
+    iSAM2's Cholesky can report an indeterminate system on a long graph with robust loops (fr-clinic, after
+    6,681 vertices); then the solver restarts from the current estimate with QR factorisation, which is slower
+    and does not fail that way."""
+
+    def __init__(self, graph: PoseGraph, first_pose: np.ndarray):
+        self.graph, self.est = graph, None
+        self.added = 0  # highest vertex in iSAM2
+        self.index: dict[int, int] = {}  # id(edge) -> iSAM2 factor index
+        self.qr = False
+        self._start({0: first_pose})
+
+    def _start(self, values: dict) -> None:
+        import gtsam
+
+        from mapfuse.mapping.posegraph import _noise, _prior_noise
+
+        params = gtsam.ISAM2Params()
+        if self.qr:
+            params.setFactorization("QR")
+        self.isam = gtsam.ISAM2(params)
+        fg, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        fg.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*values[0]), _prior_noise(gtsam, 2)))
+        live = [e for e in self.graph.edges if max(e.i, e.j) <= self.added]
+        for e in live:
+            fg.add(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.measurement), _noise(gtsam, e, 2)))
+        for k in range(self.added + 1):
+            v.insert(k, gtsam.Pose2(*values[k]))
+        self.isam.update(fg, v)
+        self.index = {id(e): f + 1 for f, e in enumerate(live)}
+
+    def _update(self, edges: list[Edge], values: dict, remove: list[int] = ()) -> None:
+        import gtsam
+
+        from mapfuse.mapping.posegraph import _noise
+
+        fg, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for e in edges:
+            fg.add(gtsam.BetweenFactorPose2(e.i, e.j, gtsam.Pose2(*e.measurement), _noise(gtsam, e, 2)))
+        for k, p in values.items():
+            v.insert(k, gtsam.Pose2(*p))
+        try:
+            idx = self.isam.update(fg, v, list(remove)).getNewFactorsIndices()
+            self.index.update({id(e): int(f) for e, f in zip(edges, idx)})
+        except RuntimeError as exc:
+            if "Indeterminate" not in str(exc) or self.qr:
+                raise
+            log.warning("iSAM2 reported an indeterminate system at %d vertices: restarting it with QR", self.added)
+            self.qr = True
+            self._start({k: self.est[k] for k in range(self.added + 1)})
+
+    def add_until(self, k: int, est: np.ndarray) -> None:
+        """Vertices up to ``k`` with their odometry edges (edge m - 1 joins m - 1 and m), chained in ``est``."""
+        if k <= self.added:
+            return
+        first = self.added + 1
+        for m in range(first, k + 1):
+            est[m] = compose(est[m - 1], self.graph.edges[m - 1].measurement)
+        self.est = est
+        self.added = k
+        self._update(self.graph.edges[first - 1:k], {m: est[m] for m in range(first, k + 1)})
+
+    def add_loop(self, e: Edge) -> None:
+        self.graph.edges.append(e)
+        self._update([e], {})
+
+    def remove_loops(self, edges: list[Edge]) -> None:
+        drop = {id(e) for e in edges}
+        self.graph.edges[:] = [x for x in self.graph.edges if id(x) not in drop]
+        factors = [self.index.pop(id(e)) for e in edges if id(e) in self.index]
+        self._update([], {}, factors)
+
+    def relax(self, updates: int, est: np.ndarray) -> None:
+        """A few more iSAM2 steps (relinearisation, the robust weights), then the estimate into ``est``."""
+        for _ in range(updates):
+            self._update([], {})
+        cur = self.isam.calculateEstimate()
+        for m in range(self.added + 1):
+            p = cur.atPose2(m)
+            est[m] = (p.x(), p.y(), p.theta())
+
+
+def search_loops(odo: Odometry2DResult, graph: PoseGraph, cfg: MapConfig) -> list[LoopCheck]:
+    """Online loop search over the keyframes: iSAM2 keeps the estimate current as loops are accepted, and a
+    loop that the odometry and the earlier loops do not let close is taken out again."""
     lc = cfg.loops2d
     icp = cfg.odometry2d.icp
     poses = odo.poses
-    n = len(poses)
     travel = _path_length(poses)
     kfs = odo.keyframes
     est = poses.copy()
-    isam = gtsam.ISAM2(gtsam.ISAM2Params())
-    from mapfuse.mapping.posegraph import _noise, _prior_noise
-
-    first = gtsam.NonlinearFactorGraph()
-    first.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*poses[0]), _prior_noise(gtsam, 2)))
-    vals = gtsam.Values()
-    vals.insert(0, gtsam.Pose2(*poses[0]))
-    isam.update(first, vals)
-    added = 0  # highest vertex in iSAM2
+    online = _OnlineGraph(graph, poses[0])
     checks: list[LoopCheck] = []
-    edges = graph.edges  # edge i-1 joins vertices i-1 and i
-
-    def add_until(k: int):
-        nonlocal added
-        if k <= added:
-            return
-        fg = gtsam.NonlinearFactorGraph()
-        v = gtsam.Values()
-        for m in range(added + 1, k + 1):
-            e = edges[m - 1]
-            fg.add(gtsam.BetweenFactorPose2(m - 1, m, gtsam.Pose2(*e.measurement), _noise(gtsam, e, 2)))
-            est[m] = compose(est[m - 1], e.measurement)
-            v.insert(m, gtsam.Pose2(*est[m]))
-        isam.update(fg, v)
-        added = k
-
     kf_pos = {int(k): p for p, k in enumerate(kfs)}
     for qn, k in enumerate(kfs):
         if qn % lc.every_keyframes or qn == 0:
             continue
-        add_until(int(k))
+        online.add_until(int(k), est)
         old = kfs[:qn][travel[k] - travel[kfs[:qn]] > lc.min_travel]
         if not len(old):
             continue
@@ -139,7 +200,7 @@ def search_loops(odo: Odometry2DResult, graph: PoseGraph, cfg: MapConfig) -> lis
         qpos = kf_pos[int(k)]
         qmembers = kfs[max(0, qpos - lc.query_keyframes):qpos + 1]
         qpts = submap(odo.scan_points, est, qmembers, est[k])
-        accepted_any = False
+        new_loops = []  # (check, edge) accepted for this query
         for c in picked:
             j = int(old[c])
             jpos = kf_pos[j]
@@ -150,23 +211,75 @@ def search_loops(odo: Odometry2DResult, graph: PoseGraph, cfg: MapConfig) -> lis
             verify_loop(qpts, tpts, between(est[j], est[k]), float(radius[c]), lc, icp, chk)
             checks.append(chk)
             if chk.accepted:
-                cov = np.array(chk.covariance).reshape(3, 3) * lc.covariance_inflation
-                cov += np.diag([cfg.posegraph.odometry_sigma_floor_m, cfg.posegraph.odometry_sigma_floor_m,
-                                cfg.posegraph.odometry_sigma_floor_rad]) ** 2
-                e = Edge(j, int(k), np.array(chk.relative_pose), np.linalg.inv(cov), "loop", lc.robust_kernel,
-                         lc.robust_scale)
-                graph.edges.append(e)
-                fg = gtsam.NonlinearFactorGraph()
-                fg.add(gtsam.BetweenFactorPose2(j, int(k), gtsam.Pose2(*e.measurement), _noise(gtsam, e, 2)))
-                isam.update(fg, gtsam.Values())
-                accepted_any = True
-        if accepted_any:
-            isam.update()
-            cur = isam.calculateEstimate()
-            for m in range(added + 1):
-                p = cur.atPose2(m)
-                est[m] = (p.x(), p.y(), p.theta())
+                e = loop_edge(chk, cfg)
+                online.add_loop(e)
+                new_loops.append((chk, e))
+        if new_loops:
+            online.relax(lc.consistency_updates, est)
+            bad = _inconsistent_loops(new_loops, est, lc.max_entry_residual_sigmas)
+            if bad:
+                online.remove_loops(bad)
+                online.relax(1, est)
     return checks
+
+
+def loop_edge(chk: LoopCheck, cfg: MapConfig) -> Edge:
+    """The graph edge of a verified loop: its registration covariance inflated, floored like the odometry's."""
+    lc, pg = cfg.loops2d, cfg.posegraph
+    cov = np.array(chk.covariance).reshape(3, 3) * lc.covariance_inflation
+    cov += np.diag([pg.odometry_sigma_floor_m, pg.odometry_sigma_floor_m, pg.odometry_sigma_floor_rad]) ** 2
+    return Edge(chk.candidate, chk.query, np.array(chk.relative_pose), np.linalg.inv(cov), "loop", lc.robust_kernel,
+                lc.robust_scale)
+
+
+def edge_residual_sigmas(edges: list[Edge], poses) -> np.ndarray:
+    """Each edge's whitened residual at ``poses`` (sqrt of its chi-square, no robust kernel): how many of its
+    own sigmas the graph keeps it from."""
+    out = np.empty(len(edges))
+    for k, e in enumerate(edges):
+        d = between(e.measurement, between(poses[e.i], poses[e.j]))
+        d[2] = wrap(d[2])
+        out[k] = np.sqrt(max(float(d @ e.information @ d), 0.0))
+    return out
+
+
+def _inconsistent_loops(new_loops: list, est: np.ndarray, gate: float) -> list[Edge]:
+    """The loops just added that the odometry and the earlier loops do not let close: their residual after
+    the update beyond ``gate`` sigmas (the robust kernel had to give up on them); their checks say so."""
+    res = edge_residual_sigmas([e for _, e in new_loops], est)
+    bad = []
+    for (chk, e), r in zip(new_loops, res):
+        if r > gate:
+            chk.accepted = False
+            chk.reason = f"inconsistent with the odometry and the other loops ({r:.0f} sigma)"
+            bad.append(e)
+    return bad
+
+
+def optimise_with_loop_check(graph: PoseGraph, cfg: MapConfig, loops: list[LoopCheck]):
+    """Batch LM; a loop whose residual then lies beyond ``max_final_residual_sigmas`` is removed and the graph
+    solved again from its initial poses (a wrong loop bends its neighbours: the worst go first).
+    Returns the result and how many loops were removed."""
+    pg, lc = cfg.posegraph, cfg.loops2d
+    checks = {(c.candidate, c.query): c for c in loops if c.accepted}
+    removed = 0
+    while True:
+        opt = optimize(graph, "lm", pg.max_iterations, pg.relative_error_tol, pg.absolute_error_tol)
+        loop_edges = [e for e in graph.edges if e.kind == "loop"]
+        res = edge_residual_sigmas(loop_edges, opt.graph.poses)
+        if not len(res) or res.max() <= lc.max_final_residual_sigmas or removed >= lc.max_removed_loops:
+            return opt, removed
+        # the worst, and any nearly as bad: one round per wrong loop would re-solve the graph many times
+        cut = max(lc.max_final_residual_sigmas, lc.removal_fraction_of_worst * float(res.max()))
+        drop = {id(e) for e, r in zip(loop_edges, res) if r > cut}
+        graph.edges[:] = [x for x in graph.edges if id(x) not in drop]
+        for e, r in zip(loop_edges, res):
+            if r > cut:
+                removed += 1
+                chk = checks.get((e.i, e.j))
+                if chk is not None:
+                    chk.accepted = False
+                    chk.reason = f"removed after optimisation ({r:.0f} sigma)"
 
 
 def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DResult:
@@ -176,7 +289,13 @@ def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DRes
     odo.events["odometry_at_scan_stamp"] = int(at_stamp.sum())
     odo.events.update(offset_events)
     res = map_from_odometry(log_, odo, cfg)
-    res.timings_s = {"odometry": time.perf_counter() - t0 - sum(res.timings_s.values()), **res.timings_s}
+    t1 = time.perf_counter()
+    res.quality = map_quality_2d(log_, res.poses, odo.keyframes, cfg.quality2d, cfg.odometry2d.min_range,
+                                 cfg.odometry2d.max_range)
+    if res.quality["poor"]:
+        log.warning("%s: %s", log_.source, res.quality["warning"])
+    res.timings_s = {"odometry": t1 - t0 - sum(res.timings_s.values()), **res.timings_s,
+                     "map_quality": time.perf_counter() - t1}
     return res
 
 
@@ -225,11 +344,13 @@ def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig) -> 
     if cfg.loops2d.enabled:
         loops = search_loops(odo, graph, cfg)
     t2 = time.perf_counter()
+    removed = 0
     if any(e.kind == "loop" for e in graph.edges):
-        pg = cfg.posegraph
-        opt = optimize(graph, "lm", pg.max_iterations, pg.relative_error_tol, pg.absolute_error_tol)
+        opt, removed = optimise_with_loop_check(graph, cfg, loops)
         poses = np.array([opt.graph.poses[i] for i in range(len(poses))])
     t3 = time.perf_counter()
     out_graph = opt.graph if opt is not None else graph
-    return Mapping2DResult(log_.stamps, odometry_poses, poses, odo, loops, out_graph, opt,
-                           {"loop_search": t2 - t1, "optimisation": t3 - t2})
+    res = Mapping2DResult(log_.stamps, odometry_poses, poses, odo, loops, out_graph, opt,
+                          {"loop_search": t2 - t1, "optimisation": t3 - t2})
+    res.loops_removed_after_optimisation = removed
+    return res

@@ -92,7 +92,10 @@ def metrics_2d(result, log_) -> dict:
         "keyframes": int(len(odo.keyframes)),
         "time_per_scan": time_stats(odo.times_s),
         "time_s": result.timings_s,
-        "loops": loop_counts(loops),
+        "loops": {**loop_counts(loops),
+                  "refused_inconsistent": sum(c.reason.startswith("inconsistent") for c in loops),
+                  "removed_after_optimisation": getattr(result, "loops_removed_after_optimisation", 0)},
+        "map_quality": result.quality,
         "optimisation": opt.summary() if opt is not None else None,
         "events": {**odo.events, "corrupt_log_lines": len(log_.skipped_lines),
                    "stamp_backsteps": log_.stamp_backsteps},
@@ -158,6 +161,9 @@ def report_2d(outdir: Path, result, cloud: PointCloud, metrics: dict) -> None:
               "events": metrics["events"]}
     if metrics.get("optimisation"):
         tables["optimisation"] = metrics["optimisation"]
+    if metrics.get("map_quality"):
+        tables["map quality (no ground truth)"] = {k: v for k, v in metrics["map_quality"].items()
+                                                   if not isinstance(v, (dict, list))}
     if metrics.get("relations"):
         for name, r in metrics["relations"].items():
             tables[f"relations: {name}"] = {**r["translation"], **r["rotation"]}
@@ -170,6 +176,14 @@ def _headline_2d(metrics: dict) -> list[str]:
     loops = metrics["loops"]
     lines = [f"{metrics['scans']:,} scans, {metrics['keyframes']:,} keyframes; {loops['accepted']} of "
              f"{loops['candidates']} loop closures accepted"]
+    if loops.get("refused_inconsistent") or loops.get("removed_after_optimisation"):
+        lines[-1] += (f" ({loops.get('refused_inconsistent', 0)} refused as inconsistent with the graph, "
+                      f"{loops.get('removed_after_optimisation', 0)} removed after the optimisation)")
+    q = metrics.get("map_quality")
+    if q:
+        lines.append(q.get("warning") or (f"map quality: {100 * q['conflict_fraction']:.1f}% of the scan points lie "
+                                          f"where other scans saw free space (worst stretch "
+                                          f"{100 * q['worst_window_conflict_fraction']:.1f}%): consistent"))
     rel = metrics.get("relations") or {}
     best = rel.get("loop_closure") or rel.get("odometry_only")
     if best:

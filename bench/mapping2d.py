@@ -1,8 +1,10 @@
-"""Bench: map the whole ACES log (and the other Radish logs) with `mapfuse map`; relation metric and timings.
+"""Bench: map every Freiburg 2D laser log with `mapfuse map` and its defaults (one config for all).
 
-Run from the repository root:
-  PYTHONPATH=src python bench/mapping_aces.py [--logs aces intel fr079 mit-csail] [--out /tmp/mapfuse_bench_mapping]
-Prints one line per log and writes OUT/<log>/ (the full results folder) and OUT/summary.json.
+Per log: the relation error where the log has relations (aces), the map-quality check (scan points in cells
+other scans saw through; no ground truth needed), loops accepted / refused as inconsistent / removed after
+the optimisation, and the time per scan. Run from the repository root:
+  PYTHONPATH=src python bench/mapping2d.py [--logs aces intel fr079 mit-csail fr-clinic] [--out /tmp/mapfuse_bench_mapping]
+Prints one line per log, then a markdown table; writes OUT/<log>/ (the full results folder) and OUT/summary.json.
 Timings depend on machine load: the script records `os.getloadavg()` next to them.
 """
 
@@ -18,11 +20,13 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
+LOGS = {"aces": "aces.clf.bz2", "intel": "intel.clf.bz2", "fr079": "fr079.clf.bz2", "mit-csail": "mit-csail.clf.bz2",
+        "fr-clinic": "fr-clinic_robotlaser.clf.bz2"}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--logs", nargs="+", default=["aces"])
+    ap.add_argument("--logs", nargs="+", default=list(LOGS))
     ap.add_argument("--out", default="/tmp/mapfuse_bench_mapping")
     ap.add_argument("--split-only", action="store_true",
                     help="no mapping: split the relation errors of OUT/aces by span (short < 5 s, long)")
@@ -34,7 +38,7 @@ def main() -> int:
     summary = {}
     for name in args.logs:
         out = Path(args.out) / name
-        cmd = ["map", str(DATA / f"{name}.clf.bz2"), "-o", str(out), "--no-progress"]
+        cmd = ["map", str(DATA / LOGS[name]), "-o", str(out), "--no-progress", "--overwrite"]
         if (DATA / f"{name}.relations").is_file():
             cmd += ["--relations", str(DATA / f"{name}.relations")]
         load0 = os.getloadavg()[0]
@@ -47,6 +51,9 @@ def main() -> int:
         summary[name] = entry
         line = f"{name}: rc {rc} wall {wall:.1f} s load {load0:.1f}"
         if m:
+            q = m.get("map_quality") or {}
+            line += (f" quality {q.get('conflict_fraction')} / {q.get('worst_window_conflict_fraction')}"
+                     f"{' POOR' if q.get('poor') else ''}")
             line += (f" scans {m['scans']} kf {m['keyframes']} loops {m['loops']['accepted']}/{m['loops']['candidates']}"
                      f" per scan median {m['time_per_scan']['median_ms']:.2f} ms p95 {m['time_per_scan']['p95_ms']:.2f}"
                      f" max local map {m['max_local_map_points']} pts")
@@ -56,7 +63,28 @@ def main() -> int:
         print(line, flush=True)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(table(summary))
     return 0
+
+
+def table(summary: dict) -> str:
+    rows = ["| log | scans (beams) | relation error (loop closure) | map quality: conflict fraction / worst window "
+            "| verdict | loops accepted / refused inconsistent / removed after opt. / candidates | ms per scan "
+            "(median) | wall s |", "|---|---|---|---|---|---|---|---|"]
+    for name, m in summary.items():
+        if not m.get("scans"):
+            rows.append(f"| {name} | failed (rc {m['rc']}) | | | | | | |")
+            continue
+        rel = (m.get("relations") or {}).get("loop_closure")
+        rel_s = (f"{rel['translation']['mean_m']:.4f} +- {rel['translation']['std_m']:.4f} m, "
+                 f"{rel['rotation']['mean_deg']:.3f} deg" if rel else "no relations")
+        q, lp = m.get("map_quality") or {}, m["loops"]
+        rows.append(f"| {name} | {m['scans']} ({m['laser']['beams']}) | {rel_s} | "
+                    f"{q.get('conflict_fraction', float('nan')):.4f} / {q.get('worst_window_conflict_fraction', float('nan')):.4f} | "
+                    f"{'POOR' if q.get('poor') else 'ok'} | {lp['accepted']} / {lp.get('refused_inconsistent', 0)} / "
+                    f"{lp.get('removed_after_optimisation', 0)} / {lp['candidates']} | "
+                    f"{m['time_per_scan']['median_ms']:.2f} | {m['wall_s']:.0f} |")
+    return "\n".join(rows)
 
 
 def split_relations(out: Path, short_s: float = 5.0) -> int:
