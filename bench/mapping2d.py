@@ -4,7 +4,8 @@ Per log: the relation error where the log has relations (aces), the map-quality 
 other scans saw through; no ground truth needed), loops accepted / refused as inconsistent / removed after
 the optimisation, and the time per scan. Run from the repository root:
   PYTHONPATH=src python bench/mapping2d.py [--logs aces intel fr079 mit-csail fr-clinic] [--out /tmp/mapfuse_bench_mapping]
-Prints one line per log, then a markdown table; writes OUT/<log>/ (the full results folder) and OUT/summary.json.
+Prints one line per log, then a markdown table; writes OUT/<log>/ (the full results folder), OUT/summary.json
+(every metric) and bench/results/mapping2d.json (per log: relation errors, time per scan, loops, quality verdict).
 Timings depend on machine load: the script records `os.getloadavg()` next to them.
 """
 
@@ -45,7 +46,8 @@ def main() -> int:
         t0 = time.perf_counter()
         rc = cli(cmd)
         wall = time.perf_counter() - t0
-        m = json.loads((out / "metrics.json").read_text()) if rc == 0 else {}
+        # rc 3: mapped, but the map-quality check calls the map broken (the results are written all the same)
+        m = json.loads((out / "metrics.json").read_text()) if rc in (0, 3) and (out / "metrics.json").is_file() else {}
         entry = {"rc": rc, "wall_s": wall, "load_before": load0, "load_after": os.getloadavg()[0],
                  "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, **m}
         summary[name] = entry
@@ -64,7 +66,31 @@ def main() -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2))
     print(table(summary))
+    results = REPO / "bench" / "results"
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "mapping2d.json").write_text(json.dumps({name: compact(m) for name, m in summary.items()}, indent=2))
     return 0
+
+
+def compact(m: dict) -> dict:
+    """The bench's per-log record: what BENCHMARKS.md quotes."""
+    if not m.get("scans"):
+        return {"rc": m["rc"]}
+    q = m.get("map_quality") or {}
+    rel = {k: {"matched": r["matched"], "translation_mean_m": r["translation"]["mean_m"],
+               "translation_std_m": r["translation"]["std_m"], "rotation_mean_deg": r["rotation"]["mean_deg"],
+               "rotation_std_deg": r["rotation"]["std_deg"]} for k, r in (m.get("relations") or {}).items()}
+    lp = m["loops"]
+    return {"rc": m["rc"], "scans": m["scans"], "laser": m["laser"], "keyframes": m["keyframes"],
+            "relations": rel or None,
+            "time_per_scan_ms": {"median": m["time_per_scan"]["median_ms"], "p95": m["time_per_scan"]["p95_ms"]},
+            "wall_s": round(m["wall_s"], 2), "time_s": m.get("time_s"), "load_before": m["load_before"],
+            "loops": {"candidates": lp["candidates"], "accepted": lp["accepted"],
+                      "refused_inconsistent": lp.get("refused_inconsistent", 0),
+                      "removed_after_optimisation": lp.get("removed_after_optimisation", 0)},
+            "map_quality": {k: q.get(k) for k in ("conflict_fraction", "worst_window_conflict_fraction",
+                                                  "worst_window_scans", "poor", "warning")},
+            "events": m.get("events")}
 
 
 def table(summary: dict) -> str:

@@ -39,7 +39,8 @@ EXIT_UNRELIABLE = 3  # the data gave no trustworthy result (mapfuse.errors.Regis
 EXIT_USAGE = 64  # the command line itself: unknown flag, missing argument, a flag value out of range
 EXIT_INTERRUPTED = 130
 EXIT_CODES_HELP = ("exit codes: 0 ok, 1 internal error, 2 bad input (file, config or value), 3 unreliable result "
-                   "(nothing written), 64 usage (command line), 130 interrupted")
+                   "(nothing written; `map` writes a map that its quality check calls broken, and says so), "
+                   "64 usage (command line), 130 interrupted")
 
 _quiet = False
 

@@ -20,9 +20,10 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from mapfuse.cli.common import add_camera_inputs, load_yaml, status
+from mapfuse.cli.common import EXIT_UNRELIABLE, add_camera_inputs, load_yaml, status
 from mapfuse.errors import InputError
 
 LOG_SUFFIXES = (".clf", ".log", ".carmen")
@@ -128,6 +129,11 @@ def run(args: argparse.Namespace) -> int:
         status(f"relations ({name}): translation {r['translation']['mean_m']:.4f} +- {r['translation']['std_m']:.4f} m, "
                f"rotation {r['rotation']['mean_deg']:.3f} +- {r['rotation']['std_deg']:.3f} deg")
     status(f"wrote results to {args.output}")
+    if q.get("poor"):
+        # the results are written (to look at where it broke), but the map is not one to use
+        print(f"mapfuse map: warning: {q['warning']}; the results are written, the exit code says unreliable",
+              file=sys.stderr)
+        return EXIT_UNRELIABLE
     return 0
 
 
