@@ -614,3 +614,37 @@ def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
                        cfg.odometry2d.max_range)
     assert q["poor"] and "broken" in q["warning"], q
     assert q["worst_window_conflict_fraction"] > 2 * res.quality["worst_window_conflict_fraction"]
+
+
+def test_a_map_the_quality_check_calls_broken_is_written_and_exits_unreliable(data_dir, tmp_path, capsys):
+    """`mapfuse map` with a quality limit no map meets (a config key, as a user could set it): the results
+    folder is written with the verdict in metrics.json, the warning is on stderr and the exit code is 3."""
+    from mapfuse.cli.common import EXIT_UNRELIABLE
+    from mapfuse.cli.main import main
+
+    cfg = tmp_path / "strict.yaml"
+    cfg.write_text("quality2d:\n  max_window_conflict_fraction: 0.0\n")
+    out = tmp_path / "aces"
+    rc = main(["map", str(data_dir / LOGS / "aces.clf.bz2"), "-o", str(out), "--max-scans", "300", "--no-loops",
+               "--no-progress", "--config", str(cfg)])
+    assert rc == EXIT_UNRELIABLE
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["map_quality"]["poor"] and (out / "map.ply").is_file() and (out / "report.html").is_file()
+    assert "map looks broken" in capsys.readouterr().err
+
+
+def test_wheel_noise_is_measured_on_the_log(data_dir, aces_mapped):
+    """ACES's wheels, at the scan stamps, agree with the scan matcher within the configured floors, which stay;
+    mit-csail's are FLASER copies a period late: their measured floors are several times the configured."""
+    from mapfuse.mapping.mapper2d import measured_wheel_floors
+
+    pg = MapConfig().posegraph
+    _, res = aces_mapped
+    used = res.odometry.events["wheel_sigma_floors"]
+    assert used["used_m"] == pg.wheel_sigma_floor_m and used["used_deg"] == pytest.approx(
+        np.degrees(pg.wheel_sigma_floor_rad), abs=1e-3)
+    assert used["measured_deg"] < np.degrees(pg.wheel_sigma_floor_rad)
+    mit = read_carmen(data_dir / LOGS / "mit-csail.clf.bz2").subset(slice(0, 600))
+    odo = run_odometry2d(mit, Odometry2DConfig())
+    floor_m, floor_rad = measured_wheel_floors(odo.poses, mit.odometry, pg, np.ones(len(mit), dtype=bool))
+    assert floor_m > 3 * pg.wheel_sigma_floor_m and floor_rad > 1.5 * pg.wheel_sigma_floor_rad

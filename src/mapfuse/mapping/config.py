@@ -183,6 +183,16 @@ class PoseGraphConfig:
     wheel_sigma_per_m: float = 0.02
     wheel_sigma_floor_rad: float = 0.01
     wheel_sigma_rad_per_rad: float = 0.2
+    # the wheels' noise measured on the log itself against the scan matcher (mapper2d.measured_wheel_floors);
+    # the measured floors replace the ones above where larger. Yaw: over windows of wheel_noise_window_scans
+    # (a bias counts as well as noise). Measured yaw per scan with the defaults: aces 0.15 deg and fr-clinic
+    # 0.12 deg (the 0.57 deg floor stays), fr079 0.9, intel 1.4 (a yaw bias: 28 rad over the log), mit-csail
+    # 1.9. Translation per scan, only where the odometry is a lagging copy (FLASER / ROBOTLASER without ODOM
+    # messages at the scan stamps): mit-csail 11 mm floor (the model says 2 mm): its map conflict fraction
+    # 0.104 with the configured floors, 0.065 with the measured ones or without wheel factors
+    wheel_noise_from_log: bool = True
+    wheel_noise_min_step_m: float = 0.01  # scans that move less say nothing about the translation noise
+    wheel_noise_window_scans: int = 50  # 4-10 s of these logs: long enough for a bias to show
 
 
 @dataclass

@@ -49,17 +49,53 @@ def _relative_information(cov_world: np.ndarray, yaw_prev: float, floor_m: float
     return np.linalg.inv(cov)
 
 
-def wheel_information(step: np.ndarray, pg) -> np.ndarray:
-    """Information of one wheel-odometry increment (x, y, yaw in the previous pose's frame)."""
-    st = pg.wheel_sigma_floor_m + pg.wheel_sigma_per_m * np.hypot(step[0], step[1])
-    sr = pg.wheel_sigma_floor_rad + pg.wheel_sigma_rad_per_rad * abs(step[2])
+def wheel_information(step: np.ndarray, pg, floors: tuple[float, float] | None = None) -> np.ndarray:
+    """Information of one wheel-odometry increment (x, y, yaw in the previous pose's frame); ``floors``
+    (m, rad) replace the config's floors (the ones measured on the log)."""
+    fm, fr = (pg.wheel_sigma_floor_m, pg.wheel_sigma_floor_rad) if floors is None else floors
+    st = fm + pg.wheel_sigma_per_m * np.hypot(step[0], step[1])
+    sr = fr + pg.wheel_sigma_rad_per_rad * abs(step[2])
     return np.diag([1 / st ** 2, 1 / st ** 2, 1 / sr ** 2])
 
 
-def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: np.ndarray | None = None) -> PoseGraph:
+def measured_wheel_floors(poses: np.ndarray, wheel: np.ndarray, pg,
+                          lagging: np.ndarray | None = None) -> tuple[float, float] | None:
+    """The wheels' sigma floors (m, rad per scan) measured against the scan matcher (``poses``), or None when
+    the log is shorter than two windows.
+
+    Yaw: the yaw change of each ``wheel_noise_window_scans`` stretch by both, 1.4826 x the median absolute
+    difference (a bias counts as well as noise: the wheel factors are independent, so only a sigma this large
+    keeps a biased stretch's sum honest), over sqrt(window). Translation, only over the increments whose two
+    scans have ``lagging`` odometry (a copy of the last message, up to a period old, not the odometry at the
+    scan's stamp; None: none): per increment that moves, 1.4826 x the median absolute difference along the
+    larger axis, less the per-metre part of the model at the median step. The odometry at the scan stamps
+    keeps the configured translation floor: the scan matcher's own per-scan jitter (ACES: 11 mm against the
+    interpolated wheels) is no wheel noise, and loosening the wheels there costs ACES 0.034 -> 0.036 m."""
+    n = len(poses)
+    w = pg.wheel_noise_window_scans
+    if w < 1 or n < 2 * w + 1:
+        return None
+    a = np.arange(0, n - w, w)
+    d = wrap(wrap(poses[a + w, 2] - poses[a, 2]) - wrap(wheel[a + w, 2] - wheel[a, 2]))
+    yaw = float(1.4826 * np.median(np.abs(d)) / np.sqrt(w))
+    zs = np.array([between(poses[i - 1], poses[i])[:2] for i in range(1, n)])
+    zw = np.array([between(wheel[i - 1], wheel[i])[:2] for i in range(1, n)])
+    step = np.hypot(zw[:, 0], zw[:, 1])
+    moving = step > pg.wheel_noise_min_step_m
+    moving &= np.zeros(n - 1, dtype=bool) if lagging is None else (lagging[1:] & lagging[:-1])
+    if moving.sum() < w:
+        return 0.0, yaw
+    per_axis = 1.4826 * np.median(np.abs(zs[moving] - zw[moving]), axis=0)
+    trans = float(per_axis.max() - pg.wheel_sigma_per_m * np.median(step[moving]))
+    return max(trans, 0.0), yaw
+
+
+def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: np.ndarray | None = None,
+                   wheel_floors: tuple[float, float] | None = None) -> PoseGraph:
     """The chain of scan increments; with ``wheel`` (N, 3 wheel odometry poses) each edge is the
     information-weighted fusion of the scan match and the wheel increment (the optimum of the two parallel
-    factors), and the vertices start at the fused chain."""
+    factors; ``wheel_floors`` (m, rad) replace the config's wheel floors), and the vertices start at the fused
+    chain."""
     pg = cfg.posegraph
     edges = []
     chain = poses.copy()
@@ -68,7 +104,7 @@ def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: n
         z = between(poses[i - 1], poses[i])
         if wheel is not None:
             zw = between(wheel[i - 1], wheel[i])
-            iw = wheel_information(zw, pg)
+            iw = wheel_information(zw, pg, wheel_floors)
             dz = zw - z
             dz[2] = wrap(dz[2])
             z = z + np.linalg.solve(info + iw, iw @ dz)
@@ -288,7 +324,7 @@ def map_laser_log(log_: LaserLog, cfg: MapConfig, progress=None) -> Mapping2DRes
     odo = run_odometry2d(log_, cfg.odometry2d, progress, at_stamp)
     odo.events["odometry_at_scan_stamp"] = int(at_stamp.sum())
     odo.events.update(offset_events)
-    res = map_from_odometry(log_, odo, cfg)
+    res = map_from_odometry(log_, odo, cfg, at_stamp)
     t1 = time.perf_counter()
     res.quality = map_quality_2d(log_, res.poses, odo.keyframes, cfg.quality2d, cfg.odometry2d.min_range,
                                  cfg.odometry2d.max_range)
@@ -332,11 +368,23 @@ def time_aligned_log(log_: LaserLog, cfg: MapConfig) -> tuple[LaserLog, np.ndarr
     return dataclasses.replace(log_, odometry=shifted), at_stamp, events
 
 
-def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig) -> Mapping2DResult:
-    """The stages after the odometry: the graph, the loop search, the batch optimisation."""
+def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig,
+                      at_stamp: np.ndarray | None = None) -> Mapping2DResult:
+    """The stages after the odometry: the graph, the loop search, the batch optimisation. ``at_stamp`` (N,)
+    marks the scans whose wheel odometry is at their stamp (the others' is a lagging copy)."""
     t1 = time.perf_counter()
     wheel = log_.odometry if cfg.posegraph.wheel_odometry and log_.odometry is not None else None
-    graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel)
+    floors = None
+    pg = cfg.posegraph
+    if wheel is not None and pg.wheel_noise_from_log:
+        measured = measured_wheel_floors(odo.poses, wheel, pg, None if at_stamp is None else ~at_stamp)
+        if measured is not None:
+            floors = (max(pg.wheel_sigma_floor_m, measured[0]), max(pg.wheel_sigma_floor_rad, measured[1]))
+            odo.events["wheel_sigma_floors"] = {"measured_m": round(measured[0], 5),
+                                                "measured_deg": round(float(np.degrees(measured[1])), 4),
+                                                "used_m": round(floors[0], 5),
+                                                "used_deg": round(float(np.degrees(floors[1])), 4)}
+    graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel, floors)
     loops: list[LoopCheck] = []
     opt = None
     odometry_poses = np.array([graph.poses[i] for i in range(len(odo.poses))])  # fused with the wheels when given
