@@ -108,8 +108,12 @@ class Loop2DConfig:
     # after the final optimisation are <= 5 sigma for the true ones and 430-560 sigma (2.1-2.8 m off) for the
     # five wrong ones the kernel held off; the gates sit between, far from both
     consistency_updates: int = 3  # iSAM2 updates after a query's loops enter, before their residual is read
-    # a new loop still this many sigmas off after those updates: the odometry and the earlier loops refuse it
-    max_entry_residual_sigmas: float = 50.0
+    # a new loop still this many sigmas off after those updates: the odometry and the earlier loops refuse it.
+    # Measured (bench/mapping2d.py): the loops ACES refused at 50 sat at 425-487 sigma; true loops that undo a
+    # large drift sit higher than 50 while the kernel holds them weak (mit-csail: 13 refused at 87-499 sigma;
+    # without any gate its map's conflict fraction went 0.065 -> 0.047, and the final check removed the two
+    # at 402 and 490 sigma), so the gate sits below ACES's refused ones and the final check does the rest
+    max_entry_residual_sigmas: float = 350.0
     max_final_residual_sigmas: float = 20.0  # after the batch solution: removed, and the graph solved again
     removal_fraction_of_worst: float = 0.5  # each round removes the loops above this fraction of the worst
     max_removed_loops: int = 50  # then the map is what it is (the quality check says how good)
