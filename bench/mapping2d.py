@@ -3,7 +3,8 @@
 Per log: the relation error where the log has relations (aces), the map-quality check (scan points in cells
 other scans saw through; no ground truth needed), loops accepted / refused as inconsistent / removed after
 the optimisation, and the time per scan. Run from the repository root:
-  PYTHONPATH=src python bench/mapping2d.py [--logs aces intel fr079 mit-csail fr-clinic] [--out /tmp/mapfuse_bench_mapping]
+  PYTHONPATH=src python bench/mapping2d.py [--logs aces intel fr079 mit-csail fr-clinic]
+      [--out /tmp/mapfuse_bench_mapping]
 Prints one line per log, then a markdown table; writes OUT/<log>/ (the full results folder), OUT/summary.json
 (every metric) and bench/results/mapping2d.json (per log: relation errors, time per scan, loops, quality verdict).
 Timings depend on machine load: the script records `os.getloadavg()` next to them.
@@ -106,7 +107,8 @@ def table(summary: dict) -> str:
                  f"{rel['rotation']['mean_deg']:.3f} deg" if rel else "no relations")
         q, lp = m.get("map_quality") or {}, m["loops"]
         rows.append(f"| {name} | {m['scans']} ({m['laser']['beams']}) | {rel_s} | "
-                    f"{q.get('conflict_fraction', float('nan')):.4f} / {q.get('worst_window_conflict_fraction', float('nan')):.4f} | "
+                    f"{q.get('conflict_fraction', float('nan')):.4f} / "
+                    f"{q.get('worst_window_conflict_fraction', float('nan')):.4f} | "
                     f"{'POOR' if q.get('poor') else 'ok'} | {lp['accepted']} / {lp.get('refused_inconsistent', 0)} / "
                     f"{lp.get('removed_after_optimisation', 0)} / {lp['candidates']} | "
                     f"{m['time_per_scan']['median_ms']:.2f} | {m['wall_s']:.0f} |")
