@@ -498,7 +498,11 @@ def test_odometry_at_the_scan_stamps_agrees_with_scan_matching(aces_mapped):
     def yaw_rms(p):
         return np.degrees(np.sqrt(np.mean(wrap(np.diff(res.odometry.poses[:, 2]) - np.diff(p[:, 2])) ** 2)))
 
-    off, rms, rms0 = estimate_time_offset(log, res.odometry.poses, 0.25, 0.0125, 0.5)
+    # the scans before the 3 s dropout at scan 2944, across which the interpolated wheel yaw is wrong (-60 deg
+    # in the 0.16 s after it; the odometry's recovery gives -83 deg across the gap, +4 deg after it): one such
+    # step rules the rms of the yaw disagreement
+    k = 2900
+    off, rms, rms0 = estimate_time_offset(log.subset(slice(0, k)), res.odometry.poses[:k], 0.25, 0.0125, 0.5)
     # measured on these 3000 scans: FLASER copy 0.75 deg, at the stamps 0.63, at the offset (-0.08 s) 0.40
     assert yaw_rms(interp) < yaw_rms(log.odometry) - 0.05
     assert np.degrees(rms) < np.degrees(rms0) - 0.1 and -0.15 < off < -0.03
@@ -648,3 +652,29 @@ def test_wheel_noise_is_measured_on_the_log(data_dir, aces_mapped):
     odo = run_odometry2d(mit, Odometry2DConfig())
     floor_m, floor_rad = measured_wheel_floors(odo.poses, mit.odometry, pg, np.ones(len(mit), dtype=bool))
     assert floor_m > 3 * pg.wheel_sigma_floor_m and floor_rad > 1.5 * pg.wheel_sigma_floor_rad
+
+
+def test_odometry_recovers_from_a_turn_the_wheels_got_wrong(data_dir):
+    """mit-csail scans 1450-1699: the FLASER odometry stands still for four scans, then turns 85 deg in one
+    (scan 1584). ICP from that prediction settles on a wrong pose; the recovery searches the poses around the
+    prediction, and the scans through the turn land on the walls the scans before it saw (measured: 91% and
+    76% of the points of the turn's first and third scan within 10 cm of them; without it 9% and 12%)."""
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    log = read_carmen(data_dir / LOGS / "mit-csail.clf.bz2").subset(slice(1450, 1700))
+    assert abs(log.odometry[134, 2] - log.odometry[133, 2]) > np.radians(80)
+
+    def placed(i, poses):
+        return _placed(log.points(i, 0.05, 40.0), poses[i])
+
+    for recovery in (True, False):
+        odo = run_odometry2d(log, dataclasses.replace(Odometry2DConfig(), recovery=recovery))
+        assert (odo.events.get("recovered", 0) >= 1) == recovery
+        before = cKDTree(np.vstack([placed(i, odo.poses) for i in range(120, 134)]))
+        on_walls = [np.mean(before.query(placed(j, odo.poses))[0] < 0.1) for j in (134, 136)]
+        if recovery:
+            assert min(on_walls) > 0.6, on_walls
+        else:
+            assert max(on_walls) < 0.3, on_walls

@@ -65,6 +65,20 @@ class Odometry2DConfig:
     # a scan the map pulls farther from its odometry prediction than this many of those sigmas keeps the prediction
     # (a look-alike stretch of corridor; ACES 2000-2999 relation error 0.136 m without the gate, 0.055 m with it)
     localize_gate_sigmas: float = 10.0
+    # recovery: a registration that leaves fewer than recovery_min_fraction of the scan's points within
+    # recovery_distance_m of the local map's lines (mit-csail scan 1583: the FLASER odometry frozen for four
+    # scans, then 85 deg in one, and ICP settles on a pose explaining 4% of the scan) is searched again over
+    # a grid of poses around the prediction on the local map's distance field, refined by ICP, and kept when
+    # it explains recovery_min_gain more of the scan
+    recovery: bool = True
+    recovery_distance_m: float = 0.10
+    recovery_min_fraction: float = 0.5
+    recovery_min_gain: float = 0.1
+    recovery_radius_m: float = 0.5  # translation searched around the prediction ...
+    recovery_step_m: float = 0.1
+    recovery_yaw_deg: float = 90.0  # ... and yaw (a turn the wheels missed or invented)
+    recovery_yaw_step_deg: float = 1.0
+    recovery_points: int = 200  # scan points scored per hypothesis
     icp: PlanarICPConfig = field(default_factory=PlanarICPConfig)
 
 

@@ -88,6 +88,11 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None,
                              and odometry_at_stamp[i] and odometry_at_stamp[i - 1])
                 info = odometry_information(log.odometry[i - 1], log.odometry[i], pred[2], cfg) if use_prior else None
                 res = register_planar(pts, lmap.points, lmap.normals, grid, pred, thr, cfg.icp, info)
+                if cfg.recovery:
+                    alt = recover_registration(pts, lmap, grid, pred, thr, cfg, res)
+                    if alt is not None:
+                        res = alt
+                        events["recovered"] = events.get("recovered", 0) + 1
                 if res.failed:
                     events["registration_failed"] += 1
                     poses[i], covs[i] = pred, np.diag([0.05, 0.05, 0.01]) ** 2
@@ -133,3 +138,40 @@ def run_odometry2d(log: LaserLog, cfg: Odometry2DConfig, progress=None,
         if progress is not None:
             progress(1)
     return Odometry2DResult(poses, covs, np.asarray(keyframes, dtype=int), scans, times, events, max_map)
+
+
+def explained_fraction(pts: np.ndarray, pose: np.ndarray, grid: PointGrid2D, distance: float) -> float:
+    """The share of the scan's points (sensor frame) placed at ``pose`` within ``distance`` of a map line."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    idx, _ = grid.nearest(pts @ np.array([[c, s], [-s, c]]) + pose[:2], distance)
+    return float(np.mean(idx >= 0)) if len(idx) else 0.0
+
+
+def recover_registration(pts: np.ndarray, lmap, grid: PointGrid2D, pred: np.ndarray, thr: float,
+                         cfg: Odometry2DConfig, res):
+    """A registration that explains the scan poorly searched again: every pose of a grid around the
+    prediction scored on the local map's distance field, the best refined by ICP (no prior: the prediction is
+    what failed). Returns the new result when it explains ``recovery_min_gain`` more of the scan, else None."""
+    from mapfuse.mapping.loops2d import DistanceField
+    from mapfuse.mapping.planar_icp import wrap
+
+    before = explained_fraction(pts, res.pose, grid, cfg.recovery_distance_m) if not res.failed else 0.0
+    if before >= cfg.recovery_min_fraction:
+        return None
+    reach = float(np.max(np.hypot(pts[:, 0], pts[:, 1]))) + cfg.recovery_radius_m + 1.0
+    near = lmap.points[np.all(np.abs(lmap.points - pred[:2]) <= reach, axis=1)]
+    if len(near) < cfg.icp.min_correspondences:
+        return None
+    field = DistanceField(near, cfg.recovery_step_m, margin=1.0)
+    steps = np.arange(-cfg.recovery_radius_m, cfg.recovery_radius_m + 1e-9, cfg.recovery_step_m)
+    yaws = np.deg2rad(np.arange(-cfg.recovery_yaw_deg, cfg.recovery_yaw_deg + 1e-9, cfg.recovery_yaw_step_deg))
+    dx, dy, dyaw = (a.ravel() for a in np.meshgrid(steps, steps, yaws, indexing="ij"))
+    keep = dx ** 2 + dy ** 2 <= cfg.recovery_radius_m ** 2 + 1e-9
+    hyps = np.column_stack([pred[0] + dx[keep], pred[1] + dy[keep], wrap(pred[2] + dyaw[keep])])
+    sub = pts[:: max(1, len(pts) // cfg.recovery_points)]
+    best = hyps[int(np.argmax(field.score(sub, hyps, cfg.recovery_step_m)))]
+    alt = register_planar(pts, lmap.points, lmap.normals, grid, best, thr, cfg.icp, None)
+    if alt.failed:
+        return None
+    after = explained_fraction(pts, alt.pose, grid, cfg.recovery_distance_m)
+    return alt if after >= before + cfg.recovery_min_gain else None
