@@ -18,7 +18,7 @@ from mapfuse.mapping.sequences import read_carmen
 from mapfuse.trajectory import Trajectory
 
 LOGS = "laser2d_radish_freiburg_slam_eval"
-ACES_SUBSET = 3000  # scans: the first loop of the log (the whole log is mapped in bench/mapping_aces.py)
+ACES_SUBSET = 3000  # scans: the first loop of the log (the whole log is mapped in bench/mapping2d.py)
 
 
 @pytest.fixture(scope="session")
@@ -77,7 +77,8 @@ def test_corrupt_line_is_skipped_and_counted(data_dir, tmp_path):
     assert len(log) == 199 and log.skipped_lines == [51]
 
 
-def test_too_many_corrupt_lines_or_stamps_going_back_is_an_error(data_dir, tmp_path):
+def test_too_many_corrupt_lines_or_no_known_laser_is_an_error_stamps_going_back_a_warning(data_dir, tmp_path,
+                                                                                           caplog):
     lines = _first_flaser_lines(data_dir, 50)
     bad = [line[:40] for line in lines]
     with pytest.raises(FileFormatError, match="corrupt"):
@@ -85,10 +86,81 @@ def test_too_many_corrupt_lines_or_stamps_going_back_is_an_error(data_dir, tmp_p
     tok = lines[20].split()
     tok[-3] = str(float(tok[-3]) - 100.0)  # ipc_timestamp 100 s before its predecessor
     lines[20] = " ".join(tok)
-    with pytest.raises(FileFormatError, match="go back"):
-        read_carmen(_write_log(tmp_path / "back.clf", lines))
-    with pytest.raises(FileFormatError, match="no valid FLASER"):
-        read_carmen(_write_log(tmp_path / "empty.clf", ["# nothing", "PARAM a 1 nohost 0"]))
+    with caplog.at_level("WARNING"):
+        back = read_carmen(_write_log(tmp_path / "back.clf", lines))
+    assert len(back) == 50 and back.stamp_backsteps == 1 and "mapped in log order" in caplog.text
+    assert back.stamps[20] == float(tok[-3])  # kept in file order, not sorted
+    with pytest.raises(FileFormatError, match=r"no laser message of a known kind.*the log holds PARAM \(2\), ODOM \(1\)"):
+        read_carmen(_write_log(tmp_path / "empty.clf", ["# nothing", "PARAM a 1 nohost 0", "PARAM b 2 nohost 0",
+                                                          "ODOM 0 0 0 0 0 0 1.0 nohost 1.0"]))
+
+
+def _first_lines(data_dir, name, kind, n):
+    out = []
+    with bz2.open(data_dir / LOGS / name, "rt") as fh:
+        for line in fh:
+            if line.startswith(kind):
+                out.append(line.split())
+                if len(out) == n:
+                    break
+    return out
+
+
+def _placed(points, pose):
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return points @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
+@pytest.fixture(scope="module")
+def fr_clinic(data_dir):
+    return read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2")
+
+
+def test_robotlaser_scans_carry_their_own_field_and_the_laser_offset(data_dir, fr_clinic):
+    """fr-clinic's ROBOTLASER1 lines: the scan points in the robot frame, placed at the log's robot pose, are
+    the raw beams (the line's own start angle and resolution) placed at the log's laser pose."""
+    log = fr_clinic
+    assert log.kind == "ROBOTLASER1" and len(log) == 6917
+    np.testing.assert_allclose(np.median(log.laser_offset, axis=0), [0.22, 0.0, 0.0], atol=1e-4)  # README: 0.22 m
+    lines = _first_lines(data_dir, "fr-clinic_robotlaser.clf.bz2", "ROBOTLASER1", 1500)
+    checked = 0
+    for i in (0, 1, 2, 3, 700, 1499):  # the laser interleaves four start angles; a moving robot at 700, 1499
+        tok = lines[i]
+        start, res, n = float(tok[2]), float(tok[4]), int(tok[8])
+        r = np.array(tok[9:9 + n], dtype=float)
+        k = 10 + n + int(tok[9 + n])
+        laser, robot = np.array(tok[k:k + 3], dtype=float), np.array(tok[k + 3:k + 6], dtype=float)
+        assert log.stamps[i] == float(tok[-3]) and np.allclose(log.odometry[i], robot)
+        ok = (r > 0.05) & (r < 40.0)
+        a = start + res * np.arange(n)[ok]
+        raw = _placed(np.column_stack([r[ok] * np.cos(a), r[ok] * np.sin(a)]), laser)
+        np.testing.assert_allclose(_placed(log.points(i, 0.05, 40.0), log.odometry[i]), raw, atol=1e-5)
+        checked += len(raw)
+    assert checked > 500 and np.hypot(*log.odometry[1499, :2]) > 5.0
+
+
+def test_rawlaser_and_old_flaser_lines_read_as_the_same_scans(data_dir, fr_clinic, aces, tmp_path):
+    """RAWLASER1 (no pose: the last ODOM message is the robot's) and FLASER lines without host and logger
+    stamp, written from the first real lines of fr-clinic and ACES, read as those scans."""
+    robot = fr_clinic.subset(slice(0, 60))
+    raw_lines = []
+    for tok in _first_lines(data_dir, "fr-clinic_robotlaser.clf.bz2", "ROBOTLASER1", 60):
+        n = int(tok[8])
+        k = 10 + n + int(tok[9 + n])
+        stamp = float(tok[-3])
+        raw_lines.append(" ".join(["ODOM", *tok[k + 3:k + 6], "0 0 0", repr(stamp - 0.01), "host", "0"]))
+        raw_lines.append(" ".join(["RAWLASER1", *tok[1:k], *tok[-3:]]))
+    raw = read_carmen(_write_log(tmp_path / "raw.clf", raw_lines))
+    assert raw.kind == "RAWLASER1" and raw.laser_offset is None
+    np.testing.assert_array_equal(raw.stamps, robot.stamps)
+    np.testing.assert_allclose(raw.odometry, robot.odometry)
+    np.testing.assert_allclose(raw.points(5, 0.05, 40.0), robot.points_laser_frame(5, 0.05, 40.0))
+    aces = aces.subset(slice(0, 30))
+    old = [" ".join(tok[:-2]) for tok in _first_lines(data_dir, "aces.clf.bz2", "FLASER", 30)]
+    got = read_carmen(_write_log(tmp_path / "old.clf", old))
+    np.testing.assert_array_equal(got.stamps, aces.stamps)
+    np.testing.assert_array_equal(got.ranges, aces.ranges)
+    np.testing.assert_array_equal(got.odometry, aces.odometry)
 
 
 def test_bz2_log_without_newlines_is_refused_before_it_is_held_whole(data_dir, tmp_path):
@@ -144,7 +216,8 @@ def test_loops_are_found_verified_and_do_not_hurt(aces_mapped, aces_relations):
     assert lc.rotation["mean_deg"] <= odo.rotation["mean_deg"] + 0.02
 
 
-@pytest.mark.parametrize("name,beams", [("intel", 180), ("fr079", 360), ("mit-csail", 361)])
+@pytest.mark.parametrize("name,beams", [("intel", 180), ("fr079", 360), ("mit-csail", 361),
+                                        ("fr-clinic_robotlaser", 181)])
 def test_other_freiburg_logs_map_without_error(data_dir, name, beams):
     log = read_carmen(data_dir / LOGS / f"{name}.clf.bz2").subset(slice(0, 400))
     assert log.ranges.shape[1] == beams
@@ -425,7 +498,11 @@ def test_odometry_at_the_scan_stamps_agrees_with_scan_matching(aces_mapped):
     def yaw_rms(p):
         return np.degrees(np.sqrt(np.mean(wrap(np.diff(res.odometry.poses[:, 2]) - np.diff(p[:, 2])) ** 2)))
 
-    off, rms, rms0 = estimate_time_offset(log, res.odometry.poses, 0.25, 0.0125, 0.5)
+    # the scans before the 3 s dropout at scan 2944, across which the interpolated wheel yaw is wrong (-60 deg
+    # in the 0.16 s after it; the odometry's recovery gives -83 deg across the gap, +4 deg after it): one such
+    # step rules the rms of the yaw disagreement
+    k = 2900
+    off, rms, rms0 = estimate_time_offset(log.subset(slice(0, k)), res.odometry.poses[:k], 0.25, 0.0125, 0.5)
     # measured on these 3000 scans: FLASER copy 0.75 deg, at the stamps 0.63, at the offset (-0.08 s) 0.40
     assert yaw_rms(interp) < yaw_rms(log.odometry) - 0.05
     assert np.degrees(rms) < np.degrees(rms0) - 0.1 and -0.15 < off < -0.03
@@ -499,3 +576,105 @@ def test_branch_and_bound_finds_the_exhaustive_searchs_best(data_dir, aces_mappe
                                    _flaser_slice(data_dir, "intel", 0, 20)))
     with pytest.raises(InputError, match="global localisation"):
         global_localize(intel, m, Odometry2DConfig(), g)
+
+
+def _with_wrong_loop(res, offset_m: float, robust: str):
+    """The mapped graph from its odometry poses, with one wrong loop between two keyframes 500 keyframes
+    apart: their relative pose in the map shifted by ``offset_m`` along the first one's heading (a look-alike
+    stretch of corridor), with the confidence of the map's first true loop."""
+    from mapfuse.mapping.planar_icp import between
+    from mapfuse.mapping.posegraph import Edge, PoseGraph
+
+    kfs = res.odometry.keyframes
+    a, b = int(kfs[300]), int(kfs[800])
+    true_loop = next(e for e in res.graph.edges if e.kind == "loop")
+    wrong = Edge(a, b, between(res.poses[a], res.poses[b]) + np.array([offset_m, 0.0, 0.0]),
+                 true_loop.information.copy(), "loop", robust, true_loop.robust_scale)
+    poses = {i: res.odometry_poses[i].copy() for i in range(len(res.odometry_poses))}
+    return PoseGraph(2, poses, [*res.graph.edges, wrong]), wrong
+
+
+def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
+    """On the ACES map of the first 3,000 scans: a wrong loop 6 m off is removed after the optimisation and
+    the map is as without it; one 3 m off lies within what 1,300 scans of odometry allow (the residual check
+    cannot see it), and forced in it breaks the map: the map-quality check flags that, not the good map."""
+    from mapfuse.mapping.map_quality2d import map_quality_2d
+    from mapfuse.mapping.mapper2d import optimise_with_loop_check
+    from mapfuse.mapping.posegraph import optimize
+
+    log, res = aces_mapped
+    cfg = MapConfig()
+    assert res.quality is not None and not res.quality["poor"], res.quality
+    graph, wrong = _with_wrong_loop(res, 6.0, cfg.loops2d.robust_kernel)
+    opt, removed = optimise_with_loop_check(graph, cfg, [])
+    assert removed == 1 and all(e is not wrong for e in graph.edges)
+    checked = np.array([opt.graph.poses[i] for i in range(len(log))])
+    assert np.hypot(*(checked[:, :2] - res.poses[:, :2]).T).max() < 0.01
+    forced, _ = _with_wrong_loop(res, 3.0, "none")
+    broken = optimize(forced)
+    broken_poses = np.array([broken.graph.poses[i] for i in range(len(log))])
+    assert np.hypot(*(broken_poses[:, :2] - res.poses[:, :2]).T).max() > 2.0
+    q = map_quality_2d(log, broken_poses, res.odometry.keyframes, cfg.quality2d, cfg.odometry2d.min_range,
+                       cfg.odometry2d.max_range)
+    assert q["poor"] and "broken" in q["warning"], q
+    assert q["worst_window_conflict_fraction"] > 2 * res.quality["worst_window_conflict_fraction"]
+
+
+def test_a_map_the_quality_check_calls_broken_is_written_and_exits_unreliable(data_dir, tmp_path, capsys):
+    """`mapfuse map` with a quality limit no map meets (a config key, as a user could set it): the results
+    folder is written with the verdict in metrics.json, the warning is on stderr and the exit code is 3."""
+    from mapfuse.cli.common import EXIT_UNRELIABLE
+    from mapfuse.cli.main import main
+
+    cfg = tmp_path / "strict.yaml"
+    cfg.write_text("quality2d:\n  max_window_conflict_fraction: 0.0\n")
+    out = tmp_path / "aces"
+    rc = main(["map", str(data_dir / LOGS / "aces.clf.bz2"), "-o", str(out), "--max-scans", "300", "--no-loops",
+               "--no-progress", "--config", str(cfg)])
+    assert rc == EXIT_UNRELIABLE
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["map_quality"]["poor"] and (out / "map.ply").is_file() and (out / "report.html").is_file()
+    assert "map looks broken" in capsys.readouterr().err
+
+
+def test_wheel_noise_is_measured_on_the_log(data_dir, aces_mapped):
+    """ACES's wheels, at the scan stamps, agree with the scan matcher within the configured floors, which stay;
+    mit-csail's are FLASER copies a period late: their measured floors are several times the configured."""
+    from mapfuse.mapping.mapper2d import measured_wheel_floors
+
+    pg = MapConfig().posegraph
+    _, res = aces_mapped
+    used = res.odometry.events["wheel_sigma_floors"]
+    assert used["used_m"] == pg.wheel_sigma_floor_m and used["used_deg"] == pytest.approx(
+        np.degrees(pg.wheel_sigma_floor_rad), abs=1e-3)
+    assert used["measured_deg"] < np.degrees(pg.wheel_sigma_floor_rad)
+    mit = read_carmen(data_dir / LOGS / "mit-csail.clf.bz2").subset(slice(0, 600))
+    odo = run_odometry2d(mit, Odometry2DConfig())
+    floor_m, floor_rad = measured_wheel_floors(odo.poses, mit.odometry, pg, np.ones(len(mit), dtype=bool))
+    assert floor_m > 3 * pg.wheel_sigma_floor_m and floor_rad > 1.5 * pg.wheel_sigma_floor_rad
+
+
+def test_odometry_recovers_from_a_turn_the_wheels_got_wrong(data_dir):
+    """mit-csail scans 1450-1699: the FLASER odometry stands still for four scans, then turns 85 deg in one
+    (scan 1584). ICP from that prediction settles on a wrong pose; the recovery searches the poses around the
+    prediction, and the scans through the turn land on the walls the scans before it saw (measured: 91% and
+    76% of the points of the turn's first and third scan within 10 cm of them; without it 9% and 12%)."""
+    import dataclasses
+
+    from scipy.spatial import cKDTree
+
+    log = read_carmen(data_dir / LOGS / "mit-csail.clf.bz2").subset(slice(1450, 1700))
+    assert abs(log.odometry[134, 2] - log.odometry[133, 2]) > np.radians(80)
+
+    def placed(i, poses):
+        return _placed(log.points(i, 0.05, 40.0), poses[i])
+
+    for recovery in (True, False):
+        odo = run_odometry2d(log, dataclasses.replace(Odometry2DConfig(), recovery=recovery))
+        assert (odo.events.get("recovered", 0) >= 1) == recovery
+        before = cKDTree(np.vstack([placed(i, odo.poses) for i in range(120, 134)]))
+        on_walls = [np.mean(before.query(placed(j, odo.poses))[0] < 0.1) for j in (134, 136)]
+        if recovery:
+            assert min(on_walls) > 0.6, on_walls
+        else:
+            assert max(on_walls) < 0.3, on_walls

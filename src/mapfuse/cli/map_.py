@@ -20,9 +20,10 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from mapfuse.cli.common import add_camera_inputs, load_yaml, progress_disable, status
+from mapfuse.cli.common import EXIT_UNRELIABLE, add_camera_inputs, load_yaml, progress_disable, status
 from mapfuse.cli.common import ranged  # --max-scans: 0 was falsy and mapped every scan
 from mapfuse.errors import InputError
 
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
         if args.max_scans < 2:
             raise InputError("--max-scans must be at least 2")
         log_ = log_.subset(slice(0, args.max_scans))
-    status(f"{src.name}: {len(log_)} scans, {log_.ranges.shape[1]} beams")
+    status(f"{src.name}: {len(log_)} {log_.kind} scans, {log_.beams} beams")
     from tqdm import tqdm
 
     with tqdm(total=len(log_), desc="odometry", unit="scan", disable=progress_disable(args.no_progress)) as bar:
@@ -121,10 +122,19 @@ def run(args: argparse.Namespace) -> int:
     t = metrics["time_per_scan"]
     status(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
            f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.2f} ms per scan (median)")
+    q = metrics.get("map_quality") or {}
+    if q:
+        status(f"map quality: conflict fraction {q['conflict_fraction']:.4f}, worst stretch "
+               f"{q['worst_window_conflict_fraction']:.4f}" + (f"; WARNING: {q['warning']}" if q.get("poor") else ""))
     for name, r in extra.get("relations", {}).items():
         status(f"relations ({name}): translation {r['translation']['mean_m']:.4f} +- {r['translation']['std_m']:.4f} m, "
                f"rotation {r['rotation']['mean_deg']:.3f} +- {r['rotation']['std_deg']:.3f} deg")
     status(f"wrote results to {args.output}")
+    if q.get("poor"):
+        # the results are written (to look at where it broke), but the map is not one to use
+        print(f"mapfuse map: warning: {q['warning']}; the results are written, the exit code says unreliable",
+              file=sys.stderr)
+        return EXIT_UNRELIABLE
     return 0
 
 

@@ -65,6 +65,20 @@ class Odometry2DConfig:
     # a scan the map pulls farther from its odometry prediction than this many of those sigmas keeps the prediction
     # (a look-alike stretch of corridor; ACES 2000-2999 relation error 0.136 m without the gate, 0.055 m with it)
     localize_gate_sigmas: float = 10.0
+    # recovery: a registration that leaves fewer than recovery_min_fraction of the scan's points within
+    # recovery_distance_m of the local map's lines (mit-csail scan 1583: the FLASER odometry frozen for four
+    # scans, then 85 deg in one, and ICP settles on a pose explaining 4% of the scan) is searched again over
+    # a grid of poses around the prediction on the local map's distance field, refined by ICP, and kept when
+    # it explains recovery_min_gain more of the scan
+    recovery: bool = True
+    recovery_distance_m: float = 0.10
+    recovery_min_fraction: float = 0.5
+    recovery_min_gain: float = 0.1
+    recovery_radius_m: float = 0.5  # translation searched around the prediction ...
+    recovery_step_m: float = 0.1
+    recovery_yaw_deg: float = 90.0  # ... and yaw (a turn the wheels missed or invented)
+    recovery_yaw_step_deg: float = 1.0
+    recovery_points: int = 200  # scan points scored per hypothesis
     icp: PlanarICPConfig = field(default_factory=PlanarICPConfig)
 
 
@@ -104,6 +118,19 @@ class Loop2DConfig:
     # drift (their residual starts at ~85 sigma), 10 keeps them (long relations 0.15 -> 0.06 m), 30 lets bad ones pull
     robust_scale: float = 10.0
     covariance_inflation: float = 4.0  # loops are weighted less than their registration claims
+    # consistency: measured on ACES and mit-csail with the Cauchy kernel alone, the accepted loops' residuals
+    # after the final optimisation are <= 5 sigma for the true ones and 430-560 sigma (2.1-2.8 m off) for the
+    # five wrong ones the kernel held off; the gates sit between, far from both
+    consistency_updates: int = 3  # iSAM2 updates after a query's loops enter, before their residual is read
+    # a new loop still this many sigmas off after those updates: the odometry and the earlier loops refuse it.
+    # Measured (bench/mapping2d.py): the loops ACES refused at 50 sat at 425-487 sigma; true loops that undo a
+    # large drift sit higher than 50 while the kernel holds them weak (mit-csail: 13 refused at 87-499 sigma;
+    # without any gate its map's conflict fraction went 0.065 -> 0.047, and the final check removed the two
+    # at 402 and 490 sigma), so the gate sits below ACES's refused ones and the final check does the rest
+    max_entry_residual_sigmas: float = 350.0
+    max_final_residual_sigmas: float = 20.0  # after the batch solution: removed, and the graph solved again
+    removal_fraction_of_worst: float = 0.5  # each round removes the loops above this fraction of the worst
+    max_removed_loops: int = 50  # then the map is what it is (the quality check says how good)
 
 
 @dataclass
@@ -134,6 +161,30 @@ class GlobalLocalization2DConfig:
 
 
 @dataclass
+class MapQualityConfig:
+    """The map-quality check (map_quality2d): scan endpoints in cells that other scans saw through."""
+
+    # occupancy cell; twice the written map's voxel: a good map's walls are a few cm thick (pose noise), so a
+    # wall's hits and the rays that stop just short of it share no cell
+    cell_m: float = 0.10
+    # rays stop this far short of their endpoint: a ray grazing a wall at a shallow angle crosses the wall's
+    # cells just before it hits (measured: at 1 cell the good maps' conflict fraction doubles)
+    ray_margin_m: float = 0.30
+    own_wall_cells: int = 2  # cells around a scan's own endpoints where its rays clear nothing
+    max_ray_m: float = 30.0  # longer rays are skipped: at 1-deg beams they are 0.5 m apart, a sparse test
+    min_free_rays: int = 2  # a cell seen through once may be a person walking by
+    # a cell counts as free when this many times more rays crossed it than ended in it: glass, railings and
+    # chairs are hit by some rays and seen through by others (ACES good map: 12% of the points at 1, 4.6% at 4)
+    free_to_hit_ratio: float = 4.0
+    max_scans: int = 1500  # the scans checked, evenly spread over the keyframes (bounds the time)
+    window_scans: int = 50  # consecutive checked scans in a window (a stretch of a few metres)
+    # the map is flagged poor above these; measured with the defaults (bench/mapping2d.py): the good maps of
+    # all five Freiburg logs stay below them, a map broken by one injected wrong loop goes above
+    max_conflict_fraction: float = 0.05
+    max_window_conflict_fraction: float = 0.20
+
+
+@dataclass
 class PoseGraphConfig:
     max_iterations: int = 100
     relative_error_tol: float = 1e-8
@@ -150,6 +201,16 @@ class PoseGraphConfig:
     wheel_sigma_per_m: float = 0.02
     wheel_sigma_floor_rad: float = 0.01
     wheel_sigma_rad_per_rad: float = 0.2
+    # the wheels' noise measured on the log itself against the scan matcher (mapper2d.measured_wheel_floors);
+    # the measured floors replace the ones above where larger. Yaw: over windows of wheel_noise_window_scans
+    # (a bias counts as well as noise). Measured yaw per scan with the defaults: aces 0.15 deg and fr-clinic
+    # 0.12 deg (the 0.57 deg floor stays), fr079 0.9, intel 1.4 (a yaw bias: 28 rad over the log), mit-csail
+    # 1.9. Translation per scan, only where the odometry is a lagging copy (FLASER / ROBOTLASER without ODOM
+    # messages at the scan stamps): mit-csail 11 mm floor (the model says 2 mm): its map conflict fraction
+    # 0.104 with the configured floors, 0.065 with the measured ones or without wheel factors
+    wheel_noise_from_log: bool = True
+    wheel_noise_min_step_m: float = 0.01  # scans that move less say nothing about the translation noise
+    wheel_noise_window_scans: int = 50  # 4-10 s of these logs: long enough for a bias to show
 
 
 @dataclass
@@ -157,6 +218,7 @@ class MapConfig:
     odometry2d: Odometry2DConfig = field(default_factory=Odometry2DConfig)
     loops2d: Loop2DConfig = field(default_factory=Loop2DConfig)
     posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    quality2d: MapQualityConfig = field(default_factory=MapQualityConfig)
     map_voxel: float = 0.05  # m, voxel of the written map
     # 3D scan sequences (mapping/config3d.py); map_voxel3d None: the odometry's voxel
     odometry3d: Odometry3DConfig = field(default_factory=Odometry3DConfig)
