@@ -18,7 +18,7 @@ from mapfuse.mapping.sequences import read_carmen
 from mapfuse.trajectory import Trajectory
 
 LOGS = "laser2d_radish_freiburg_slam_eval"
-ACES_SUBSET = 3000  # scans: the first loop of the log (the whole log is mapped in bench/mapping2d.py)
+ACES_SUBSET = 3000  # scans: the first loop of the log (the whole log is mapped in bench/suites/mapping2d.py)
 
 
 @pytest.fixture(scope="session")

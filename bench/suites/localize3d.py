@@ -2,7 +2,7 @@
 
 The prior map is what `mapfuse map` makes (mapper3d.map_scans + map_cloud_3d, odometry only) from scans
 cut along a circle (radius --radius) through the real outdoor LiDAR pair fused in one frame (no real 3D
-LiDAR sequence with ground truth ships with the data; see bench/mapping3d.py). The localised scans are
+LiDAR sequence with ground truth ships with the data; see bench/suites/mapping3d.py). The localised scans are
 cut along a second circle --offset m further out, with their own random point subsets; the cut poses
 are the ground truth. The first pose is found by global registration (no initial pose), every later
 scan by tracking against the fixed map.

@@ -123,7 +123,7 @@ class Loop2DConfig:
     # five wrong ones the kernel held off; the gates sit between, far from both
     consistency_updates: int = 3  # iSAM2 updates after a query's loops enter, before their residual is read
     # a new loop still this many sigmas off after those updates: the odometry and the earlier loops refuse it.
-    # Measured (bench/mapping2d.py): the loops ACES refused at 50 sat at 425-487 sigma; true loops that undo a
+    # Measured (bench/suites/mapping2d.py): the loops ACES refused at 50 sat at 425-487 sigma; true loops that undo a
     # large drift sit higher than 50 while the kernel holds them weak (mit-csail: 13 refused at 87-499 sigma;
     # without any gate its map's conflict fraction went 0.065 -> 0.047, and the final check removed the two
     # at 402 and 490 sigma), so the gate sits below ACES's refused ones and the final check does the rest
@@ -178,7 +178,7 @@ class MapQualityConfig:
     free_to_hit_ratio: float = 4.0
     max_scans: int = 1500  # the scans checked, evenly spread over the keyframes (bounds the time)
     window_scans: int = 50  # consecutive checked scans in a window (a stretch of a few metres)
-    # the map is flagged poor above these; measured with the defaults (bench/mapping2d.py): the good maps of
+    # the map is flagged poor above these; measured with the defaults (bench/suites/mapping2d.py): the good maps of
     # all five Freiburg logs stay below them, a map broken by one injected wrong loop goes above
     max_conflict_fraction: float = 0.05
     max_window_conflict_fraction: float = 0.20

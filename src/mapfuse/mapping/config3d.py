@@ -27,7 +27,7 @@ class Odometry3DConfig:
     normal_cell_factor: Pos = 2.0
     # FGICP's map normals: False estimates a point's normal once, when it enters the map (from the map with
     # its keyframe in it); True also re-estimates, at each keyframe, every older point whose k nearest the
-    # keyframe changed (the normals of a full estimate; bench/mapping3d.py: 17-44 % more CPU per scan for
+    # keyframe changed (the normals of a full estimate; bench/suites/mapping3d.py: 17-44 % more CPU per scan for
     # an RPE of 1.5 instead of 1.7 mm on 60 scans, mixed on 40: BENCHMARKS.md)
     refresh_map_normals: Bool = False
     fgicp_epsilon: Pos = Field(1e-3, lt=1)  # plane covariance thickness (FineConfig's FGICP default)
@@ -42,7 +42,7 @@ class Odometry3DConfig:
     max_threshold_factor: Pos = 10.0  # cap, x voxel: one bad prediction must not open the window to the whole map
     max_iterations: Int = Field(30, ge=1)
     # a step smaller than this ends the iterations: Gauss-Newton's last step is far larger than the error it
-    # leaves, and a scan predicted within its threshold needs 2-3 steps (bench/mapping3d.py: 1e-3 voxel /
+    # leaves, and a scan predicted within its threshold needs 2-3 steps (bench/suites/mapping3d.py: 1e-3 voxel /
     # 1e-4 rad took a step more per scan for no accuracy, see BENCHMARKS.md)
     convergence_translation_factor: Pos = 0.03  # x voxel
     convergence_rotation_deg: Pos = 0.05
@@ -68,7 +68,7 @@ class Odometry3DConfig:
     # the median over this many trusted scans is the usual fitness
     usual_fitness_scans: Int = Field(10, ge=1)
     # a prediction that fits this share of the usual before any registration is close: it alone is registered,
-    # without the coarse level (smooth motion: the cut-scan bench, bench/mapping3d.py: CPU 31.7 -> 20.7 ms a scan;
+    # without the coarse level (smooth motion: the cut-scan bench, bench/suites/mapping3d.py: CPU 31.7 -> 20.7 ms a scan;
     # hand-held keyframes' predictions fit 0.26-0.6 where the usual is 0.99, so they keep every start)
     close_prediction_ratio: Fraction = 0.9
     # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
@@ -130,7 +130,7 @@ class Loop3DConfig:
     free_space: Bool = True  # sensors at their frame origins: an alignment into seen-empty space fails
     max_free_space_violation: Fraction = 0.08
     # the verification's own registration (scan to scan at the odometry voxel)
-    # the clouds registered: factor x the odometry voxel. 0.5 (bench/mapping3d_real.py's loop search on the
+    # the clouds registered: factor x the odometry voxel. 0.5 (bench/suites/mapping3d_real.py's loop search on the
     # same odometry): hkumb 338 loops right instead of 296, ATE 0.143 instead of 0.185 m, but hku2 accepted a
     # wrong loop (86 -> 115, 1.3 m: it confirmed the odometry's one slid scan)
     verify_voxel_factor: Pos = 1.0

@@ -427,7 +427,7 @@ class Odometry3D:
     def _register_local(self, src: tuple, pred: np.ndarray, thr: float, coarse_first: bool = True):
         """Coarse to fine from ``pred``: one point per coarse cell matched within the coarse cell (the reach a
         prediction 10-19 deg off needs), then the whole scan within ``thr``. (Fine only, from the same
-        predictions, never fit better by more than 0.02 on hku2: 266 scans, bench/mapping3d.py.)"""
+        predictions, never fit better by more than 0.02 on hku2: 266 scans, bench/suites/mapping3d.py.)"""
         cfg = self.cfg
         t0 = time.perf_counter()
         coarse = cfg.coarse_factor * self.voxel

@@ -3,7 +3,7 @@
 
 Why Python threads and not numba's ``prange``: its OpenMP pool spin-waits beside small_gicp's own
 OpenMP pool, which made a 2-thread run 3-4x slower than one thread on a busy 2-core machine (and a
-2-thread odometry 5x slower than one thread at load 6: 112 vs 22 ms per scan, bench/mapping3d.py); its
+2-thread odometry 5x slower than one thread at load 6: 112 vs 22 ms per scan, bench/suites/mapping3d.py); its
 workqueue pool aborts on concurrent calls. Idle pool threads sleep on a queue instead of spinning.
 """
 

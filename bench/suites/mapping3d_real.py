@@ -9,10 +9,10 @@ aligned, RMSE and max), RPE over one keyframe, wall time per scan, loops accepte
 is wrong when its relative pose is more than LOOP_WRONG_M or LOOP_WRONG_DEG from the reference's:
 the reference is only good to ~0.2 m / 0.5 deg across its own loops, README 3<->262).
 
-    PYTHONPATH=src:/tmp/kiss_site nice -n 10 /work/main/.venv/bin/python bench/mapping3d_real.py
-    (or bench/mapping3d.py --real ...; kiss-icp 1.3.0 was installed with
+    PYTHONPATH=src:/tmp/kiss_site nice -n 10 /work/main/.venv/bin/python bench/suites/mapping3d_real.py
+    (or bench/suites/mapping3d.py --real ...; kiss-icp 1.3.0 was installed with
      pip install --no-deps --target /tmp/kiss_site kiss-icp pydantic-settings python-dotenv natsort)
-    ... bench/mapping3d_real.py --only hku2 --skip-kiss --set odometry3d.coarse_factor=4
+    ... bench/suites/mapping3d_real.py --only hku2 --skip-kiss --set odometry3d.coarse_factor=4
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from mapfuse.io import read_cloud
 from mapfuse.mapping.config import MapConfig, from_dict
 from mapfuse.trajectory import Trajectory
 
-DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 LOOP_WRONG_M, LOOP_WRONG_DEG = 1.0, 5.0
 
 
@@ -125,7 +125,7 @@ def main() -> None:
                     "0.25 / 0.5 / 1 on both sequences; 0.25 m: 4.2 and 9.5 m ATE at ~0.6 s a scan)")
     ap.add_argument("--skip-kiss", action="store_true")
     ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.KEY=VALUE", help="MapConfig overrides")
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "mapping3d.json"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "mapping3d.json"))
     args = ap.parse_args()
     overrides: dict = {}
     for kv in args.set:

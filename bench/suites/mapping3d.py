@@ -8,9 +8,9 @@ truth. Both odometries get the same scans (no deskewing: the cuts are instantane
 voxel (max range / 100, KISS-ICP's rule), at 2 threads. Wall time per scan (median, p95) and the
 process's CPU time per scan (median, all threads: less inflated by a busy machine than wall time).
 
-    PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py            # 60 scans, 30k points
-    PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py --scans 120 --method gicp
-    PYTHONPATH=src /work/venv/bin/python bench/mapping3d.py --real   # every real keyframe sequence (mapping3d_real.py)
+    PYTHONPATH=src /work/venv/bin/python bench/suites/mapping3d.py            # 60 scans, 30k points
+    PYTHONPATH=src /work/venv/bin/python bench/suites/mapping3d.py --scans 120 --method gicp
+    PYTHONPATH=src /work/venv/bin/python bench/suites/mapping3d.py --real   # every real keyframe sequence (mapping3d_real.py)
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from mapfuse.mapping.odometry3d import Odometry3D
 from mapfuse.mapping.scan_cuts import cut_scans, loop_path
 from mapfuse.trajectory import Trajectory
 
-DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 
 
 def environment() -> np.ndarray:
@@ -92,7 +92,7 @@ def run_kiss(scans, max_range: float, threads: int):
 def main() -> None:
     import sys
 
-    if "--real" in sys.argv:  # the real keyframe sequences of ../shared/data (bench/mapping3d_real.py)
+    if "--real" in sys.argv:  # the real keyframe sequences of ../shared/data (bench/suites/mapping3d_real.py)
         sys.argv.remove("--real")
         from mapping3d_real import main as real_main
 
@@ -106,7 +106,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="Odometry3DConfig overrides")
     ap.add_argument("--skip-kiss", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).with_name("mapping3d_results.json")))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "results" / "mapping3d_results.json"))
     args = ap.parse_args()
     gt = loop_path(args.scans, args.radius)
     scans = cut_scans(environment(), gt, args.range, args.points, seed=0)

@@ -3,7 +3,7 @@
 Per log: the relation error where the log has relations (aces), the map-quality check (scan points in cells
 other scans saw through; no ground truth needed), loops accepted / refused as inconsistent / removed after
 the optimisation, and the time per scan. Run from the repository root:
-  PYTHONPATH=src python bench/mapping2d.py [--logs aces intel fr079 mit-csail fr-clinic]
+  PYTHONPATH=src python bench/suites/mapping2d.py [--logs aces intel fr079 mit-csail fr-clinic]
       [--out /tmp/mapfuse_bench_mapping]
 Prints one line per log, then a markdown table; writes OUT/<log>/ (the full results folder), OUT/summary.json
 (every metric) and bench/results/mapping2d.json (per log: relation errors, time per scan, loops, quality verdict).
@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 DATA = Path(os.environ.get("MAPFUSE_DATA", REPO.parent / "shared" / "data")) / "laser2d_radish_freiburg_slam_eval"
 LOGS = {"aces": "aces.clf.bz2", "intel": "intel.clf.bz2", "fr079": "fr079.clf.bz2", "mit-csail": "mit-csail.clf.bz2",
         "fr-clinic": "fr-clinic_robotlaser.clf.bz2"}
