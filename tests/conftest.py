@@ -222,3 +222,18 @@ def pytest_collection_modifyitems(config, items):
         if HEAVY_FIXTURES & set(item.fixturenames) or item.nodeid in SLOW_TESTS or \
                 item.nodeid.split("[")[0] in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_level():
+    """`mapfuse -q ...` run in-process sets the root logger to ERROR (logging.basicConfig, as a command should);
+    later tests that read warnings with caplog must not inherit it."""
+    import logging
+
+    root = logging.getLogger()
+    level, handlers = root.level, list(root.handlers)
+    yield
+    root.setLevel(level)
+    for h in list(root.handlers):
+        if h not in handlers:
+            root.removeHandler(h)

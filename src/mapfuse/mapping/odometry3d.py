@@ -338,9 +338,11 @@ class Odometry3D:
         best_cov, best_ok = _failed_covariance(self.cfg), False
         usual = self._usual_tight_fitness()
         coarse_first = True
-        if usual is not None and fits[0] >= self.cfg.close_prediction_ratio * usual:
+        # before the usual is known (the first scans) a prediction that fits that share of the whole scan counts
+        if fits[0] >= self.cfg.close_prediction_ratio * (usual if usual is not None else 1.0):
             # the prediction fits as the scans usually do before any registration: it is close, and
-            # neither another start nor the coarse level's reach is needed (smooth motion: the cut-scan case)
+            # neither another start nor the coarse level's reach is needed (smooth motion: the cut-scan case;
+            # a stationary stereo frame: 2.4 mm at a 0.24 m voxel, 5.1 mm through the coarse level)
             preds, coarse_first = preds[:1], False
         for pred in preds:
             pose, cov, ok = self._register_local(src, pred, thr, coarse_first)

@@ -194,7 +194,10 @@ def _iterate(factor: Factor, T: np.ndarray, cfg: FineConfig, rot_tol: float, tra
         if accel is not None:  # the cost at T accepts or rejects the last jump
             T_new = accel.next(T, T_new, energy)
         T = T_new
-    if not _improving(energies, cfg.improving_window, cfg.improving_tolerance):
+    # only the default limit (max_iterations None) ends on the lowest-cost pose: a limit the caller gives returns
+    # the last pose as before (the 3D loop checks' thresholds were measured on it: with the lowest-cost pose one
+    # hku2 loop ends 5.1 deg off and is accepted)
+    if cfg.max_iterations is None and not _improving(energies, cfg.improving_window, cfg.improving_tolerance):
         return best_T, it, False, True
     return T_new, it, False, False
 
