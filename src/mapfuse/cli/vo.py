@@ -30,6 +30,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-frames", type=int, help="use only the first N frames")
     p.add_argument("--corner-recovery", action="store_true", help="stereo: where the tracked features collapse "
                    "or VO fails, take the motion of an ICP between consecutive SGBM clouds (flags in metrics.json)")
+    p.add_argument("--features", choices=["klt", "orb"], help="front end: Shi-Tomasi + KLT tracking (the default) "
+                   "or ORB keypoints matched by descriptor (the aerial/ground paper's); overrides features.detector")
     p.add_argument("--config", help="YAML with VOConfig keys (features, two_view, keyframes, bundle, ...)")
     p.add_argument("-o", "--output", required=True, help="output folder")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier run in the output folder")
@@ -55,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
     inputs = [args.images, args.right, args.calib, args.right_calib, args.times, args.config]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     cfg = vo_config(args.config)
+    if args.features:
+        cfg.features.detector = args.features
     calib = load_calibration(args.calib, args.right_calib, monocular=not args.right)
     t0 = time.perf_counter()
 

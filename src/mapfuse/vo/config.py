@@ -7,6 +7,7 @@ and ``mapfuse defaults vo`` share one schema and one loader (mapfuse.config.load
 from __future__ import annotations
 
 from dataclasses import asdict, field
+from typing import Literal
 
 from pydantic import Field
 
@@ -18,6 +19,10 @@ class FeatureConfig:
     """Bucketed corner detection (uniform spread over the image, the aerial/ground paper's sampling)
     and pyramidal KLT tracking with a forward-backward check."""
 
+    # the sequence front end: "klt" (Shi-Tomasi corners tracked frame to frame by pyramidal KLT) or "orb"
+    # (ORB keypoints, as the aerial/ground paper uses them, matched frame to frame by Hamming distance to
+    # the track's last descriptor within ``orb_search_px`` of the predicted pixel; mapfuse vo --features)
+    detector: Literal["klt", "orb"] = "klt"
     grid_cols: Int = Field(12, ge=1)
     grid_rows: Int = Field(4, ge=1)
     max_features: Int = Field(1500, ge=1)  # target number of live tracks per frame
@@ -37,6 +42,15 @@ class FeatureConfig:
     refine_levels: Int = Field(1, ge=1)  # the descriptor match is already within a few px
     refine_fb_px: Pos = 0.3  # forward-backward error that rejects a refined match
     refine_max_shift_px: Pos = 3.0  # farther from the ORB match than this: KLT slid to other structure
+    orb_search_px: Pos = 12.0  # detector "orb": search radius around a map point's projected pixel
+    orb_search_wide_px: Pos = 40.0  # ... around a track's rotation-only / homography guess (no depth known)
+    orb_max_hamming: Int = Field(64, ge=0)  # of 256 bits: ORB-SLAM's TH_HIGH is 100, its TH_LOW 50
+    orb_ratio: Fraction = 0.9  # nearest / second-nearest within the search radius (ORB-SLAM's projection search)
+    # ORB keypoints detected per frame, this many times max_features: the bucketed tracks sit in weak cells
+    # that a smaller cap leaves out (KITTI 07_160, frame 19: 4 -> 47 % of the tracks re-found, 12 -> 61 %)
+    orb_detect_factor: Int = Field(12, ge=1)
+    orb_fast_threshold: Int = Field(7, ge=1)  # low: KITTI's dark road sides still give corners in every cell
+    orb_subpix: Bool = True  # cornerSubPix on ORB positions (coarse pyramid levels quantise them by 1-3 px)
 
 
 @typed_config

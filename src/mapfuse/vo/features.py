@@ -38,9 +38,12 @@ def cap_per_cell(cells: np.ndarray, ranked: np.ndarray, quota: np.ndarray) -> np
 
 
 def detect_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray | None = None,
-                    target: int | None = None) -> np.ndarray:
+                    target: int | None = None):
     """New corners (N, 2) float32, at most ``target`` minus the existing ones, spread evenly over the grid
-    cells, none closer than the minimum distance to an existing track."""
+    cells, none closer than the minimum distance to an existing track. With ``cfg.detector == "orb"``:
+    ORB keypoints ranked by response instead, returned as (pixels, descriptors)."""
+    if cfg.detector == "orb":
+        return _detect_orb_bucketed(gray, cfg, existing, target)
     target = cfg.max_features if target is None else target
     n_cells = cfg.grid_cols * cfg.grid_rows
     per_cell = int(np.ceil(target / n_cells))
@@ -168,3 +171,97 @@ def match_hamming(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.nd
              if len(m) == 2 and m[0].distance < ratio * m[1].distance]
     pairs = np.array(pairs, int).reshape(-1, 2)
     return pairs[best_back[pairs[:, 1]] == pairs[:, 0]] if len(pairs) else pairs
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.uint8)
+
+
+def _orb_detect(gray: np.ndarray, cfg: FeatureConfig, mask: np.ndarray | None = None):
+    orb = cv2.ORB_create(nfeatures=cfg.orb_detect_factor * cfg.max_features, fastThreshold=cfg.orb_fast_threshold)
+    kps, desc = orb.detectAndCompute(gray, mask)
+    if desc is None or not kps:
+        return [], np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8)
+    return kps, np.array([k.pt for k in kps], np.float32), desc
+
+
+def _subpix(gray: np.ndarray, pts: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """cornerSubPix positions; a point that moves more than 1.5 px (no corner there) keeps its own."""
+    if not cfg.orb_subpix or not len(pts):
+        return pts
+    q = cv2.cornerSubPix(gray, np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2).copy(), (3, 3), (-1, -1),
+                         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)).reshape(-1, 2)
+    far = np.linalg.norm(q - pts, axis=1) > 1.5
+    q[far] = pts[far]
+    return q
+
+
+def _detect_orb_bucketed(gray: np.ndarray, cfg: FeatureConfig, existing: np.ndarray | None, target: int | None):
+    target = cfg.max_features if target is None else target
+    existing = np.empty((0, 2), np.float32) if existing is None else np.asarray(existing, np.float32)
+    empty = (np.empty((0, 2), np.float32), np.empty((0, 32), np.uint8))
+    need = target - len(existing)
+    if need <= 0:
+        return empty
+    mask = np.full(gray.shape[:2], 255, np.uint8)
+    for x, y in np.round(existing).astype(int):
+        cv2.circle(mask, (int(x), int(y)), cfg.min_distance_px, 0, -1)
+    kps, pts, desc = _orb_detect(gray, cfg, mask)
+    if not len(pts):
+        return empty
+    n_cells = cfg.grid_cols * cfg.grid_rows
+    have = np.bincount(cell_index(existing, gray.shape, cfg), minlength=n_cells) if len(existing) else \
+        np.zeros(n_cells, int)
+    quota = np.maximum(int(np.ceil(target / n_cells)) - have, 0)
+    resp = np.array([k.response for k in kps])
+    keep = cap_per_cell(cell_index(pts, gray.shape, cfg), np.argsort(-resp, kind="stable"), quota)
+    keep = keep[np.argsort(-resp[keep], kind="stable")][:need]
+    return _subpix(gray, pts[keep], cfg).astype(np.float32), desc[keep]
+
+
+def track_orb(cur: np.ndarray, pts: np.ndarray, desc: np.ndarray, cfg: FeatureConfig,
+              guess: np.ndarray | None = None, precise: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ORB tracking: each track's last descriptor matched to the ORB keypoints of ``cur`` within
+    ``orb_search_px`` of its predicted pixel where ``precise`` marks the prediction as precise (a map point
+    projected with the motion model), else within ``orb_search_wide_px`` (a rotation-only or homography
+    guess misses the translation's flow, tens of px near the road in forward motion):
+    the nearest in Hamming distance, below ``orb_max_hamming``, passing the ratio test against the
+    second nearest and the nearest of its keypoint's candidates (one track per keypoint). Returns
+    (new pixels, ok mask, the descriptors of the matched keypoints)."""
+    from scipy.spatial import cKDTree
+
+    n = len(pts)
+    out = np.asarray(pts, np.float32).copy()
+    ok = np.zeros(n, bool)
+    new_desc = np.asarray(desc).copy()
+    if n == 0:
+        return out, ok, new_desc
+    _, kp, kd = _orb_detect(cur, cfg)
+    if not len(kp):
+        return out, ok, new_desc
+    center = np.asarray(pts if guess is None else guess, np.float64)
+    radius = np.full(n, cfg.orb_search_wide_px)
+    if guess is not None and precise is not None:
+        radius[np.asarray(precise, bool)] = cfg.orb_search_px
+    cand = cKDTree(kp).query_ball_point(center, radius)
+    ti = np.repeat(np.arange(n), [len(c) for c in cand])
+    if not len(ti):
+        return out, ok, new_desc
+    ki = np.concatenate([np.asarray(c, int) for c in cand])
+    dist = _POPCOUNT[desc[ti] ^ kd[ki]].sum(axis=1).astype(int)
+    order = np.lexsort((dist, ti))  # per track, nearest first
+    ti, ki, dist = ti[order], ki[order], dist[order]
+    first = np.r_[True, ti[1:] != ti[:-1]]
+    second = np.full(n, 1 << 20)
+    has_second = np.r_[first[1:] == False, False] & first  # noqa: E712 (numpy mask)
+    second[ti[has_second]] = dist[np.flatnonzero(has_second) + 1]
+    bt, bk, bd = ti[first], ki[first], dist[first]
+    good = (bd <= cfg.orb_max_hamming) & (bd < cfg.orb_ratio * second[bt])
+    bt, bk, bd = bt[good], bk[good], bd[good]
+    o = np.lexsort((bd, bk))  # one track per keypoint: the nearest
+    uniq = np.r_[True, bk[o][1:] != bk[o][:-1]]
+    bt, bk = bt[o][uniq], bk[o][uniq]
+    out[bt] = _subpix(cur, kp[bk], cfg)
+    ok[bt] = True
+    new_desc[bt] = kd[bk]
+    return out, ok, new_desc

@@ -34,6 +34,7 @@ class Tracks:
         self.birth_kf = np.empty(0, int)
         self.birth_uv = np.empty((0, 2), np.float32)
         self.ids = np.empty(0, int)  # stable id per track (frames before a mono initialisation use it)
+        self.desc = np.empty((0, 32), np.uint8)  # ORB descriptor of the last match (detector "orb"; zeros for KLT)
         self._next_id = 0
 
     def __len__(self) -> int:
@@ -43,8 +44,12 @@ class Tracks:
         self.uv, self.lm = self.uv[mask], self.lm[mask]
         self.birth_kf, self.birth_uv = self.birth_kf[mask], self.birth_uv[mask]
         self.ids = self.ids[mask]
+        self.desc = self.desc[mask]
 
-    def add(self, uv: np.ndarray, kf: int) -> None:
+    def add(self, uv: np.ndarray, kf: int, desc: np.ndarray | None = None) -> None:
+        if isinstance(uv, tuple):  # (pixels, descriptors) from features.detect_bucketed in ORB mode
+            uv, desc = uv
+        self.desc = np.vstack([self.desc, np.zeros((len(uv), 32), np.uint8) if desc is None else desc])
         self.uv = np.vstack([self.uv, uv.astype(np.float32)])
         self.lm = np.concatenate([self.lm, -np.ones(len(uv), int)])
         self.birth_kf = np.concatenate([self.birth_kf, np.full(len(uv), kf, int)])

@@ -17,7 +17,7 @@ from mapfuse.errors import InputError, RegistrationError
 from mapfuse.trajectory import Trajectory
 from mapfuse.vo.bundle import bundle_adjust
 from mapfuse.vo.config import VOConfig
-from mapfuse.vo.features import detect_bucketed, homography_guess, to_gray, track_klt
+from mapfuse.vo.features import detect_bucketed, homography_guess, to_gray, track_klt, track_orb
 from mapfuse.vo.keyframes import Keyframe, needs_keyframe, window_start
 from mapfuse.vo.mapstate import Landmarks, Observations, Tracks
 
@@ -119,7 +119,13 @@ class FrameTracker:
             return rec
         if self.prev_gray is not None and len(self.tracks):
             check = None if not (self.initialized and self.cfg.features.fb_map_tracks_skip) else self.tracks.lm < 0
-            uv, ok = track_klt(self.prev_gray, gray, self.tracks.uv, self.cfg.features, self._predict(gray), check)
+            if self.cfg.features.detector == "orb":
+                precise = self.tracks.lm >= 0 if self.initialized and self.last_T_cw is not None else None
+                uv, ok, self.tracks.desc = track_orb(gray, self.tracks.uv, self.tracks.desc, self.cfg.features,
+                                                     self._predict(gray), precise)
+            else:
+                uv, ok = track_klt(self.prev_gray, gray, self.tracks.uv, self.cfg.features, self._predict(gray),
+                                   check)
             self.tracks.uv = uv.astype(np.float32)
             self.tracks.keep(ok)
         rec.tracked_features = len(self.tracks)
