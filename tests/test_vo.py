@@ -93,6 +93,23 @@ def test_mono_outputs(mono_runs):
     assert {f["name"] for f in verify_manifest(vo)["files"]} >= {"trajectory.tum", "map.ply", "metrics.json"}
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("seq", [1, 2])
+def test_mono_kitti_orb_front_end(data_dir, tmp_path, seq):
+    """`mapfuse vo --features orb` (ORB keypoints matched by descriptor, the aerial/ground paper's front end)
+    poses every frame of both 51-frame KITTI sequences within 1 % of the path (measured 0.31 % straight,
+    0.37 % through the 98 deg turn; KLT, the default, 0.13 % / 0.18 %)."""
+    d = data_dir / KITTI_MONO.format(seq)
+    assert main(["vo", str(d / "image_l"), "--calib", str(d / "calib.txt"), "--features", "orb",
+                 "-o", str(tmp_path / "vo")]) == 0
+    assert json.loads((tmp_path / "vo/config.json").read_text())["vo"]["features"]["detector"] == "orb"
+    assert main(["eval", str(d / "poses.txt"), str(tmp_path / "vo/trajectory.kitti"), "--align", "sim3",
+                 "--assoc", "index", "-o", str(tmp_path / "eval")]) == 0
+    m = json.loads((tmp_path / "eval/metrics.json").read_text())
+    assert m["matched_poses"] == 51
+    assert m["ate"]["rmse_m"] <= 0.01 * read_trajectory(d / "poses.txt", "kitti").path_length(), m["ate"]
+
+
 def test_mono_metrics_carry_a_per_keyframe_scale_consistency(mono_runs):
     """metrics.json holds, per keyframe, the log ratio of the map's depths to the poses' baseline: present for
     the keyframes with enough shared points, and near zero on both real KITTI sequences (measured: at most

@@ -45,10 +45,14 @@ class FeatureConfig:
     orb_search_px: Pos = 12.0  # detector "orb": search radius around a map point's projected pixel
     orb_search_wide_px: Pos = 40.0  # ... around a track's rotation-only / homography guess (no depth known)
     orb_max_hamming: Int = Field(64, ge=0)  # of 256 bits: ORB-SLAM's TH_HIGH is 100, its TH_LOW 50
-    orb_ratio: Fraction = 0.9  # nearest / second-nearest within the search radius (ORB-SLAM's projection search)
+    # nearest / second-nearest within the search radius: dense FAST corners put several keypoints in a 40 px
+    # circle (turn_51: 0.9 with orb_detect_factor 12 loses the start, 26 of 51 frames posed)
+    orb_ratio: Fraction = 0.95
     # ORB keypoints detected per frame, this many times max_features: the bucketed tracks sit in weak cells
-    # that a smaller cap leaves out (KITTI 07_160, frame 19: 4 -> 47 % of the tracks re-found, 12 -> 61 %)
-    orb_detect_factor: Int = Field(12, ge=1)
+    # that a smaller cap leaves out (KITTI 07_160, frame 19: 4 -> 47 % of the tracks re-found, 12 -> 61 %;
+    # with ratio 0.95, bench/vo_kitti.py ATE % of path, 12 & 0.9 -> 30 & 0.95: 07_160 0.573 -> 0.220,
+    # 06_0-50 0.325 -> 0.312, turn_51 lost -> 0.366)
+    orb_detect_factor: Int = Field(30, ge=1)
     orb_fast_threshold: Int = Field(7, ge=1)  # low: KITTI's dark road sides still give corners in every cell
     orb_subpix: Bool = True  # cornerSubPix on ORB positions (coarse pyramid levels quantise them by 1-3 px)
 
