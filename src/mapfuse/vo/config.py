@@ -54,6 +54,10 @@ class FeatureConfig:
     # 06_0-50 0.325 -> 0.312, turn_51 lost -> 0.366)
     orb_detect_factor: Int = Field(30, ge=1)
     orb_fast_threshold: Int = Field(7, ge=1)  # low: KITTI's dark road sides still give corners in every cell
+    # detector "klt": KLT's pixels snapped by cornerSubPix each frame (as ORB's are). Off: it does not help every
+    # sequence (bench/vo_kitti.py ATE % of path, off -> on: 07_160 0.552 -> 0.497, 06_0-50 0.127 -> 0.085,
+    # turn_51 0.182 -> 0.260)
+    klt_subpix: Bool = False
     orb_subpix: Bool = True  # cornerSubPix on ORB positions (coarse pyramid levels quantise them by 1-3 px)
 
 

@@ -95,6 +95,8 @@ def track_klt(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, cfg: FeatureCo
     h, w = cur.shape[:2]
     inside = (p1[:, 0] >= 0) & (p1[:, 0] < w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] < h - 1)
     ok = (st.ravel() == 1) & fb_ok & inside
+    if cfg.klt_subpix and ok.any():
+        p1[ok] = _subpix(cur, p1[ok], cfg, force=True)
     return p1, ok
 
 
@@ -184,9 +186,9 @@ def _orb_detect(gray: np.ndarray, cfg: FeatureConfig, mask: np.ndarray | None = 
     return kps, np.array([k.pt for k in kps], np.float32), desc
 
 
-def _subpix(gray: np.ndarray, pts: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+def _subpix(gray: np.ndarray, pts: np.ndarray, cfg: FeatureConfig, force: bool = False) -> np.ndarray:
     """cornerSubPix positions; a point that moves more than 1.5 px (no corner there) keeps its own."""
-    if not cfg.orb_subpix or not len(pts):
+    if not (cfg.orb_subpix or force) or not len(pts):
         return pts
     q = cv2.cornerSubPix(gray, np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2).copy(), (3, 3), (-1, -1),
                          (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)).reshape(-1, 2)
