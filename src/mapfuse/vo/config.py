@@ -50,12 +50,12 @@ class FeatureConfig:
     orb_ratio: Fraction = 0.95
     # ORB keypoints detected per frame, this many times max_features: the bucketed tracks sit in weak cells
     # that a smaller cap leaves out (KITTI 07_160, frame 19: 4 -> 47 % of the tracks re-found, 12 -> 61 %;
-    # with ratio 0.95, bench/vo_kitti.py ATE % of path, 12 & 0.9 -> 30 & 0.95: 07_160 0.573 -> 0.220,
+    # with ratio 0.95, bench/suites/vo_kitti.py ATE % of path, 12 & 0.9 -> 30 & 0.95: 07_160 0.573 -> 0.220,
     # 06_0-50 0.325 -> 0.312, turn_51 lost -> 0.366)
     orb_detect_factor: Int = Field(30, ge=1)
     orb_fast_threshold: Int = Field(7, ge=1)  # low: KITTI's dark road sides still give corners in every cell
     # detector "klt": KLT's pixels snapped by cornerSubPix each frame (as ORB's are). Off: it does not help every
-    # sequence (bench/vo_kitti.py ATE % of path, off -> on: 07_160 0.552 -> 0.497, 06_0-50 0.127 -> 0.085,
+    # sequence (bench/suites/vo_kitti.py ATE % of path, off -> on: 07_160 0.552 -> 0.497, 06_0-50 0.127 -> 0.085,
     # turn_51 0.182 -> 0.260)
     klt_subpix: Bool = False
     orb_subpix: Bool = True  # cornerSubPix on ORB positions (coarse pyramid levels quantise them by 1-3 px)
@@ -78,7 +78,7 @@ class TriangulationConfig:
     max_reprojection_px: Pos = 2.0
     max_depth_baselines: Pos = 300.0  # points farther than this many baselines carry no translation
     # new points only from rays within this angle of the optical axis in both keyframes: tracks near the side
-    # borders grow the scale in the turns (bench/vo_kitti.py, ATE % of path, 90 -> 30 deg: KITTI 07_160
+    # borders grow the scale in the turns (bench/suites/vo_kitti.py, ATE % of path, 90 -> 30 deg: KITTI 07_160
     # 0.64 -> 0.55, the 98 deg turn 0.39 -> 0.18, 06 straight 0.128 -> 0.127; 35 deg and 32 deg help less)
     max_bearing_deg: Pos = 30.0
     # ... unless the frame tracks fewer landmarks than this: then the others top the map up (without it 28 deg

@@ -1,6 +1,6 @@
 """Issue 29's KLT-bias hypothesis, tested against an independent matcher and the ground-truth motion.
 
-    PYTHONPATH=src python bench/vo_klt_bias.py [07_160] [short_frames=2] [klt_window=11] [klt_levels=3]
+    PYTHONPATH=src python bench/diagnostics/vo_klt_bias.py [07_160] [short_frames=2] [klt_window=11] [klt_levels=3]
 
 SIFT matches (ratio 0.7) between frames i and i+short are the reference; the same SIFT keypoints of frame
 i are tracked frame by frame with pyramidal KLT (plain, and started at the ground-truth rotation's
@@ -14,7 +14,7 @@ Measured (KITTI 07_160, short=2, window 11, 3 levels): turn -0.20 % (plain) / -0
 ~3 % that would explain the depth excess.
 """
 import sys, numpy as np, cv2
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+sys.path[:0] = [str(__import__("pathlib").Path(__file__).resolve().parents[1] / d) for d in ("suites", ".")]
 import vo_kitti as vk
 from mapfuse.vo.images import iter_images, load_calibration
 from mapfuse.io import read_trajectory

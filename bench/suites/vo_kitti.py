@@ -1,6 +1,6 @@
 """Monocular VO over every KITTI sequence in ../shared/data, mapfuse next to two OpenCV peers, one table.
 
-    PYTHONPATH=src python bench/vo_kitti.py [--repeats 1] [--json bench/results/vo_kitti.json] [--only 07_160]
+    PYTHONPATH=src python bench/suites/vo_kitti.py [--repeats 1] [--json bench/results/vo_kitti.json] [--only 07_160]
         [--set bundle.window=10 ...] [--candidates mapfuse depth_ratio]
 
 Sequences: kitti_mono_07_160 (KITTI 07 frames 0-159, turns of 96 and 82 deg) and the two kitti_mono_2x51
@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: the harness
 from harness import THREADS, pin_threads  # noqa: E402
 
 pin_threads()
@@ -47,7 +47,7 @@ from mapfuse.vo.config import VOConfig  # noqa: E402
 from mapfuse.vo.images import iter_images, load_calibration  # noqa: E402
 from mapfuse.vo.pipeline import run_mono_frames  # noqa: E402
 
-DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 SEQUENCES = {  # name: (folder, image folder, ground truth)
     "07_160": ("kitti_mono_07_160", "image_0", "poses.txt"),
     "06_0-50": ("kitti_mono_2x51/KITTI_sequence_1", "image_l", "poses.txt"),
