@@ -226,14 +226,21 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(autouse=True)
 def _root_logging_level():
-    """`mapfuse -q ...` run in-process sets the root logger to ERROR (logging.basicConfig, as a command should);
-    later tests that read warnings with caplog must not inherit it."""
+    """`mapfuse -q ...` run in-process sets the root logger to ERROR (logging.basicConfig, as a command should),
+    and import-linter's run disables every existing logger: later tests that read warnings with caplog must not
+    inherit either."""
     import logging
 
     root = logging.getLogger()
     level, handlers = root.level, list(root.handlers)
+    # ... nor loggers a library's logging.config (import-linter's) disabled
+    disabled = {name: lg.disabled for name, lg in logging.root.manager.loggerDict.items()
+                if isinstance(lg, logging.Logger)}
     yield
     root.setLevel(level)
     for h in list(root.handlers):
         if h not in handlers:
             root.removeHandler(h)
+    for name, lg in logging.root.manager.loggerDict.items():
+        if isinstance(lg, logging.Logger):
+            lg.disabled = disabled.get(name, False)
