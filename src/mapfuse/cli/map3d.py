@@ -103,11 +103,11 @@ def run_3d(args: argparse.Namespace, cfg, inputs: list) -> int:
         if args.lod:
             write_map_viewer_3d(tmp / "viewer", result, voxel)
     t = metrics["time_per_scan"]
-    status(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
-           f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.1f} ms per scan (median)")
+    print(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
+          f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.1f} ms per scan (median)")
     if "ate" in extra:
-        status(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (odometry only "
-               f"{extra['ate_odometry']['ate']['rmse_m']:.4f} m)")
+        print(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (odometry only "
+              f"{extra['ate_odometry']['ate']['rmse_m']:.4f} m)")
     status(f"wrote results to {args.output}")
     return 0
 

@@ -120,15 +120,15 @@ def run(args: argparse.Namespace) -> int:
         if args.lod:
             write_map_viewer(tmp / "viewer", result, cfg)
     t = metrics["time_per_scan"]
-    status(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
-           f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.2f} ms per scan (median)")
+    print(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
+          f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.2f} ms per scan (median)")
     q = metrics.get("map_quality") or {}
     if q:
-        status(f"map quality: conflict fraction {q['conflict_fraction']:.4f}, worst stretch "
-               f"{q['worst_window_conflict_fraction']:.4f}" + (f"; WARNING: {q['warning']}" if q.get("poor") else ""))
+        print(f"map quality: conflict fraction {q['conflict_fraction']:.4f}, worst stretch "
+              f"{q['worst_window_conflict_fraction']:.4f}" + (f"; WARNING: {q['warning']}" if q.get("poor") else ""))
     for name, r in extra.get("relations", {}).items():
-        status(f"relations ({name}): translation {r['translation']['mean_m']:.4f} +- {r['translation']['std_m']:.4f} m, "
-               f"rotation {r['rotation']['mean_deg']:.3f} +- {r['rotation']['std_deg']:.3f} deg")
+        print(f"relations ({name}): translation {r['translation']['mean_m']:.4f} +- {r['translation']['std_m']:.4f} m, "
+              f"rotation {r['rotation']['mean_deg']:.3f} +- {r['rotation']['std_deg']:.3f} deg")
     status(f"wrote results to {args.output}")
     if q.get("poor"):
         # the results are written (to look at where it broke), but the map is not one to use
