@@ -13,6 +13,17 @@ from typing import Callable
 THREADS = int(os.environ.get("MAPFUSE_BENCH_THREADS", "2"))
 
 
+def threads_from_argv(default: int = THREADS) -> int:
+    """``--threads N`` from the command line before argparse runs: the count must reach OMP_NUM_THREADS before
+    numpy / small_gicp / Open3D start their pools."""
+    for i, a in enumerate(sys.argv):
+        if a == "--threads" and i + 1 < len(sys.argv):
+            return int(sys.argv[i + 1])
+        if a.startswith("--threads="):
+            return int(a.split("=", 1)[1])
+    return default
+
+
 def pin_threads(n: int = THREADS) -> None:
     """Same thread count for every library (must run before numpy/open3d start their pools)."""
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):

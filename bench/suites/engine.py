@@ -27,20 +27,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
-from harness import THREADS, interleaved, pin_threads  # noqa: E402
+from harness import THREADS, interleaved, pin_threads, threads_from_argv  # noqa: E402
 
 
-def _threads_arg() -> int:
-    # the thread count must reach OMP_NUM_THREADS before numpy / small_gicp / Open3D start their pools
-    for i, a in enumerate(sys.argv):
-        if a == "--threads" and i + 1 < len(sys.argv):
-            return int(sys.argv[i + 1])
-        if a.startswith("--threads="):
-            return int(a.split("=", 1)[1])
-    return THREADS
 
-
-pin_threads(_threads_arg())
+pin_threads(threads_from_argv())
 
 import numpy as np  # noqa: E402
 
