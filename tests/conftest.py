@@ -57,6 +57,13 @@ def lidar_pair(data_dir):
 
 
 @pytest.fixture(scope="session")
+def environment(lidar_pair):
+    """The outdoor LiDAR pair fused in the target frame: the real geometry the 3D tests cut scans from."""
+    src, tgt, T = lidar_pair
+    return np.vstack([tgt.points, tf.apply(T, src.points)])
+
+
+@pytest.fixture(scope="session")
 def bunny_side_union(data_dir):
     """The side scans fused in bun000's frame with the reference poses: a 'ground' map of the bunny."""
     from mapfuse.cloud import PointCloud

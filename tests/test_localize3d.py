@@ -31,12 +31,6 @@ def _err(T_est, T_true):
 
 
 @pytest.fixture(scope="module")
-def environment(lidar_pair):
-    src, tgt, T = lidar_pair
-    return np.vstack([tgt.points, tf.apply(T, src.points)])
-
-
-@pytest.fixture(scope="module")
 def prior_map(environment, tmp_path_factory):
     """`mapfuse map` over 6 scans on an arc of the real environment: OUT/map.ply in the first scan's frame."""
     from mapfuse.io import write_cloud

@@ -34,12 +34,6 @@ def _run(argv):
     return main(argv)
 
 
-@pytest.fixture(scope="module")
-def environment(lidar_pair):
-    """The outdoor LiDAR pair fused in the target frame: the real geometry scans are cut from."""
-    src, tgt, T = lidar_pair
-    return np.vstack([tgt.points, tf.apply(T, src.points)])
-
 
 @pytest.fixture(scope="module")
 def bunny_map(data_dir):

@@ -21,11 +21,6 @@ def _run(argv):
     return main(argv)
 
 
-@pytest.fixture(scope="module")
-def environment(lidar_pair):
-    src, tgt, T = lidar_pair
-    return np.vstack([tgt.points, tf.apply(T, src.points)])
-
 
 def _orthogonality(T: np.ndarray) -> float:
     R = T[:3, :3]
