@@ -131,7 +131,7 @@ def _read_columns(path: Path, names: bool) -> tuple[np.ndarray, np.ndarray]:
     cols = [0, 1, 2, 3]
     rows = []
     for i, ln in enumerate(lines):
-        fields = [f.strip() for f in ln.replace(",", " ").split()] if "," not in ln else [f.strip() for f in ln.split(",")]
+        fields = [f.strip() for f in (ln.split(",") if "," in ln else ln.split())]
         if ln.startswith("#") and not names:
             continue
         try:

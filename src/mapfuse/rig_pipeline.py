@@ -194,9 +194,9 @@ def _read_xyzquat(path: Path) -> Trajectory:
 
 
 def make_config(preset: str | None, overrides: dict, source: str = "config") -> RigPipelineConfig:
-    data = dict(PRESETS[preset]) if preset else {}
     if preset and preset not in PRESETS:
         raise InputError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    data = dict(PRESETS[preset]) if preset else {}
     data.update(overrides)
     try:
         return RigPipelineConfig(**data)

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     left = load_calibration(args.calib, monocular=True).left
     K = np.asarray(left.K, float)
     dist = np.asarray(args.distortion, float) if args.distortion else (
-        None if args.model == "fisheye" else getattr(left, "dist", None))
+        None if args.model == "fisheye" else left.dist)
     mask = None
     if args.mask:
         mask = cv2.imread(args.mask, cv2.IMREAD_GRAYSCALE)
