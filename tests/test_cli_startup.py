@@ -64,9 +64,11 @@ def test_every_argument_of_every_command_has_a_description():
 
 
 def test_first_run_says_it_compiles(monkeypatch, capsys, tmp_path):
-    """Without numba's cache of this install the first command mostly compiles: one line says so."""
+    """Without numba's cache of this install the first command mostly compiles: one line says so on a terminal
+    (piped or captured stderr keeps its one-line errors), never once the cache exists."""
     import mapfuse.cli.main as cli
 
+    monkeypatch.setattr(cli, "on_terminal", lambda: True)
     for cached, said in ((False, True), (True, False)):
         monkeypatch.setattr(cli, "kernels_cached", lambda: cached)
         assert cli.main(["eval", str(tmp_path / "missing.tum"), str(tmp_path / "missing.tum")]) != 0

@@ -3,6 +3,8 @@ threshold was tuned on before issue 25: a trusted similarity has the right scale
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -15,8 +17,8 @@ PAIRS = "real_registration_pairs_3dmatch"
 
 def load_pair(data_dir, name):
     d = data_dir / PAIRS / name
-    if not d.is_dir():
-        pytest.skip(f"{d} not found")
+    if not d.is_dir():  # as conftest's data_dir: a skip on a developer's machine, a failure under CI=true
+        (pytest.fail if os.environ.get("CI", "").lower() == "true" else pytest.skip)(f"{d} not found")
     return np.load(d / "src.npy"), np.load(d / "tgt.npy"), np.loadtxt(d / "T_tgt_src_so3.txt")
 
 

@@ -54,6 +54,11 @@ def kernels_cached() -> bool:
     return any(next(root.rglob("*.nbi"), None) is not None for root in roots if root.is_dir())
 
 
+def on_terminal() -> bool:
+    """The compile notice is for a person watching: piped or captured stderr keeps its one-line errors."""
+    return sys.stderr.isatty()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -64,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
-    if args.command != "defaults" and not kernels_cached():
+    if args.command != "defaults" and on_terminal() and not kernels_cached():
         status("first run: compiling mapfuse's numba kernels as they are needed (cached: later runs skip this)")
     try:
         return int(args.func(args) or 0)
