@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.io.transforms import write_transform
 
     inputs = [f for f in (args.map, args.trajectory, args.positions, args.config) if f]
-    check_output_folder(args.output, inputs, args.overwrite, "--overwrite")
+    check_output_folder(args.output, inputs, args.overwrite)
     crs = parse_crs(args.crs)
     units_per_metre(crs)  # a projected CRS, or one line now
     crs_in = parse_crs(args.positions_crs, "--positions-crs") if args.positions_crs else None

@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
     rig, file_config = read_rig(args.rig)
     inputs = [args.rig, args.config] + [f for c in rig.cameras for f in c.depth_files + (c.color_files or [])]
-    check_output_folder(args.output, [f for f in inputs if f], args.overwrite, "--overwrite")
+    check_output_folder(args.output, [f for f in inputs if f], args.overwrite)
     cfg = make_config(args.preset, {**file_config, **load_yaml(args.config)}, args.config or args.rig)
     n = len(rig.poses)
     if args.max_frames is not None:
