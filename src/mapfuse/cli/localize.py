@@ -19,13 +19,16 @@ Examples:
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from mapfuse.cli.common import add_camera_inputs, load_yaml, progress_disable, status, write_json
-from mapfuse.cli.common import nonnegative_float, positive_int  # 0 / -1 ran on everything
-from mapfuse.errors import InputError
-
-LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
+from mapfuse.cli.common import (  # 0 / -1 ran on everything
+    add_camera_inputs,
+    bars,
+    load_yaml,
+    nonnegative_float,
+    positive_int,
+    status,
+)
+from mapfuse.jobs.localize import LOCALIZE_3D_SECTIONS
 
 
 def add_parser(sub) -> None:
@@ -54,131 +57,26 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from mapfuse.io import read_cloud
     from mapfuse.io.outputs import OutputSet
-    from mapfuse.mapping.config import Odometry2DConfig, from_dict
-    from mapfuse.mapping.localize2d import localize_log
-    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.jobs.localize import LocalizeRequest, run_localize
+    from mapfuse.mapping.sources.open import SequenceInputs
 
-    from mapfuse.cli.map_ import _is_log
-
-    inputs = [args.scans, args.map, args.config, args.times, args.ground_truth, args.calib, args.calib_right]
-    OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
-    if args.left or args.right:
-        if args.scans:
-            raise InputError(f"give SCANS ({args.scans}) or --left / --right stereo pairs, not both")
-        return run_3d(args, inputs)
-    if not args.scans:
-        raise InputError("nothing to localise: give SCANS or --left / --right stereo pairs")
-    if not _is_log(Path(args.scans)):
-        return run_3d(args, inputs)
-    for flag in ("times", "intrinsics", "depth_scale", "ground_truth", "calib", "calib_right"):
-        if getattr(args, flag) is not None:
-            raise InputError(f"--{flag.replace('_', '-')} is for 3D scan sequences; {args.scans} is a 2D laser log")
-    if args.initial is not None and len(args.initial) != 3:
-        raise InputError(f"--initial for a 2D log is X Y YAW, got {len(args.initial)} values")
-    cfg = from_dict(Odometry2DConfig, load_yaml(args.config))
-    log_ = read_carmen(args.scans)
-    if args.max_scans:
-        if args.max_scans < 1:
-            raise InputError("--max-scans must be positive")
-        log_ = log_.subset(slice(0, args.max_scans))
-    prior = read_cloud(args.map)
-    if args.initial is None and args.search_radius:
-        raise InputError("--search-radius searches around --initial; without --initial the whole map is searched")
-    res = localize_log(log_, prior.points[:, :2], cfg, None if args.initial is None else np.array(args.initial),
-                       args.search_radius)
-    out = Path(args.output)
-    with OutputSet(out, inputs=inputs, overwrite=args.overwrite) as tmp:
-        _write(tmp, args, log_, res, cfg)
-    print(f"{len(log_)} scans localised, median inlier fraction {float(np.median(res.inlier_fraction)):.2f}, "
-           f"{res.events['registration_failed']} failed; wrote {out}")
-    return 0
-
-
-def _write(out: Path, args, log_, res, cfg) -> None:
-    import numpy as np
-
-    from mapfuse.io.trajectories import write_trajectory
-    from mapfuse.mapping.config import to_dict
-    from mapfuse.mapping.outputs import time_stats
-    from mapfuse.mapping.planar_icp import planar_to_se3
-    from mapfuse.trajectory import Trajectory
-
-    write_trajectory(out / "trajectory.tum", Trajectory(log_.stamps, planar_to_se3(res.poses)), "tum")
-    metrics = {"scans": len(log_), "time_per_scan": time_stats(res.times_s), "events": res.events,
-               "inlier_fraction": {"median": float(np.median(res.inlier_fraction)),
-                                   "min": float(res.inlier_fraction.min())},
-               "initial_search": res.initial_search}
-    write_json(out / "metrics.json", metrics)
-    write_json(out / "config.json", {"input": args.scans, "map": args.map, "initial": args.initial,
-                                     "search_radius": args.search_radius, **to_dict(cfg)})
-
-
-def _initial_3d(values: list[float] | None):
-    import numpy as np
-
-    from mapfuse import transforms as tf
-
-    if values is None:
-        return None
-    if len(values) != 7:
-        raise InputError(f"--initial for 3D scans is X Y Z QX QY QZ QW (a TUM line), got {len(values)} values")
-    q = np.array(values[3:])
-    if not 0.5 < np.linalg.norm(q) < 2.0:
-        raise InputError(f"--initial: the quaternion {q.tolist()} is not near unit length")
-    return tf.make_transform(tf.quat_to_matrix(q / np.linalg.norm(q), "xyzw"), values[:3])
-
-
-def run_3d(args: argparse.Namespace, inputs: list) -> int:
-    from tqdm import tqdm
-
-    from mapfuse.cli.map3d import _sequence
-    from mapfuse.io import read_cloud
-    from mapfuse.io.outputs import OutputSet
-    from mapfuse.mapping.config import MapConfig, from_dict, to_dict
-    from mapfuse.mapping.config3d import Localize3DConfig
-    from mapfuse.mapping.localize3d import localize_scans
-    from mapfuse.mapping.outputs3d import write_localization_3d
-
-    if args.search_radius:
-        raise InputError("--search-radius is for 2D logs; in 3D the first pose is searched over the whole map")
-    raw = load_yaml(args.config)
-    unknown = sorted(set(raw) - set(LOCALIZE_3D_SECTIONS))
-    if unknown:
-        raise InputError(f"{args.config}: unknown section(s) {', '.join(unknown)} for 3D localisation; "
-                         f"known: {', '.join(LOCALIZE_3D_SECTIONS)}")
-    loc_cfg = from_dict(Localize3DConfig, raw.pop("localize3d", None))
-    cfg = from_dict(MapConfig, raw)
-    initial = _initial_3d(args.initial)
-    seq, kind = _sequence(args, cfg)
-    if args.max_scans:
-        if args.max_scans < 1:
-            raise InputError("--max-scans must be positive")
-        seq = seq.subset(args.max_scans)
-    prior = read_cloud(args.map)
-    status(f"{args.scans or args.left}: {len(seq)} {kind}; prior map {args.map}: {len(prior)} points")
-    with tqdm(total=len(seq), desc="localize", unit="scan", disable=progress_disable(args.no_progress)) as bar:
-        res = localize_scans(seq.clouds(), prior.points, cfg.odometry3d, loc_cfg, initial, bar.update)
-    extra = {}
-    if args.ground_truth:
-        from mapfuse.eval import ate
-        from mapfuse.io import read_trajectory
-        from mapfuse.trajectory import Trajectory
-
-        # the map frame is the reference's: no alignment, the error is the localisation's own
-        est = Trajectory(seq.stamps, res.poses)
-        extra["ate"] = ate(read_trajectory(args.ground_truth), est, align="none").to_dict()
-    source = str(args.scans) if args.scans else {"left": args.left, "right": args.right, "calib": args.calib}
-    config = {"input": source, "map": args.map, "kind": kind, "stamps": seq.stamp_source, "initial": args.initial,
-              "max_scans": args.max_scans, "odometry3d": to_dict(cfg)["odometry3d"], "localize3d": to_dict(loc_cfg)}
-    with OutputSet(args.output, inputs=inputs, overwrite=args.overwrite) as tmp:  # a whole set, or nothing
-        metrics = write_localization_3d(tmp, res, seq.stamps, prior.points, config, extra)
-    print(f"{metrics['scans']} scans, {metrics['localised']} localised, {res.events['relocalisations']} "
-           f"relocalisations; median map fitness {metrics['fitness']['median']:.2f}, "
-           f"{metrics['time_per_scan']['median_ms']:.1f} ms per scan (median); wrote {args.output}")
-    if "ate" in extra:
-        print(f"ATE {extra['ate']['ate']['rmse_m']:.4f} m RMSE (no alignment)")
+    seq = SequenceInputs(None, args.times, args.intrinsics, args.depth_scale, args.left, args.right, args.calib,
+                         args.calib_right)
+    req = LocalizeRequest(args.scans, args.map, args.output, config_file=args.config, initial=args.initial,
+                          search_radius=args.search_radius, max_scans=args.max_scans, ground_truth=args.ground_truth,
+                          overwrite=args.overwrite, sequence=seq)
+    OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite).check()  # before reading the config
+    req.config = load_yaml(args.config)
+    run = run_localize(req, bars(args.no_progress, "scan"), status)
+    m = run.metrics
+    if run.dimensions == 2:
+        print(f"{m['scans']} scans localised, median inlier fraction {m['inlier_fraction']['median']:.2f}, "
+              f"{run.events['registration_failed']} failed; wrote {args.output}")
+        return 0
+    print(f"{m['scans']} scans, {m['localised']} localised, {run.events['relocalisations']} "
+          f"relocalisations; median map fitness {m['fitness']['median']:.2f}, "
+          f"{m['time_per_scan']['median_ms']:.1f} ms per scan (median); wrote {args.output}")
+    if "ate" in run.extra:
+        print(f"ATE {run.extra['ate']['ate']['rmse_m']:.4f} m RMSE (no alignment)")
     return 0

@@ -6,11 +6,40 @@ import argparse
 import sys
 
 from mapfuse import __version__
-from mapfuse.cli import (anchor, batch, colorize, defaults, demo, eval_, filter_, fuse, georef, index, localize, lod, map_, obstacles,
-                         pipeline,
-                         posegraph, register, relpose, stereo, tiled, view, vo)
-from mapfuse.cli.common import EXIT_CODES_HELP, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, CliParser, setup_logging, status
-from mapfuse.errors import MapfuseError
+from mapfuse.cli import (
+    anchor,
+    batch,
+    colorize,
+    defaults,
+    demo,
+    evaluate,
+    filter,
+    fuse,
+    georef,
+    index,
+    localize,
+    lod,
+    map,
+    obstacles,
+    pipeline,
+    posegraph,
+    register,
+    relpose,
+    stereo,
+    tiled,
+    view,
+    vo,
+)
+from mapfuse.cli.common import (
+    EXIT_CODES_HELP,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    CliParser,
+    setup_logging,
+    status,
+)
+from mapfuse.core.errors import MapfuseError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging on stderr (-vv for debug)")
     p.add_argument("-q", "--quiet", action="store_true", help="only errors on stderr (no progress or timings)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for module in (demo, georef, anchor, register, eval_, filter_, stereo, map_, posegraph, localize, vo, relpose, obstacles,
+    for module in (demo, georef, anchor, register, evaluate, filter, stereo, map, posegraph, localize, vo, relpose, obstacles,
                    lod, view, index, batch, fuse, tiled, pipeline, colorize, defaults):
         module.add_parser(sub)
     for command in _leaf_parsers(sub):

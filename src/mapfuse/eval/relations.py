@@ -12,10 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError, InputError
-from mapfuse.mapping.posegraph import rpy_matrix
-from mapfuse.trajectory import Trajectory
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError, InputError
+from mapfuse.core.trajectory import Trajectory
 
 
 @dataclass
@@ -62,7 +61,7 @@ def _stats(v: np.ndarray, unit: str) -> dict:
 
 def _relation_matrix(r: np.ndarray) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = rpy_matrix(r[5], r[6], r[7])
+    T[:3, :3] = tf.euler_zyx_to_matrix(r[5], r[6], r[7])
     T[:3, 3] = r[2:5]
     return T
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
@@ -67,14 +67,6 @@ def _upper(vals, n: int) -> np.ndarray:
     return m
 
 
-def rpy_matrix(roll, pitch, yaw) -> np.ndarray:
-    """Rz(yaw) Ry(pitch) Rx(roll), TORO's and gtsam's Ypr convention."""
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
 def _quat_pose(v) -> np.ndarray:
     return tf.make_transform(tf.quat_to_matrix(np.asarray(v[3:7]), "xyzw"), np.asarray(v[:3]))
 
@@ -122,7 +114,7 @@ def read_posegraph(path: str | Path) -> PoseGraph:
         elif tag == "VERTEX_SE3:QUAT":
             poses[ids[0]] = _quat_pose(vals)
         elif tag == "VERTEX3":
-            poses[ids[0]] = tf.make_transform(rpy_matrix(*vals[3:6]), vals[:3])
+            poses[ids[0]] = tf.make_transform(tf.euler_zyx_to_matrix(*vals[3:6]), vals[:3])
         else:
             if tag == "EDGE_SE2":
                 meas, info = vals[:3].copy(), _upper(vals[3:9], 3)
@@ -132,7 +124,7 @@ def read_posegraph(path: str | Path) -> PoseGraph:
             elif tag == "EDGE_SE3:QUAT":
                 meas, info = _quat_pose(vals), _upper(vals[7:28], 6)
             else:
-                meas, info = tf.make_transform(rpy_matrix(*vals[3:6]), vals[:3]), _upper(vals[6:27], 6)
+                meas, info = tf.make_transform(tf.euler_zyx_to_matrix(*vals[3:6]), vals[:3]), _upper(vals[6:27], 6)
             if np.any(np.diag(info) <= 0) or np.linalg.eigvalsh(info)[0] <= 0:
                 raise FileFormatError(f"{path}:{lineno}: information matrix is not positive definite")
             edges.append(Edge(ids[0], ids[1], meas, info))
