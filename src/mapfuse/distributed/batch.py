@@ -37,6 +37,7 @@ import numpy as np
 from mapfuse.core import transforms as tf
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import InputError, MapfuseError, RegistrationError
+from mapfuse.core.typed_config import Int, Num, typed_config
 from mapfuse.distributed.outputs import cell, table_csv
 from mapfuse.io.atomic import write_text
 
@@ -59,11 +60,11 @@ class GeorefJob:
     units_per_metre: float | None = None
 
 
-@dataclass
+@typed_config
 class JobWindowConfig:
-    margin_fraction: float = 0.25  # rough fix: the moving map's box grown by this fraction of its size per side
-    min_margin: float = 5.0  # ... and by at least this much (reference units): a rough fix is rough
-    max_windows: int = 64  # coarse search without a rough fix: at most this many tile windows are tried
+    margin_fraction: Num = 0.25  # rough fix: the moving map's box grown by this fraction of its size per side
+    min_margin: Num = 5.0  # ... and by at least this much (reference units): a rough fix is rough
+    max_windows: Int = 64  # coarse search without a rough fix: at most this many tile windows are tried
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -6,24 +6,25 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 from mapfuse.core.errors import InputError
+from mapfuse.core.typed_config import Int, Num, typed_config
 
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@typed_config
 class ClusterConfig:
     scheduler: str | None = None  # address of an existing scheduler; None starts a local cluster
-    workers: int = 2  # local cluster: worker processes
-    threads_per_worker: int = 1  # one job per process: registration already uses native threads
+    workers: Int = 2  # local cluster: worker processes
+    threads_per_worker: Int = 1  # one job per process: registration already uses native threads
     memory_limit: str = "2GiB"  # per local worker; above it the nanny restarts the worker, its task moves on
-    retries: int = 2  # re-runs of a task that raised an unexpected error (a lost worker is rescheduled anyway)
+    retries: Int = 2  # re-runs of a task that raised an unexpected error (a lost worker is rescheduled anyway)
     # native threads of one task (registration's KD-trees and compiled loops); 0: the host's cores shared by
     # the task slots on it (2 workers x 1 slot on 2 cores: 1 each), so that workers do not oversubscribe it
-    native_threads: int = 0
-    connect_timeout_s: float = 20.0
+    native_threads: Int = 0
+    connect_timeout_s: Num = 20.0
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -38,6 +38,7 @@ import numpy as np
 from mapfuse.core import transforms as tf
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import InputError, RegistrationError
+from mapfuse.core.typed_config import Int, Num, typed_config
 from mapfuse.registration.result import jsonable
 
 log = logging.getLogger(__name__)
@@ -60,21 +61,21 @@ class SessionSpec:
         return self.scale == "unknown"
 
 
-@dataclass
+@typed_config
 class FuseConfig:
-    max_neighbours: int = 4  # pairs per session from rough positions (nearest first)
-    overlap_margin: float = 0.0  # rough boxes grown by this (map units) before the overlap test
-    min_sigma_rotation_deg: float = 0.05  # covariance floor: ICP covariances ignore systematic error
-    min_sigma_translation: float = 0.001  # map units
-    cauchy_scale: float = 1.0  # robust kernel width, in standard deviations
-    reject_chi2: float = 16.81  # 6-DoF chi-square at 99 %: a pair beyond it after solving is rejected
-    anchor_sigma: float = 1e-6  # the anchor's prior (rad / map units): fixed in practice
+    max_neighbours: Int = 4  # pairs per session from rough positions (nearest first)
+    overlap_margin: Num = 0.0  # rough boxes grown by this (map units) before the overlap test
+    min_sigma_rotation_deg: Num = 0.05  # covariance floor: ICP covariances ignore systematic error
+    min_sigma_translation: Num = 0.001  # map units
+    cauchy_scale: Num = 1.0  # robust kernel width, in standard deviations
+    reject_chi2: Num = 16.81  # 6-DoF chi-square at 99 %: a pair beyond it after solving is rejected
+    anchor_sigma: Num = 1e-6  # the anchor's prior (rad / map units): fixed in practice
     global_config: dict = field(default_factory=dict)
     fine_config: dict = field(default_factory=dict)
-    min_fitness: float = 0.2
-    min_sigma_log_scale: float = 1e-3  # Sim(3) pairs: floor of the log-scale deviation (ICP: optimistic)
-    known_scale_sigma: float = 1e-6  # log-scale deviation of SE(3) pairs and known-scale sessions: held in practice
-    reject_chi2_sim3: float = 18.48  # 7-DoF chi-square at 99 % (Similarity3 graph)
+    min_fitness: Num = 0.2
+    min_sigma_log_scale: Num = 1e-3  # Sim(3) pairs: floor of the log-scale deviation (ICP: optimistic)
+    known_scale_sigma: Num = 1e-6  # log-scale deviation of SE(3) pairs and known-scale sessions: held in practice
+    reject_chi2_sim3: Num = 18.48  # 7-DoF chi-square at 99 % (Similarity3 graph)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -166,8 +167,8 @@ def register_pair(target: SessionSpec, source: SessionSpec, cfg: FuseConfig) -> 
     """One pair (a Dask task): T_target_source from the rough poses' guess (if any) and global registration."""
     from dataclasses import replace
 
-    from mapfuse.io import read_cloud
     from mapfuse.core.typed_config import config_from_dict
+    from mapfuse.io import read_cloud
     from mapfuse.registration.config import FineConfig, GlobalConfig
     from mapfuse.registration.pipeline import register_coarse_to_fine
 

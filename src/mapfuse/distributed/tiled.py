@@ -33,6 +33,7 @@ import numpy as np
 
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import InputError
+from mapfuse.core.typed_config import Num, typed_config
 from mapfuse.filters.grid import pass_through, voxel_grid
 from mapfuse.filters.outliers import radius_outlier_removal
 from mapfuse.filters.pipeline import FilterPipeline, FilterStep
@@ -43,10 +44,10 @@ CORE = "_core"
 TILEABLE = ("pass_through", "voxel", "radius_outlier", "statistical_outlier")
 
 
-@dataclass
+@typed_config
 class TiledConfig:
-    tile_size: float  # x/y edge of a tile, in cloud units
-    halo: float  # overlap margin read from the neighbours; must cover the chain's reach (checked per step)
+    tile_size: Num  # x/y edge of a tile, in cloud units
+    halo: Num  # overlap margin read from the neighbours; must cover the chain's reach (checked per step)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -2,31 +2,33 @@
 
 from __future__ import annotations
 
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, field, fields, is_dataclass
+from typing import Optional
 
 from mapfuse.core.errors import InputError
+from mapfuse.core.typed_config import Bool, Int, Num, typed_config
 from mapfuse.mapping.planar.config import Loop2DConfig, MapQualityConfig, Odometry2DConfig
 from mapfuse.mapping.scan3d.config import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig
 from mapfuse.mapping.sources.config import RGBDConfig, Scans3DConfig, Stereo3DConfig
 
 
-@dataclass
+@typed_config
 class PoseGraphConfig:
-    max_iterations: int = 100
-    relative_error_tol: float = 1e-8
-    absolute_error_tol: float = 1e-8
+    max_iterations: Int = 100
+    relative_error_tol: Num = 1e-8
+    absolute_error_tol: Num = 1e-8
     # scan-to-map covariances say ~1 mm per scan; the log's drift (1 m over its long relations) says
     # the odometry is far less certain, and loops can only pull when the chain is weighted honestly
-    odometry_sigma_floor_m: float = 0.005
-    odometry_sigma_floor_rad: float = 0.002
+    odometry_sigma_floor_m: Num = 0.005
+    odometry_sigma_floor_rad: Num = 0.002
     # the log's wheel odometry as a second factor on each scan increment, fused with the scan match by
     # information: locally its translation is good (the Freiburg relations are built on it), its yaw is not
     # (0.86 deg vs 0.35 deg for scan matching on ACES's short relations), hence the loose yaw sigma
-    wheel_odometry: bool = True
-    wheel_sigma_floor_m: float = 0.002
-    wheel_sigma_per_m: float = 0.02
-    wheel_sigma_floor_rad: float = 0.01
-    wheel_sigma_rad_per_rad: float = 0.2
+    wheel_odometry: Bool = True
+    wheel_sigma_floor_m: Num = 0.002
+    wheel_sigma_per_m: Num = 0.02
+    wheel_sigma_floor_rad: Num = 0.01
+    wheel_sigma_rad_per_rad: Num = 0.2
     # the wheels' noise measured on the log itself against the scan matcher (mapper2d.measured_wheel_floors);
     # the measured floors replace the ones above where larger. Yaw: over windows of wheel_noise_window_scans
     # (a bias counts as well as noise). Measured yaw per scan with the defaults: aces 0.15 deg and fr-clinic
@@ -34,24 +36,24 @@ class PoseGraphConfig:
     # 1.9. Translation per scan, only where the odometry is a lagging copy (FLASER / ROBOTLASER without ODOM
     # messages at the scan stamps): mit-csail 11 mm floor (the model says 2 mm): its map conflict fraction
     # 0.104 with the configured floors, 0.065 with the measured ones or without wheel factors
-    wheel_noise_from_log: bool = True
-    wheel_noise_min_step_m: float = 0.01  # scans that move less say nothing about the translation noise
-    wheel_noise_window_scans: int = 50  # 4-10 s of these logs: long enough for a bias to show
+    wheel_noise_from_log: Bool = True
+    wheel_noise_min_step_m: Num = 0.01  # scans that move less say nothing about the translation noise
+    wheel_noise_window_scans: Int = 50  # 4-10 s of these logs: long enough for a bias to show
 
 
-@dataclass
+@typed_config
 class MapConfig:
     odometry2d: Odometry2DConfig = field(default_factory=Odometry2DConfig)
     loops2d: Loop2DConfig = field(default_factory=Loop2DConfig)
     posegraph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     quality2d: MapQualityConfig = field(default_factory=MapQualityConfig)
-    map_voxel: float = 0.05  # m, voxel of the written map
+    map_voxel: Num = 0.05  # m, voxel of the written map
     # 3D scan sequences (mapping/scan3d/config.py); map_voxel3d None: the odometry's voxel
     odometry3d: Odometry3DConfig = field(default_factory=Odometry3DConfig)
     loops3d: Loop3DConfig = field(default_factory=Loop3DConfig)
     rgbd: RGBDConfig = field(default_factory=RGBDConfig)
     posegraph3d: PoseGraph3DConfig = field(default_factory=PoseGraph3DConfig)
-    map_voxel3d: float | None = None
+    map_voxel3d: Optional[Num] = None
     scans3d: Scans3DConfig = field(default_factory=Scans3DConfig)
     stereo3d: Stereo3DConfig = field(default_factory=Stereo3DConfig)
 

@@ -4,31 +4,30 @@ image scale factor, Q-matrix reprojection and the optional altitude stripe."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import InputError
+from mapfuse.core.typed_config import Int, typed_config
 from mapfuse.sensors.calibration import StereoCalibration
 
 
-@dataclass
+@typed_config
 class SGBMConfig:
     """Tuned defaults (see tests/sensors/test_sensors.py for the Aloe numbers against OpenCV's defaults)."""
 
-    block_size: int = 5
-    min_disparity: int = 0
-    num_disparities: int = 128  # rounded up to a multiple of 16
-    uniqueness_ratio: int = 10
-    speckle_window: int = 100
-    speckle_range: int = 2
-    disp12_max_diff: int = 1
-    pre_filter_cap: int = 63
+    block_size: Int = 5
+    min_disparity: Int = 0
+    num_disparities: Int = 128  # rounded up to a multiple of 16
+    uniqueness_ratio: Int = 10
+    speckle_window: Int = 100
+    speckle_range: Int = 2
+    disp12_max_diff: Int = 1
+    pre_filter_cap: Int = 63
     mode: str = "3way"  # sgbm | hh | 3way (3way: the quality of hh at a seventh of its time on Aloe)
-    p1_factor: int = 8  # P1 = factor * channels * block^2
-    p2_factor: int = 32
+    p1_factor: Int = 8  # P1 = factor * channels * block^2
+    p2_factor: Int = 32
 
 
 _MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY}

@@ -15,6 +15,7 @@ from mapfuse.core import transforms as tf
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import InputError, RegistrationError
 from mapfuse.core.trajectory import Trajectory
+from mapfuse.core.typed_config import Int, Num, typed_config
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import stereo_to_cloud
 from mapfuse.vo.config import VOConfig
@@ -25,18 +26,18 @@ from mapfuse.vo.tracker import VOResult
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@typed_config
 class RecoveryConfig:
-    min_depth_m: float = 1.0  # sets SGBM's disparity range: its left margin of that many columns is lost
-    max_depth_m: float = 10.0
+    min_depth_m: Num = 1.0  # sets SGBM's disparity range: its left margin of that many columns is lost
+    max_depth_m: Num = 10.0
     stripe_m: tuple[float, float] | None = None  # keep camera heights (y, down) in this band: drops floor/ceiling
-    voxel_m: float = 0.15  # ICP voxel
+    voxel_m: Num = 0.15  # ICP voxel
     # Euclidean clusters (the corner-recovery study's segmentation) on the voxelised cloud
-    cluster_tolerance_m: float = 0.3
-    min_cluster_points: int = 20  # smaller clusters (SGBM speckles, streaks at depth edges) are dropped
-    max_correspondence_m: float = 0.3
+    cluster_tolerance_m: Num = 0.3
+    min_cluster_points: Int = 20  # smaller clusters (SGBM speckles, streaks at depth edges) are dropped
+    max_correspondence_m: Num = 0.3
     yaw_starts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -40.0, 40.0, -60.0, 60.0)  # ICP starts around the prior
-    min_fitness: float = 0.5  # an ICP below this is not trusted (the frame keeps the VO motion)
+    min_fitness: Num = 0.5  # an ICP below this is not trusted (the frame keeps the VO motion)
 
 
 @dataclass

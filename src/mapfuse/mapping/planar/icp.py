@@ -14,20 +14,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mapfuse.core.se2 import wrap
+from mapfuse.core.typed_config import Int, Num, typed_config
 
 
-@dataclass
+@typed_config
 class PlanarICPConfig:
-    max_iterations: int = 30
-    convergence_step: float = 1e-5  # stop when the pose update (m and rad together) is below this
-    min_correspondences: int = 20
-    min_inlier_fraction: float = 0.3  # of the scan's points; fewer means the registration failed
+    max_iterations: Int = 30
+    convergence_step: Num = 1e-5  # stop when the pose update (m and rad together) is below this
+    min_correspondences: Int = 20
+    min_inlier_fraction: Num = 0.3  # of the scan's points; fewer means the registration failed
     # a direction is degenerate when its Hessian eigenvalue is below this fraction of the largest
     # (translation block; a long corridor gives ~1e-3)
-    degeneracy_ratio: float = 0.02
-    prediction_sigma_m: float = 0.05  # prior on the prediction along degenerate directions
-    prediction_sigma_rad: float = 0.02
-    point_sigma: float = 0.02  # m, point-to-line noise that weighs the scan against a prior
+    degeneracy_ratio: Num = 0.02
+    prediction_sigma_m: Num = 0.05  # prior on the prediction along degenerate directions
+    prediction_sigma_rad: Num = 0.02
+    point_sigma: Num = 0.02  # m, point-to-line noise that weighs the scan against a prior
 
 
 @dataclass

@@ -12,13 +12,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapfuse.core.typed_config import Int, Num, typed_config
 
-@dataclass
+
+@typed_config
 class ScanContextConfig:
-    rings: int = 20
-    sectors: int = 60  # 6 deg each
-    max_range: float = 80.0  # m, as Kim and Kim's Scan Context paper for outdoor LiDAR
-    min_points: int = 100
+    rings: Int = 20
+    sectors: Int = 60  # 6 deg each
+    max_range: Num = 80.0  # m, as Kim and Kim's Scan Context paper for outdoor LiDAR
+    min_points: Int = 100
 
 
 @dataclass
