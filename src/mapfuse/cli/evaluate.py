@@ -18,11 +18,17 @@ def add_parser(sub) -> None:
         "mapfuse eval gt.txt run1.txt run2.txt run3.txt --align sim3 --rpe-delta 10",
         "mapfuse eval KITTI_00_gt.txt KITTI_00_ORB.txt --format kitti --assoc index --gt-times times.txt",
         "mapfuse eval map_out/trajectory.tum --relations aces.relations",
+        "mapfuse eval gt.tum est.tum --align map --reference-map gt_map.ply --estimate-map est_map.ply",
         "mapfuse eval gt.tum --runs optimised o1.tum o2.tum o3.tum --runs raw r1.tum r2.tum r3.tum   # thesis tables"))
     p.add_argument("ground_truth", help="ground-truth trajectory (TUM, KITTI or EuRoC CSV); with --relations the "
                    "first estimate")
     p.add_argument("estimates", nargs="*", help="one or more estimated trajectories")
-    p.add_argument("--align", choices=ALIGNMENTS, default="se3", help="alignment before the errors")
+    p.add_argument("--align", choices=(*ALIGNMENTS, "map"), default="se3", help="alignment before the errors; map: "
+                   "the estimate's map registered to the reference map (--reference-map, --estimate-map), started "
+                   "from the se3 trajectory alignment")
+    p.add_argument("--reference-map", help="with --align map: the map built with the ground-truth poses")
+    p.add_argument("--estimate-map", action="append", help="with --align map: each estimate's map, in the order of "
+                   "the estimates (repeat the flag)")
     p.add_argument("--align-first", type=positive_int, help="fit the alignment on the first N matched poses only")
     p.add_argument("--assoc", choices=ASSOCIATIONS, default="time",
                    help="how poses are matched to the ground truth")
@@ -55,9 +61,10 @@ def run(args: argparse.Namespace) -> int:
         return run_sets(args)
     if not args.estimates:
         raise InputError("give at least one estimate after the ground truth (or use --relations)")
-    inputs = [args.ground_truth, *args.estimates, args.gt_times]
+    inputs = [args.ground_truth, *args.estimates, args.gt_times, args.reference_map, *(args.estimate_map or [])]
     if args.output:
         OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
+    maps = _maps_for(args)
     times = _read_times(args.gt_times) if args.gt_times else None
     # pairing by index needs no stamp order (a laser log's jittering host clock: `mapfuse map` keeps its stamps)
     ordered = args.assoc != "index"
@@ -66,9 +73,20 @@ def run(args: argparse.Namespace) -> int:
                             ordered_stamps=ordered) for e in args.estimates]
     results = []
     per = {}
-    for path, est in zip(args.estimates, ests):
-        r = ate(gt, est, align=args.align, assoc=args.assoc, max_dt=args.max_dt, align_first_n=args.align_first)
+    align = "none" if maps else args.align
+    for i, (path, est) in enumerate(zip(args.estimates, ests)):
+        map_alignment = None
+        if maps:
+            from mapfuse.registration.map_alignment import align_maps
+
+            start = ate(gt, est, align="se3", assoc=args.assoc, max_dt=args.max_dt, align_first_n=args.align_first)
+            map_alignment = align_maps(maps[0], maps[1 + i], start.alignment)
+            est = ests[i] = est.transformed(map_alignment.T_reference_estimate)
+        r = ate(gt, est, align=align, assoc=args.assoc, max_dt=args.max_dt, align_first_n=args.align_first)
         d = r.to_dict()
+        if map_alignment is not None:
+            d["alignment"] = "map"
+            d["map_alignment"] = map_alignment.to_dict()
         if args.rpe_delta:
             d["rpe"] = rpe(gt, est, args.rpe_delta, "frames", args.assoc, args.max_dt)
         if args.spline:
@@ -79,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     key = "ate_horizontal" if args.horizontal else "ate"
     out: dict = dict(per[args.estimates[0]]) if len(ests) == 1 else {"estimates": per}
     if len(ests) > 1:
-        out["summary"] = repeated_runs(gt, ests, align=args.align, max_dt=args.max_dt)
+        out["summary"] = repeated_runs(gt, ests, align=align, max_dt=args.max_dt)
     header = ["estimate", "matched", "rmse_m", "mean_m", "median_m", "std_m", "min_m", "max_m", "scale"]
     rows = [[p, r.matched_poses] + [getattr(r, "horizontal" if args.horizontal else "translation")[k]
                                     for k in header[2:8]] + [r.scale] for p, r in results]
@@ -105,6 +123,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _maps_for(args: argparse.Namespace) -> list | None:
+    """With --align map: the reference map and one map per estimate, read before any alignment."""
+    if args.align != "map":
+        if args.reference_map or args.estimate_map:
+            raise InputError("--reference-map / --estimate-map are for --align map")
+        return None
+    n = len(args.estimate_map or [])
+    if not args.reference_map or n != len(args.estimates):
+        raise InputError(f"--align map needs --reference-map and one --estimate-map per estimate ({len(args.estimates)} "
+                         f"estimates, {n} maps)")
+    from mapfuse.io import read_cloud
+
+    return [read_cloud(args.reference_map), *(read_cloud(m) for m in args.estimate_map)]
+
+
 def run_sets(args: argparse.Namespace) -> int:
     """Named sets of repeated runs against one ground truth: the thesis's table, one column per set."""
     from mapfuse.eval import repeated_runs
@@ -113,6 +146,8 @@ def run_sets(args: argparse.Namespace) -> int:
 
     if args.estimates:
         raise InputError("give the runs either as estimates or as --runs sets, not both")
+    if args.align == "map" or args.reference_map or args.estimate_map:
+        raise InputError("--align map aligns single estimates by their maps; --runs sets use a trajectory alignment")
     sets = {}
     for group in args.runs:
         name, files = group[0], group[1:]
