@@ -49,6 +49,9 @@ def add_parser(sub) -> None:
     g.add_argument("--times", help="one stamp per scan (KITTI times.txt); default: times.txt in the folder, "
                    "numeric file names, else the index")
     g.add_argument("--method", choices=("fgicp", "gicp", "p2plane"), help="odometry registration (config: fgicp)")
+    g.add_argument("--as-2d", action="store_true", help="project each scan's height band to a 2D scan (config "
+                   "section projection2d: frame lidar or camera, band_min / band_max around the sensor) and map it "
+                   "with the 2D mapper, as for a laser log")
     g.add_argument("--odometry-prior", help="a trajectory (TUM/KITTI/EuRoC) with one pose per scan whose increments "
                    "replace the constant-velocity prediction")
     add_camera_inputs(g, p.add_argument_group("stereo pairs (each through the `mapfuse stereo` front end; config "
@@ -71,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                      max_scans=args.max_scans, relations=args.relations, ground_truth=args.ground_truth,
                      map_format=args.map_format, lod=args.lod, overwrite=args.overwrite,
                      method=getattr(args, "method", None), odometry_prior=getattr(args, "odometry_prior", None),
-                     sequence=seq)
+                     as_2d=args.as_2d, sequence=seq)
     from mapfuse.io.outputs import OutputSet
 
     OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite).check()  # before reading the config
@@ -79,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     run = run_map(req, bars(args.no_progress, "scan"), status)
     metrics, extra = run.metrics, run.extra
     t = metrics["time_per_scan"]
-    digits = 2 if run.kind == "2D laser scans" else 1
+    digits = 2 if "2D" in run.kind else 1
     print(f"{metrics['scans']} scans, {metrics['keyframes']} keyframes, {metrics['loops']['accepted']} loops "
           f"accepted of {metrics['loops']['candidates']}; {t['median_ms']:.{digits}f} ms per scan (median)")
     q = metrics.get("map_quality") or {}

@@ -36,6 +36,7 @@ class MapRequest:
     overwrite: bool = False
     method: str | None = None  # 3D odometry registration, replacing the config's
     odometry_prior: str | None = None  # 3D: a trajectory whose increments replace the prediction
+    as_2d: bool = False  # a 3D sequence projected to 2D scans (config projection2d) through the 2D mapper
     sequence: SequenceInputs = field(default_factory=SequenceInputs)
 
     def inputs(self) -> list:
@@ -78,14 +79,12 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
             raise InputError(f"{src}: a single file is neither a CARMEN log (.clf[.gz|.bz2]) nor a sequence; "
                              "give a folder or a glob of clouds")
         return _map_3d(req, cfg, progress, report)
+    if req.as_2d:
+        raise InputError(f"{src} is a 2D laser log already; --as-2d is for 3D sequences")
     return _map_2d(req, cfg, src, progress, report)
 
 
-def _map_2d(req: MapRequest, cfg: MapConfig, src: Path, progress: Progress, report: Report) -> MapRun:
-    from mapfuse.io.outputs import OutputSet
-    from mapfuse.mapping.config import to_dict
-    from mapfuse.mapping.planar.mapper import map_laser_log
-    from mapfuse.mapping.planar.outputs import write_results_2d
+def _read_log(req: MapRequest, cfg: MapConfig, src: Path):
     from mapfuse.mapping.sources.sequences import read_carmen
 
     if req.sequence.calib or req.sequence.calib_right:
@@ -95,7 +94,42 @@ def _map_2d(req: MapRequest, cfg: MapConfig, src: Path, progress: Progress, repo
         if req.max_scans < 2:
             raise InputError("--max-scans must be at least 2")
         log_ = log_.subset(slice(0, req.max_scans))
-    report(f"{src.name}: {len(log_)} {log_.kind} scans, {log_.beams} beams")
+    return log_
+
+
+def _projected_log(req: MapRequest, cfg: MapConfig):
+    from mapfuse.mapping.sources.projected import projected_log
+
+    if req.odometry_prior or req.method:
+        raise InputError("--odometry-prior / --method are for the 3D mapper; --as-2d runs the 2D mapper")
+    seq, kind = _open(req, cfg)
+    return projected_log(seq.clouds(), seq.stamps, cfg.projection2d, str(req.scans or req.sequence.left)), kind
+
+
+def _open(req: MapRequest, cfg: MapConfig):
+    s = req.sequence
+    seq, kind = open_sequence(SequenceInputs(req.scans, s.times, s.intrinsics, s.depth_scale, s.left, s.right,
+                                             s.calib, s.calib_right), cfg)
+    if req.max_scans:
+        if req.max_scans < 2:
+            raise InputError("--max-scans must be at least 2")
+        seq = seq.subset(req.max_scans)
+    return seq, kind
+
+
+def _map_2d(req: MapRequest, cfg: MapConfig, src: Path | None, progress: Progress, report: Report) -> MapRun:
+    from mapfuse.io.outputs import OutputSet
+    from mapfuse.mapping.config import to_dict
+    from mapfuse.mapping.planar.mapper import map_laser_log
+    from mapfuse.mapping.planar.outputs import write_results_2d
+
+    if src is not None:
+        log_, kind = _read_log(req, cfg, src), "2D laser scans"
+        report(f"{src.name}: {len(log_)} {log_.kind} scans, {log_.beams} beams")
+    else:
+        log_, kind = _projected_log(req, cfg)
+        kind = f"{kind} projected to 2D scans"
+        report(f"{req.scans or req.sequence.left}: {len(log_)} {kind}, {log_.beams} bearings")
     with progress(len(log_), "odometry") as bar:
         result = map_laser_log(log_, cfg, bar.update)
     extra = {}
@@ -103,16 +137,18 @@ def _map_2d(req: MapRequest, cfg: MapConfig, src: Path, progress: Progress, repo
         extra["relations"] = relations_for(result, req.relations, log_.odometry)
     if req.ground_truth:
         extra["ate"] = ate_for(result, req.ground_truth)
-    config = {"input": str(src), "max_scans": req.max_scans, **to_dict(cfg)}
+    config = {"input": str(src or req.scans or req.sequence.left), "max_scans": req.max_scans, **to_dict(cfg)}
     with OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite) as tmp:  # a whole set, or nothing
         metrics = write_results_2d(tmp, result, log_, config, req.map_format, extra)
         if req.lod:
             write_map_viewer(tmp / "viewer", result, cfg)
     q = metrics.get("map_quality") or {}
-    return MapRun("2D laser scans", Path(req.output), metrics, extra, q["warning"] if q.get("poor") else None)
+    return MapRun(kind, Path(req.output), metrics, extra, q["warning"] if q.get("poor") else None)
 
 
 def _map_3d(req: MapRequest, cfg: MapConfig, progress: Progress, report: Report) -> MapRun:
+    if req.as_2d:
+        return _map_2d(req, cfg, None, progress, report)
     from mapfuse.io.outputs import OutputSet
     from mapfuse.mapping.config import to_dict
     from mapfuse.mapping.scan3d.mapper import map_scans
@@ -125,12 +161,7 @@ def _map_3d(req: MapRequest, cfg: MapConfig, progress: Progress, report: Report)
     if req.method:
         cfg.odometry3d.method = req.method
     s = req.sequence
-    seq, kind = open_sequence(SequenceInputs(req.scans, s.times, s.intrinsics, s.depth_scale, s.left, s.right,
-                                             s.calib, s.calib_right), cfg)
-    if req.max_scans:
-        if req.max_scans < 2:
-            raise InputError("--max-scans must be at least 2")
-        seq = seq.subset(req.max_scans)
+    seq, kind = _open(req, cfg)
     prior = None
     if req.odometry_prior:
         prior = prior_poses(req.odometry_prior, seq.stamps, seq.stamp_source, cfg.scans3d.prior_max_dt)

@@ -9,7 +9,7 @@ from mapfuse.core.errors import InputError
 from mapfuse.core.typed_config import Bool, Int, Num, typed_config
 from mapfuse.mapping.planar.config import Loop2DConfig, MapQualityConfig, Odometry2DConfig
 from mapfuse.mapping.scan3d.config import Loop3DConfig, Odometry3DConfig, PoseGraph3DConfig
-from mapfuse.mapping.sources.config import RGBDConfig, Scans3DConfig, Stereo3DConfig
+from mapfuse.mapping.sources.config import Projection2DConfig, RGBDConfig, Scans3DConfig, Stereo3DConfig
 
 
 @typed_config
@@ -56,6 +56,8 @@ class MapConfig:
     map_voxel3d: Optional[Num] = None
     scans3d: Scans3DConfig = field(default_factory=Scans3DConfig)
     stereo3d: Stereo3DConfig = field(default_factory=Stereo3DConfig)
+    # 3D scans or camera clouds as 2D scans for the 2D mapper (`mapfuse map --as-2d`)
+    projection2d: Projection2DConfig = field(default_factory=Projection2DConfig)
 
 
 def to_dict(cfg) -> dict:

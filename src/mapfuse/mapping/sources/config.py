@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional
 
 from pydantic import Field
 
@@ -43,3 +43,23 @@ class Stereo3DConfig:
     block_size: Int = Field(5, ge=1, le=51)
     uniqueness_ratio: Int = Field(10, ge=0, le=100)
     num_disparities: Int = Field(128, ge=16)
+
+
+@typed_config
+class Projection2DConfig:
+    """A 3D scan or a depth camera's cloud as a 2D laser scan (`mapfuse map --as-2d`): the points of a height band
+    around the sensor, projected onto the ground plane, the nearest return per bearing (the panoramic-camera
+    thesis feeds Cartographer this way)."""
+
+    # sensor axes: lidar x forward, y left, z up; camera (RGB-D, stereo) z forward, x right, y down
+    frame: Literal["lidar", "camera"] = "lidar"
+    # m, the band's bottom and top relative to the sensor: above the floor a wheeled robot drives on (sensor
+    # 0.3-2 m up), below the ceiling, and high enough that a 5-deg tilt moves the band by less than its height at
+    # the 8 m where most indoor returns lie
+    band_min: Num = -0.25
+    band_max: Num = 0.5
+    angle_step_deg: Pos = 0.5  # bearing bins: the 0.5 deg of the SICK LMS front lasers the 2D mapper is tuned on
+    # the bearing span: None, the widest span with returns over the first scans (a 360-deg LiDAR, a 60-deg camera)
+    fov_deg: Optional[Pos] = Field(None, le=360)
+    min_range: NonNeg = 0.3  # m; nearer points are the robot or the rig
+    max_range: Pos = 40.0  # m; as the 2D odometry's
