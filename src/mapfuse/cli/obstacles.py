@@ -17,6 +17,7 @@ EXAMPLES = """examples:
   mapfuse obstacles --clouds 'keyframes/*.ply' --poses keyframes.tum --up=-y -o obstacles/
   mapfuse obstacles --map map.ply --keyframes keyframes.tum -o obstacles/
   mapfuse obstacles ... --corrected-poses after_loop.tum   # loop closure: local rebuild
+  mapfuse obstacles --clouds 'scans/*.pcd' --run out/map -o obstacles/   # replay a `mapfuse map` run and its loops
 """
 
 
@@ -46,6 +47,9 @@ def add_parser(sub) -> None:
     p.add_argument("--extrinsic", help="4x4 T_body_camera file (left camera) for body poses, instead of the T_BS")
     p.add_argument("--corrected-poses", help="TUM poses after a loop closure: the map is rebuilt from the "
                    "keyframes within rebuild_radius of the newest one")
+    p.add_argument("--run", help="with --clouds (the scans a `mapfuse map` run read): its output folder; the scans "
+                   "enter with the run's odometry poses and every loop it accepted rebuilds the map locally with the "
+                   "corrected poses, as on the vehicle (instead of --poses / --corrected-poses)")
     p.add_argument("--full-rebuild", action="store_true", help="with --corrected-poses: rebuild from every keyframe")
     cfg = p.add_argument_group("parameters (override the --config YAML; every setting: `mapfuse defaults obstacles`)")
     cfg.add_argument("--config", help="YAML with any ObstacleConfig keys")
@@ -164,6 +168,8 @@ def _input_files(args: argparse.Namespace) -> list[str]:
     """Every file the run reads: the output folder may not hold or replace any of them."""
     files = [args.calib, args.calib_right, args.map, args.keyframes, args.poses, args.corrected_poses, args.config,
              args.extrinsic]
+    if args.run:
+        files += [str(Path(args.run) / n) for n in ("trajectory_odometry.tum", "trajectory.tum", "loops.json")]
     for pattern in (args.left, args.right, args.clouds):
         if pattern:
             files += _glob(pattern)
@@ -184,17 +190,23 @@ def run(args: argparse.Namespace) -> int:
     if len(modes) != 1:
         raise InputError("give exactly one input: --left/--right/--calib, --clouds with --poses, or --map with "
                          "--keyframes")
+    if args.run and modes[0] != "clouds":
+        raise InputError("--run replays a mapping run from the scans it read: give them as --clouds")
     omap = ObstacleMap(config)
     from tqdm import tqdm
 
     if modes[0] == "stereo":
         traj = _run_stereo(args, omap, tqdm)
+    elif modes[0] == "clouds" and args.run:
+        traj, rebuilds = _replay_run(args, omap, tqdm)
     elif modes[0] == "clouds":
         traj = _run_clouds(args, omap, tqdm)
     else:
         traj = _run_map(args, omap, tqdm)
     extra = {"input": modes[0]}
     poses = traj.poses
+    if args.run:
+        extra["rebuilds"] = rebuilds
     if args.corrected_poses:
         corrected = _read_poses(args.corrected_poses, len(traj), "keyframes")
         ids = [o.id for o in omap.outcomes]
@@ -254,6 +266,23 @@ def _run_clouds(args, omap, tqdm):
         if out.status != "mapped":
             status(f"{f}: skipped ({out.reason})")
     return traj
+
+
+def _replay_run(args, omap, tqdm):
+    from mapfuse.core.trajectory import Trajectory
+    from mapfuse.io import read_cloud
+    from mapfuse.maps.replay import read_mapping_run, replay
+
+    if args.poses or args.corrected_poses:
+        raise InputError("--run gives the poses and the loop closures; leave out --poses / --corrected-poses")
+    run = read_mapping_run(args.run)
+    files = _glob(args.clouds)
+    if len(files) != len(run.stamps):
+        raise InputError(f"{args.clouds}: {len(files)} clouds for the {len(run.stamps)} scans of {args.run}")
+    with tqdm(total=len(files), desc="keyframes", unit="kf", disable=progress_disable(len(files) < 2)) as bar:
+        rebuilds = replay(omap, (read_cloud(f) for f in files), run, bar.update)
+    status(f"{len(rebuilds)} loop closure(s) rebuilt the map locally")
+    return Trajectory(run.stamps, run.optimised), rebuilds
 
 
 def _run_map(args, omap, tqdm):
