@@ -82,6 +82,13 @@ nav:
       - fuse: commands/fuse.md
       - tiled: commands/tiled.md
       - defaults: commands/defaults.md
+  - Studies:
+      - Overview: studies/index.md
+      - Aerial/ground registration: studies/aerial-ground.md
+      - Digital twin: studies/digital-twin.md
+      - Panoramic-camera thesis: studies/panoramic-thesis.md
+      - UAV obstacle-map thesis: studies/uav-obstacle-maps.md
+      - Corner recovery: studies/corner-recovery.md
   - Configuration reference: configuration.md
   - How global registration works: global-registration.md
   - Benchmarks: benchmarks.md
