@@ -223,8 +223,9 @@ def test_prior_at_other_stamps_is_refused_with_one_line(data_dir, tmp_path, caps
     assert rc == 2 and "no prior pose within 0.02 s of scan 0" in err
 
 
-def test_stamp_gap_limit_is_a_config_key(lidar_pair, tmp_path):
-    """The real scan twice with a 30x gap in times.txt: refused by default (20x), accepted at 50x."""
+def test_stamp_gap_is_warned_about_above_the_config_factor(lidar_pair, tmp_path, caplog):
+    """The real scan five times with a 30x gap in times.txt: read, with a warning by default (20x), silently at 50x;
+    stamps that step back are refused."""
     from mapfuse.core.cloud import PointCloud
     from mapfuse.core.errors import InputError
     from mapfuse.io import write_cloud
@@ -235,6 +236,13 @@ def test_stamp_gap_limit_is_a_config_key(lidar_pair, tmp_path):
     for i in range(5):
         write_cloud(tmp_path / f"{i}.npy", PointCloud(pts))
     (tmp_path / "times.txt").write_text("0.0\n0.1\n0.2\n3.2\n3.3\n")
-    with pytest.raises(InputError, match="limit 20x"):
+    with caplog.at_level("WARNING"):
+        assert len(scan_sequence(str(tmp_path))) == 5
+    assert "a gap of 3 s after scan 2" in caplog.text and "above 20x" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert len(scan_sequence(str(tmp_path), cfg=Scans3DConfig(max_stamp_gap_factor=50.0))) == 5
+    assert "gap" not in caplog.text
+    (tmp_path / "times.txt").write_text("0.0\n0.1\n0.2\n0.15\n3.3\n")
+    with pytest.raises(InputError, match="not increasing at scan 3"):
         scan_sequence(str(tmp_path))
-    assert len(scan_sequence(str(tmp_path), cfg=Scans3DConfig(max_stamp_gap_factor=50.0))) == 5

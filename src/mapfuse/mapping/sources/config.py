@@ -23,7 +23,8 @@ class RGBDConfig:
 
 @typed_config
 class Scans3DConfig:
-    # a step between two stamps longer than this x the median step: scans are missing, the sequence is refused
+    # a step between two stamps longer than this x the median step is warned about (scans missing, or the sensor
+    # stood still: the real keyframe streams' first steps are 21x and 27x their median)
     max_stamp_gap_factor: Pos = 20.0
     # s: an odometry prior at another rate pairs each scan with its nearest pose; one farther away than this
     # does not describe the scan (a 10 Hz prior is within 0.05 s, a 200 Hz reference within 0.0025 s)

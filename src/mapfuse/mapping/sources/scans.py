@@ -9,6 +9,7 @@ cannot be read is reported as (None, why) and the mapper skips it and counts it.
 from __future__ import annotations
 
 import glob
+import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,8 @@ import numpy as np
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.mapping.sources.config import Scans3DConfig
+
+log = logging.getLogger(__name__)
 
 CLOUD_SUFFIXES = (".bin", ".pcd", ".ply", ".las", ".laz", ".npy")
 TIMES_FILES = ("times.txt", "timestamps.txt")
@@ -51,12 +54,14 @@ def _numeric_key(p: Path):
     return (0, float(p.stem), p.name) if _NUMBER.match(p.stem) else (1, 0.0, p.name)
 
 
-def check_stamps(stamps: np.ndarray, where: str, max_gap_factor: float | None = None) -> None:
-    """Strictly increasing, and no gap longer than ``max_gap_factor`` x the median step (None: Scans3DConfig's)."""
+def check_stamps(stamps: np.ndarray, where: str, max_gap_factor: float | None = None) -> str | None:
+    """Strictly increasing (else refused); a gap longer than ``max_gap_factor`` x the median step is said in a
+    warning, and returned: scans may be missing, or the sensor stood still (keyframe streams start that way: hku2's
+    first step is 21x its median, hkumb's 27x), and the odometry's wider search bridges either."""
     if max_gap_factor is None:
         max_gap_factor = Scans3DConfig().max_stamp_gap_factor
     if len(stamps) < 2:
-        return
+        return None
     dt = np.diff(stamps)
     if np.any(dt <= 0):
         i = int(np.flatnonzero(dt <= 0)[0])
@@ -64,8 +69,11 @@ def check_stamps(stamps: np.ndarray, where: str, max_gap_factor: float | None = 
     med = float(np.median(dt))
     if len(stamps) > 3 and np.any(dt > max_gap_factor * med):
         i = int(np.argmax(dt))
-        raise InputError(f"{where}: a gap of {dt[i]:.6g} s after scan {i} ({dt[i] / med:.0f}x the median step "
-                         f"{med:.3g} s; limit {max_gap_factor:g}x): the sequence is missing scans")
+        gap = (f"{where}: a gap of {dt[i]:.6g} s after scan {i} ({dt[i] / med:.0f}x the median step {med:.3g} s; "
+               f"warning above {max_gap_factor:g}x): scans may be missing there")
+        log.warning(gap)
+        return gap
+    return None
 
 
 def scan_sequence(spec: str, times: str | None = None, cfg: Scans3DConfig | None = None) -> ScanSequence:
