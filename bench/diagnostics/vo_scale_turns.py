@@ -63,7 +63,8 @@ def profile(name: str, cfg, span: int, focal_scale: float = 1.0):
         ratio[i] = le / lg if lg > 1e-6 else np.nan
     m = res.metrics()["per_frame"]
     return dict(rot=rot, ratio=ratio, kf=np.array(m["keyframe"]), matches=np.array(m["map_matches"]),
-                ate=100 * r.rmse_m / gt.path_length(), fps=res.metrics()["fps"]), None
+                ate=100 * r.rmse_m / gt.path_length(), fps=res.metrics()["fps"],
+                focal=res.focal), None
 
 
 def segments(mask):
@@ -102,6 +103,8 @@ def main() -> int:
         print(f"{name}: ATE {p['ate']:.3f} % of path, ratio min-max {np.nanmin(p['ratio']):.3f}-"
               f"{np.nanmax(p['ratio']):.3f}, straight median {np.nanmedian(p['ratio'][~turn]):.3f}, turns {segs}, "
               f"keyframes {int(p['kf'].sum())}, fps {p['fps']:.1f}", flush=True)
+        if p["focal"]:
+            print(f"  focal: {p['focal']}")
     return 0
 
 

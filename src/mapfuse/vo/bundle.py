@@ -21,6 +21,7 @@ class BundleResult:
     initial_rmse_px: float
     final_rmse_px: float
     iterations: int
+    K: np.ndarray | None = None  # the intrinsics after the adjustment (refined focal length when asked for)
 
 
 @numba.njit(cache=True, inline="always")
@@ -155,9 +156,49 @@ def _point_steps(Vinv, gp, W, dcam, cam, pt, free_idx):
     return out
 
 
+def _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, huber):
+    """The normal-equation blocks of one shared focal scale d (fx, fy <- fx, fy (1 + d), principal point kept):
+    U_cf (per free camera, 6), U_ff, g_f, and W_fp (per point, 3: the focal-point coupling summed over the
+    point's observations), Huber-weighted as in _linearize."""
+    R, t = poses[cam, :3, :3], poses[cam, :3, 3]
+    X = points[pt]
+    Pc = np.einsum("oij,oj->oi", R, X) + t
+    x, y = Pc[:, 0], Pc[:, 1]
+    z = np.where(np.abs(Pc[:, 2]) > 1e-9, Pc[:, 2], 1e-9)
+    fx, fy = K[0, 0], K[1, 1]
+    r = np.column_stack([fx * x / z + K[0, 2] - uv[:, 0], fy * y / z + K[1, 2] - uv[:, 1]])
+    n = np.linalg.norm(r, axis=1)
+    w = np.where(n <= huber, 1.0, huber / np.maximum(n, 1e-12))
+    Jf = np.column_stack([fx * x / z, fy * y / z])  # d(u, v) / d(focal scale)
+    a00, a02, a11, a12 = fx / z, -fx * x / (z * z), fy / z, -fy * y / (z * z)
+    Jp = np.stack([a00[:, None] * R[:, 0] + a02[:, None] * R[:, 2], a11[:, None] * R[:, 1] + a12[:, None] * R[:, 2]],
+                  axis=1)  # (O, 2, 3)
+    Jc = np.zeros((len(cam), 2, 6))
+    Jc[:, 0, 0], Jc[:, 0, 1], Jc[:, 0, 2] = a02 * y, a00 * z - a02 * x, -a00 * y
+    Jc[:, 1, 0], Jc[:, 1, 1], Jc[:, 1, 2] = -a11 * z + a12 * y, -a12 * x, a11 * x
+    Jc[:, 0, 3], Jc[:, 0, 5] = a00, a02
+    Jc[:, 1, 4], Jc[:, 1, 5] = a11, a12
+    U_ff = float(np.sum(w * np.sum(Jf * Jf, axis=1)))
+    g_f = float(np.sum(w * np.sum(Jf * r, axis=1)))
+    W_fp = np.zeros((len(points), 3))
+    np.add.at(W_fp, pt, w[:, None] * np.einsum("oi,oij->oj", Jf, Jp))
+    U_cf = np.zeros((nf, 6))
+    c = free_idx[cam]
+    on = c >= 0
+    np.add.at(U_cf, c[on], (w[:, None] * np.einsum("oij,oi->oj", Jc, Jf))[on])
+    return U_cf, U_ff, g_f, W_fp
+
+
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
-                  K: np.ndarray, fixed: np.ndarray, cfg: BundleConfig | None = None) -> BundleResult:
-    """Adjust the free poses and all points so the observations (cam[o], pt[o]) -> uv[o] reproject best."""
+                  K: np.ndarray, fixed: np.ndarray, cfg: BundleConfig | None = None,
+                  focal_sigma: float | None = None, focal_prior: float | None = None) -> BundleResult:
+    """Adjust the free poses and all points so the observations (cam[o], pt[o]) -> uv[o] reproject best.
+
+    ``focal_sigma``: also adjust one focal scale shared by every camera (fx and fy together, the principal
+    point kept), with a Gaussian prior of this relative standard deviation about K's focal length (its cost
+    in squared pixels as if the prior were one more observation of that many pixels' error); None: K fixed.
+    Rotation makes the focal length observable (the turns of a drive); in straight forward motion it is not,
+    and the prior holds it."""
     cfg = cfg or BundleConfig()
     poses = np.ascontiguousarray(poses, float)
     points = np.ascontiguousarray(points, float)
@@ -170,38 +211,70 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np
     nf = int(free.sum())
     order = np.argsort(pt, kind="stable")
     starts = np.searchsorted(pt[order], np.arange(P + 1))
+    f0 = float(K[0, 0] if focal_prior is None else focal_prior)
+    f_info = 0.0 if focal_sigma is None else 1.0 / (focal_sigma * f0) ** 2  # per px of focal length
+
+    def prior_cost(Kc):
+        return 0.0 if focal_sigma is None else 0.5 * f_info * (Kc[0, 0] - f0) ** 2
+
     res = _residuals(poses, points, cam, pt, uv, K)
     init_rmse = float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))) if O else 0.0
-    cost = _huber_cost(res, cfg.huber_px)
+    cost = _huber_cost(res, cfg.huber_px) + prior_cost(K)
     lam = 1e-3
     it = 0
     eye3 = np.eye(3)
     for it in range(1, cfg.iterations + 1):
         U, gc, V, gp, W = _linearize(poses, points, cam, pt, uv, K, free_idx, nf, cfg.huber_px)
+        if focal_sigma is not None:
+            U_cf, U_ff, g_f, W_fp = _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, cfg.huber_px)
+            fK = K[0, 0]  # the prior in the focal-scale unknown d: f = fK (1 + d)
+            U_ff += f_info * fK * fK
+            g_f += f_info * fK * (fK - f0)
         improved = False
         while lam <= 1e6:
             dV = np.maximum(np.einsum("pii->pi", V), 1e-9)
             Vinv = np.linalg.inv(V + lam * dV[:, :, None] * eye3 + 1e-12 * eye3)
             dU = np.maximum(np.einsum("cii->ci", U), 1e-9)
             Ud = U + lam * dU[:, :, None] * np.eye(6)
+            df = 0.0
+            if focal_sigma is not None:
+                # the reduced system with one more unknown: [S, s_cf; s_cf^T, s_ff] [dc; df] = [b; b_f]
+                Vw = np.einsum("pij,pj->pi", Vinv, W_fp)  # V^-1 W_fp^T per point
+                s_ff = U_ff * (1.0 + lam) - float(np.sum(W_fp * Vw))
+                b_f = -g_f + float(np.sum(Vw * gp))
+                s_cf = U_cf.copy()
+                c_o = free_idx[cam]
+                on = c_o >= 0
+                np.add.at(s_cf, c_o[on], -np.einsum("oij,oj->oi", W[on], Vw[pt[on]]))
             if nf:
                 S, b = _schur(Ud, gc, Vinv, gp, W, cam, free_idx, order, starts)
+                if focal_sigma is not None:
+                    S = np.block([[S, s_cf.reshape(-1, 1)], [s_cf.reshape(1, -1), np.array([[s_ff]])]])
+                    b = np.append(b, b_f)
                 try:
-                    dcam = np.linalg.solve(S, b).reshape(nf, 6)
+                    sol = np.linalg.solve(S, b)
                 except np.linalg.LinAlgError:
-                    dcam = np.linalg.lstsq(S, b, rcond=None)[0].reshape(nf, 6)
+                    sol = np.linalg.lstsq(S, b, rcond=None)[0]
+                if focal_sigma is not None:
+                    sol, df = sol[:-1], float(sol[-1])
+                dcam = sol.reshape(nf, 6)
             else:
                 dcam = np.zeros((0, 6))
-            dpt = _point_steps(Vinv, gp, W, dcam, cam, pt, free_idx)
+                if focal_sigma is not None:
+                    df = b_f / max(s_ff, 1e-12)
+            dpt = _point_steps(Vinv, gp + W_fp * df if focal_sigma is not None else gp, W, dcam, cam, pt, free_idx)
             new_poses = poses.copy()
             for c in np.flatnonzero(free):  # a handful of keyframes
                 xi = dcam[free_idx[c]]
                 new_poses[c] = tf.make_transform(tf.so3_exp(xi[:3]), xi[3:]) @ poses[c]
             new_points = points + dpt
-            new_cost = _huber_cost(_residuals(new_poses, new_points, cam, pt, uv, K), cfg.huber_px)
+            new_K = K.copy()
+            new_K[0, 0], new_K[1, 1] = K[0, 0] * (1.0 + df), K[1, 1] * (1.0 + df)
+            new_cost = _huber_cost(_residuals(new_poses, new_points, cam, pt, uv, new_K), cfg.huber_px) + \
+                prior_cost(new_K)
             if new_cost < cost:
                 converged = cost - new_cost < 1e-6 * cost
-                poses, points, cost, lam = new_poses, new_points, new_cost, max(lam / 3, 1e-7)
+                poses, points, K, cost, lam = new_poses, new_points, new_K, new_cost, max(lam / 3, 1e-7)
                 improved = True
                 break
             lam *= 5
@@ -209,4 +282,4 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np
             break
     err = np.linalg.norm(_residuals(poses, points, cam, pt, uv, K), axis=1)
     final_rmse = float(np.sqrt(np.mean(err ** 2))) if O else 0.0
-    return BundleResult(poses, points, err, init_rmse, final_rmse, it)
+    return BundleResult(poses, points, err, init_rmse, final_rmse, it, K)

@@ -111,6 +111,16 @@ class BundleConfig:
     scale_check_keyframes: Int = Field(5, ge=1)
     scale_check_min_points: Int = Field(20, ge=1)  # fewer shared points: no estimate for that keyframe
     final_global: Bool = False  # one adjustment over all keyframes at the end (KITTI seq 2: scale drifts, off)
+    # monocular: the local adjustment also refines one focal length shared by every keyframe (fx, fy together),
+    # with a Gaussian prior of ``focal_sigma`` (relative) about the estimate before the adjustment. The scale
+    # grows in a turn when the focal length the VO assumes is off: the rotation's flow then leaks into the
+    # structure (bench/diagnostics/vo_scale_turns.py: the run's own tracks, adjusted from the ground truth, drift
+    # +16 % through 07_160's first turn, a focal 2-3 % smaller removes it; ground-truth projections + noise do
+    # not drift). Rotation makes the focal length observable, straight forward motion does not (there the
+    # prior holds it). Stereo keeps its calibration (its depths come from it).
+    refine_focal: Bool = True
+    focal_sigma: Pos = 0.01
+    focal_max_change: Fraction = 0.1  # the refined focal length stays within this of the calibration's
 
 
 @typed_config

@@ -139,6 +139,9 @@ class MonoVO(FrameTracker):
     def _new_points(self, gray, kf, extra) -> None:
         self._triangulate_tracks(gray, kf)
 
+    def _focal_sigma(self) -> float | None:
+        return self.cfg.bundle.focal_sigma if self.cfg.bundle.refine_focal else None
+
 
 def run_mono(frames: Iterable[tuple[float, np.ndarray]], K: np.ndarray, config: VOConfig | None = None,
              image_size: tuple[int, int] | None = None, progress=None) -> VOResult:

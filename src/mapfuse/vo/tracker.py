@@ -50,6 +50,7 @@ class VOResult:
     posed: np.ndarray  # frame indices in the trajectory
     trajectory_vo: Trajectory | None = None  # with corner recovery: the uncorrected VO trajectory
     scale_consistency: dict | None = None  # per keyframe: map depths against the poses' baseline (see FrameTracker)
+    focal: dict | None = None  # mono with bundle.refine_focal: the calibrated and the refined focal length
 
     def metrics(self) -> dict:
         fr = self.frames
@@ -72,12 +73,15 @@ class VOResult:
             "fps": float(len(times) / max(times.sum(), 1e-9)),
             "events": self.events,
             **({"scale_consistency": self.scale_consistency} if self.scale_consistency is not None else {}),
+            **({"focal": self.focal} if self.focal is not None else {}),
         }
 
 
 class FrameTracker:
     def __init__(self, K: np.ndarray, config: VOConfig | None = None, image_size: tuple[int, int] | None = None):
         self.K = np.asarray(K, float)
+        self.K_calibrated = self.K.copy()  # self.K may be refined (mono: bundle.refine_focal)
+        self.focal_history: list[tuple[int, float]] = []  # (frame, fx) after each adjustment that refined it
         self.cfg = config or VOConfig()
         self.image_size = image_size
         self.lms = Landmarks()
@@ -311,7 +315,15 @@ class FrameTracker:
         poses = np.array([self.kfs[i].T_cw for i in kf_ids])
         fixed = np.zeros(len(kf_ids), bool)
         fixed[:min(self._fixed_count() if fixed_count is None else fixed_count, len(kf_ids))] = True
-        res = bundle_adjust(poses, self.lms.xyz[lm_ids], cam, pt, self.obs.uv[use], self.K, fixed, bc)
+        sigma = self._focal_sigma()
+        res = bundle_adjust(poses, self.lms.xyz[lm_ids], cam, pt, self.obs.uv[use], self.K, fixed, bc,
+                            focal_sigma=sigma)
+        if sigma is not None:
+            f0 = self.K_calibrated[0, 0]
+            f = float(np.clip(res.K[0, 0], f0 * (1 - bc.focal_max_change), f0 * (1 + bc.focal_max_change)))
+            self.K = self.K_calibrated.copy()
+            self.K[0, 0], self.K[1, 1] = f, f * self.K_calibrated[1, 1] / f0
+            self.focal_history.append((self.kfs[k].frame, f))
         for i, c in enumerate(kf_ids):
             self.kfs[c].T_cw = res.poses[i]
         self.lms.xyz[lm_ids] = res.points
@@ -322,6 +334,10 @@ class FrameTracker:
 
     def _fixed_count(self) -> int:
         return self.cfg.bundle.fixed
+
+    def _focal_sigma(self) -> float | None:
+        """Prior sigma of the focal-length refinement in the adjustments; None: the calibration is kept."""
+        return None
 
     def _unlink_outliers(self, k: int) -> None:
         """Live tracks whose landmark now reprojects badly in the current keyframe lose the link."""
@@ -358,7 +374,15 @@ class FrameTracker:
         col = np.repeat(self.lms.color[seen][:, None], 3, axis=1)
         cloud = PointCloud(self.lms.xyz[seen], colors=col, labels=self.lms.n_obs[seen])  # labels: observation count
         return VOResult(traj, kf_traj, cloud, self.frames, self.events, np.array([f.index for f in posed], int),
-                        scale_consistency=self._scale_consistency())
+                        scale_consistency=self._scale_consistency(), focal=self._focal_summary())
+
+    def _focal_summary(self) -> dict | None:
+        if not self.focal_history:
+            return None
+        f = np.array([v for _, v in self.focal_history])
+        f0 = float(self.K_calibrated[0, 0])
+        return {"calibrated_px": f0, "final_px": float(f[-1]), "min_px": float(f.min()), "max_px": float(f.max()),
+                "final_change": float(f[-1] / f0 - 1), "adjustments": int(len(f))}
 
     def _scale_consistency(self) -> dict:
         """Per keyframe k, how well the map's scale agrees with the poses': the points that keyframe k and
