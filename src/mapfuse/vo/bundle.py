@@ -156,37 +156,64 @@ def _point_steps(Vinv, gp, W, dcam, cam, pt, free_idx):
     return out
 
 
+@numba.njit(cache=True)
 def _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, huber):
     """The normal-equation blocks of one shared focal scale d (fx, fy <- fx, fy (1 + d), principal point kept):
     U_cf (per free camera, 6), U_ff, g_f, and W_fp (per point, 3: the focal-point coupling summed over the
     point's observations), Huber-weighted as in _linearize."""
-    R, t = poses[cam, :3, :3], poses[cam, :3, 3]
-    X = points[pt]
-    Pc = np.einsum("oij,oj->oi", R, X) + t
-    x, y = Pc[:, 0], Pc[:, 1]
-    z = np.where(np.abs(Pc[:, 2]) > 1e-9, Pc[:, 2], 1e-9)
-    fx, fy = K[0, 0], K[1, 1]
-    r = np.column_stack([fx * x / z + K[0, 2] - uv[:, 0], fy * y / z + K[1, 2] - uv[:, 1]])
-    n = np.linalg.norm(r, axis=1)
-    w = np.where(n <= huber, 1.0, huber / np.maximum(n, 1e-12))
-    Jf = np.column_stack([fx * x / z, fy * y / z])  # d(u, v) / d(focal scale)
-    a00, a02, a11, a12 = fx / z, -fx * x / (z * z), fy / z, -fy * y / (z * z)
-    Jp = np.stack([a00[:, None] * R[:, 0] + a02[:, None] * R[:, 2], a11[:, None] * R[:, 1] + a12[:, None] * R[:, 2]],
-                  axis=1)  # (O, 2, 3)
-    Jc = np.zeros((len(cam), 2, 6))
-    Jc[:, 0, 0], Jc[:, 0, 1], Jc[:, 0, 2] = a02 * y, a00 * z - a02 * x, -a00 * y
-    Jc[:, 1, 0], Jc[:, 1, 1], Jc[:, 1, 2] = -a11 * z + a12 * y, -a12 * x, a11 * x
-    Jc[:, 0, 3], Jc[:, 0, 5] = a00, a02
-    Jc[:, 1, 4], Jc[:, 1, 5] = a11, a12
-    U_ff = float(np.sum(w * np.sum(Jf * Jf, axis=1)))
-    g_f = float(np.sum(w * np.sum(Jf * r, axis=1)))
-    W_fp = np.zeros((len(points), 3))
-    np.add.at(W_fp, pt, w[:, None] * np.einsum("oi,oij->oj", Jf, Jp))
+    O, P = len(cam), len(points)
     U_cf = np.zeros((nf, 6))
-    c = free_idx[cam]
-    on = c >= 0
-    np.add.at(U_cf, c[on], (w[:, None] * np.einsum("oij,oi->oj", Jc, Jf))[on])
+    W_fp = np.zeros((P, 3))
+    U_ff, g_f = 0.0, 0.0
+    fx, fy = K[0, 0], K[1, 1]
+    Jc = np.zeros((2, 6))
+    for o in range(O):
+        T = poses[cam[o]]
+        x, y, z = _to_camera(T, points[pt[o]])
+        r0 = fx * x / z + K[0, 2] - uv[o, 0]
+        r1 = fy * y / z + K[1, 2] - uv[o, 1]
+        n = np.sqrt(r0 * r0 + r1 * r1)
+        w = 1.0 if n <= huber else huber / n
+        jf0, jf1 = fx * x / z, fy * y / z  # d(u, v) / d(focal scale)
+        a00, a02 = fx / z, -fx * x / (z * z)
+        a11, a12 = fy / z, -fy * y / (z * z)
+        U_ff += w * (jf0 * jf0 + jf1 * jf1)
+        g_f += w * (jf0 * r0 + jf1 * r1)
+        p = pt[o]
+        for j in range(3):
+            W_fp[p, j] += w * (jf0 * (a00 * T[0, j] + a02 * T[2, j]) + jf1 * (a11 * T[1, j] + a12 * T[2, j]))
+        c = free_idx[cam[o]]
+        if c >= 0:
+            Jc[0, 0], Jc[0, 1], Jc[0, 2] = a02 * y, a00 * z - a02 * x, -a00 * y
+            Jc[1, 0], Jc[1, 1], Jc[1, 2] = -a11 * z + a12 * y, -a12 * x, a11 * x
+            Jc[0, 3], Jc[0, 4], Jc[0, 5] = a00, 0.0, a02
+            Jc[1, 3], Jc[1, 4], Jc[1, 5] = 0.0, a11, a12
+            for i in range(6):
+                U_cf[c, i] += w * (Jc[0, i] * jf0 + Jc[1, i] * jf1)
     return U_cf, U_ff, g_f, W_fp
+
+
+@numba.njit(cache=True)
+def _focal_schur(U_cf, U_ff, g_f, W_fp, Vinv, gp, W, cam, pt, free_idx):
+    """The focal row of the reduced system: s_cf = U_cf - sum W V^-1 W_fp^T (per free camera),
+    s_ff = U_ff - sum W_fp V^-1 W_fp^T, b_f = -g_f + sum W_fp V^-1 gp."""
+    P = len(W_fp)
+    Vw = np.zeros((P, 3))
+    s_ff, b_f = U_ff, -g_f
+    for p in range(P):
+        for i in range(3):
+            Vw[p, i] = Vinv[p, i, 0] * W_fp[p, 0] + Vinv[p, i, 1] * W_fp[p, 1] + Vinv[p, i, 2] * W_fp[p, 2]
+            s_ff -= W_fp[p, i] * Vw[p, i]
+            b_f += Vw[p, i] * gp[p, i]
+    s_cf = U_cf.copy()
+    for o in range(len(cam)):
+        c = free_idx[cam[o]]
+        if c < 0:
+            continue
+        p = pt[o]
+        for i in range(6):
+            s_cf[c, i] -= W[o, i, 0] * Vw[p, 0] + W[o, i, 1] * Vw[p, 1] + W[o, i, 2] * Vw[p, 2]
+    return s_cf, s_ff, b_f
 
 
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
@@ -239,13 +266,7 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np
             df = 0.0
             if focal_sigma is not None:
                 # the reduced system with one more unknown: [S, s_cf; s_cf^T, s_ff] [dc; df] = [b; b_f]
-                Vw = np.einsum("pij,pj->pi", Vinv, W_fp)  # V^-1 W_fp^T per point
-                s_ff = U_ff * (1.0 + lam) - float(np.sum(W_fp * Vw))
-                b_f = -g_f + float(np.sum(Vw * gp))
-                s_cf = U_cf.copy()
-                c_o = free_idx[cam]
-                on = c_o >= 0
-                np.add.at(s_cf, c_o[on], -np.einsum("oij,oj->oi", W[on], Vw[pt[on]]))
+                s_cf, s_ff, b_f = _focal_schur(U_cf, U_ff * (1.0 + lam), g_f, W_fp, Vinv, gp, W, cam, pt, free_idx)
             if nf:
                 S, b = _schur(Ud, gc, Vinv, gp, W, cam, free_idx, order, starts)
                 if focal_sigma is not None:
