@@ -45,9 +45,9 @@ def test_mono_kitti_ate_under_one_percent_of_distance(mono_runs, seq):
 
 @pytest.mark.parametrize("seq", [1, 2])
 def test_mono_kitti_meets_the_scale_goal_on_the_51_frame_sequences(mono_runs, seq):
-    """Issue 29's goal, ATE <= 0.3 % of the path: measured 0.12 % straight and 0.08 % through the 98 deg turn
+    """Issue 29's goal, ATE <= 0.3 % of the path: measured 0.03 % straight and 0.09 % through the 98 deg turn
     (0.39 % there before new points were kept off the image's side borders, triangulation.max_bearing_deg;
-    0.18 % before the focal length was refined in the local adjustment, bundle.refine_focal)."""
+    0.18 % before a radial correction was refined in the local adjustment, bundle.refine_radial)."""
     d, root = mono_runs[seq]
     gt = read_trajectory(d / "poses.txt", "kitti")
     m = json.loads((root / "eval/metrics.json").read_text())
@@ -127,25 +127,25 @@ def test_mono_metrics_carry_a_per_keyframe_scale_consistency(mono_runs):
         assert sc["median_abs_log_ratio"] < 0.02 and sc["max_abs_log_ratio"] < 0.15
 
 
-def test_mono_metrics_carry_the_refined_focal_length(mono_runs):
-    """metrics.json names the calibrated and the refined focal length (bundle.refine_focal): refined at every
-    adjustment and kept within bundle.focal_max_change (10 %) of the calibration (measured: -1.2 % straight,
-    -1.1 % through the 98 deg turn)."""
-    for seq, f0 in ((1, 707.0912), (2, 718.856)):
+def test_mono_metrics_carry_the_refined_radial_correction(mono_runs):
+    """metrics.json names the radial correction the local adjustments refined (bundle.refine_radial): refined
+    at every adjustment, within bundle.radial_max, and small on KITTI's rectified images (measured final k
+    -0.011 straight, -0.008 through the 98 deg turn)."""
+    for seq in (1, 2):
         _, root = mono_runs[seq]
         m = json.loads((root / "vo/metrics.json").read_text())
-        f = m["focal"]
-        assert f["calibrated_px"] == pytest.approx(f0)
-        assert f["adjustments"] >= 0.8 * m["keyframes"]
-        assert 0.9 * f0 <= f["min_px"] <= f["final_px"] <= f["max_px"] <= 1.1 * f0
-        assert f["final_change"] == pytest.approx(f["final_px"] / f0 - 1)
+        r = m["intrinsics"]
+        assert r["model"].startswith("radial")
+        assert r["adjustments"] >= 0.8 * m["keyframes"]
+        assert -0.1 <= r["min_k"] <= r["final_k"] <= r["max_k"] <= 0.1
+        assert abs(r["final_k"]) < 0.03
 
 
 @pytest.mark.slow
 def test_mono_kitti_07_scale_holds_through_both_turns(data_dir, tmp_path):
     """Issue 29's goal on the 160-frame KITTI 07 excerpt (turns of 96 and 82 deg): ATE <= 0.3 % of the path and
-    the final heading within 1 deg (measured 0.22 %, 0.55 % before bundle.refine_focal: the scale grew by
-    about 15 % in each turn, bench/diagnostics/vo_scale_turns.py)."""
+    the final heading within 1 deg (measured 0.13 % and 0.33 deg; 0.55 % before bundle.refine_radial: the scale
+    grew by about 15 % in each turn, bench/diagnostics/vo_scale_turns.py)."""
     d = data_dir / "kitti_mono_07_160"
     assert main(["vo", str(d / "image_0"), "--calib", str(d / "calib.txt"), "-o", str(tmp_path / "vo")]) == 0
     assert main(["eval", str(d / "poses.txt"), str(tmp_path / "vo/trajectory.kitti"), "--align", "sim3",

@@ -64,7 +64,9 @@ def profile(name: str, cfg, span: int, focal_scale: float = 1.0):
     m = res.metrics()["per_frame"]
     return dict(rot=rot, ratio=ratio, kf=np.array(m["keyframe"]), matches=np.array(m["map_matches"]),
                 ate=100 * r.rmse_m / gt.path_length(), fps=res.metrics()["fps"],
-                focal=res.focal), None
+                heading=tf.rotation_error_deg(est.poses[0, :3, :3].T @ est.poses[-1, :3, :3],
+                                              gt.poses[0, :3, :3].T @ gt.poses[-1, :3, :3]),
+                focal=res.intrinsics), None
 
 
 def segments(mask):
@@ -100,11 +102,12 @@ def main() -> int:
         turn = p["rot"] > TURN_DEG_PER_FRAME
         segs = " ".join(f"[{a}-{b - 1}: {np.nanmin(p['ratio'][a:b]):.3f}-{np.nanmax(p['ratio'][a:b]):.3f} "
                         f"med {np.nanmedian(p['ratio'][a:b]):.3f}]" for a, b in segments(turn))
-        print(f"{name}: ATE {p['ate']:.3f} % of path, ratio min-max {np.nanmin(p['ratio']):.3f}-"
+        print(f"{name}: ATE {p['ate']:.3f} % of path, final heading error {p['heading']:.2f} deg, "
+              f"ratio min-max {np.nanmin(p['ratio']):.3f}-"
               f"{np.nanmax(p['ratio']):.3f}, straight median {np.nanmedian(p['ratio'][~turn]):.3f}, turns {segs}, "
               f"keyframes {int(p['kf'].sum())}, fps {p['fps']:.1f}", flush=True)
         if p["focal"]:
-            print(f"  focal: {p['focal']}")
+            print(f"  refined intrinsics: {p['focal']}")
     return 0
 
 

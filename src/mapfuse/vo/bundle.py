@@ -22,6 +22,7 @@ class BundleResult:
     final_rmse_px: float
     iterations: int
     K: np.ndarray | None = None  # the intrinsics after the adjustment (refined focal length when asked for)
+    radial_k: float = 0.0  # the radial correction's coefficient after the adjustment (bundle_adjust's radial_sigma)
 
 
 @numba.njit(cache=True, inline="always")
@@ -157,10 +158,12 @@ def _point_steps(Vinv, gp, W, dcam, cam, pt, free_idx):
 
 
 @numba.njit(cache=True)
-def _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, huber):
-    """The normal-equation blocks of one shared focal scale d (fx, fy <- fx, fy (1 + d), principal point kept):
-    U_cf (per free camera, 6), U_ff, g_f, and W_fp (per point, 3: the focal-point coupling summed over the
-    point's observations), Huber-weighted as in _linearize."""
+def _intrinsic_blocks(poses, points, cam, pt, uv, K, Ji, free_idx, nf, huber):
+    """The normal-equation blocks of one intrinsic parameter shared by every camera: U_cf (per free camera, 6),
+    U_ff, g_f, and W_fp (per point, 3: the parameter-point coupling summed over the point's observations),
+    Huber-weighted as in _linearize. ``Ji`` (O, 2): the residuals' derivatives by the parameter; empty: the
+    parameter is a focal scale d (fx, fy <- fx, fy (1 + d), principal point kept)."""
+    given = len(Ji) == len(cam)
     O, P = len(cam), len(points)
     U_cf = np.zeros((nf, 6))
     W_fp = np.zeros((P, 3))
@@ -174,7 +177,10 @@ def _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, huber):
         r1 = fy * y / z + K[1, 2] - uv[o, 1]
         n = np.sqrt(r0 * r0 + r1 * r1)
         w = 1.0 if n <= huber else huber / n
-        jf0, jf1 = fx * x / z, fy * y / z  # d(u, v) / d(focal scale)
+        if given:
+            jf0, jf1 = Ji[o, 0], Ji[o, 1]
+        else:
+            jf0, jf1 = fx * x / z, fy * y / z  # d(u, v) / d(focal scale)
         a00, a02 = fx / z, -fx * x / (z * z)
         a11, a12 = fy / z, -fy * y / (z * z)
         U_ff += w * (jf0 * jf0 + jf1 * jf1)
@@ -194,7 +200,7 @@ def _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, huber):
 
 
 @numba.njit(cache=True)
-def _focal_schur(U_cf, U_ff, g_f, W_fp, Vinv, gp, W, cam, pt, free_idx):
+def _intrinsic_schur(U_cf, U_ff, g_f, W_fp, Vinv, gp, W, cam, pt, free_idx):
     """The focal row of the reduced system: s_cf = U_cf - sum W V^-1 W_fp^T (per free camera),
     s_ff = U_ff - sum W_fp V^-1 W_fp^T, b_f = -g_f + sum W_fp V^-1 gp."""
     P = len(W_fp)
@@ -216,16 +222,30 @@ def _focal_schur(U_cf, U_ff, g_f, W_fp, Vinv, gp, W, cam, pt, free_idx):
     return s_cf, s_ff, b_f
 
 
+def correct_radial(uv: np.ndarray, K: np.ndarray, k: float) -> np.ndarray:
+    """Pixels with a radial correction: x <- x (1 + k r^2) in normalised coordinates about the principal point
+    (the model of ``radial_sigma``); k = 0 returns the pixels."""
+    if k == 0.0:
+        return uv
+    x = (uv - K[:2, 2]) / np.diag(K)[:2]
+    return x * (1.0 + k * np.sum(x * x, axis=1))[:, None] * np.diag(K)[:2] + K[:2, 2]
+
+
 def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
                   K: np.ndarray, fixed: np.ndarray, cfg: BundleConfig | None = None,
-                  focal_sigma: float | None = None, focal_prior: float | None = None) -> BundleResult:
+                  focal_sigma: float | None = None, radial_sigma: float | None = None,
+                  radial_k: float = 0.0, radial_prior: float | None = None) -> BundleResult:
     """Adjust the free poses and all points so the observations (cam[o], pt[o]) -> uv[o] reproject best.
 
-    ``focal_sigma``: also adjust one focal scale shared by every camera (fx and fy together, the principal
-    point kept), with a Gaussian prior of this relative standard deviation about K's focal length (its cost
-    in squared pixels as if the prior were one more observation of that many pixels' error); None: K fixed.
-    Rotation makes the focal length observable (the turns of a drive); in straight forward motion it is not,
-    and the prior holds it."""
+    One intrinsic parameter shared by every camera may be adjusted too, with a Gaussian prior about its value
+    on entry (its cost in squared pixels, as one more residual): ``focal_sigma``, a focal scale (fx and fy
+    together, the principal point kept; relative sigma), or ``radial_sigma``, the coefficient k of a radial
+    correction of the observed pixels (correct_radial, starting at ``radial_k``; absolute sigma; the prior's
+    centre ``radial_prior``, default ``radial_k``). None: fixed.
+    Rotation makes either observable (the turns of a drive); straight forward motion hardly, and the prior
+    holds it there."""
+    if focal_sigma is not None and radial_sigma is not None:
+        raise ValueError("one intrinsic parameter at a time: focal_sigma or radial_sigma")
     cfg = cfg or BundleConfig()
     poses = np.ascontiguousarray(poses, float)
     points = np.ascontiguousarray(points, float)
@@ -238,69 +258,92 @@ def bundle_adjust(poses: np.ndarray, points: np.ndarray, cam: np.ndarray, pt: np
     nf = int(free.sum())
     order = np.argsort(pt, kind="stable")
     starts = np.searchsorted(pt[order], np.arange(P + 1))
-    f0 = float(K[0, 0] if focal_prior is None else focal_prior)
-    f_info = 0.0 if focal_sigma is None else 1.0 / (focal_sigma * f0) ** 2  # per px of focal length
+    mode = "focal" if focal_sigma is not None else "radial" if radial_sigma is not None else None
+    f0, k = float(K[0, 0]), float(radial_k)
+    k0 = k if radial_prior is None else float(radial_prior)
+    if mode == "focal":
+        info = 1.0 / (focal_sigma * f0) ** 2  # per px of focal length
+        Ji = np.zeros((0, 2))
+    elif mode == "radial":
+        info = 1.0 / radial_sigma ** 2
+        x = (uv - K[:2, 2]) / np.diag(K)[:2]
+        Ji = -(x * np.sum(x * x, axis=1)[:, None] * np.diag(K)[:2])  # d(residual) / dk: the observation moves
 
-    def prior_cost(Kc):
-        return 0.0 if focal_sigma is None else 0.5 * f_info * (Kc[0, 0] - f0) ** 2
+    def prior_cost(Kc, kc):
+        if mode == "focal":
+            return 0.5 * info * (Kc[0, 0] - f0) ** 2
+        return 0.5 * info * (kc - k0) ** 2 if mode == "radial" else 0.0
 
-    res = _residuals(poses, points, cam, pt, uv, K)
+    uv_c = correct_radial(uv, K, k)
+    res = _residuals(poses, points, cam, pt, uv_c, K)
     init_rmse = float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))) if O else 0.0
-    cost = _huber_cost(res, cfg.huber_px) + prior_cost(K)
+    cost = _huber_cost(res, cfg.huber_px) + prior_cost(K, k)
     lam = 1e-3
     it = 0
     eye3 = np.eye(3)
     for it in range(1, cfg.iterations + 1):
-        U, gc, V, gp, W = _linearize(poses, points, cam, pt, uv, K, free_idx, nf, cfg.huber_px)
-        if focal_sigma is not None:
-            U_cf, U_ff, g_f, W_fp = _focal_blocks(poses, points, cam, pt, uv, K, free_idx, nf, cfg.huber_px)
-            fK = K[0, 0]  # the prior in the focal-scale unknown d: f = fK (1 + d)
-            U_ff += f_info * fK * fK
-            g_f += f_info * fK * (fK - f0)
+        U, gc, V, gp, W = _linearize(poses, points, cam, pt, uv_c, K, free_idx, nf, cfg.huber_px)
+        if mode is not None:
+            U_cf, U_ff, g_f, W_fp = _intrinsic_blocks(poses, points, cam, pt, uv_c, K, Ji, free_idx, nf,
+                                                      cfg.huber_px)
+            if mode == "focal":  # the prior in the focal-scale unknown d: f = fK (1 + d)
+                fK = K[0, 0]
+                U_ff += info * fK * fK
+                g_f += info * fK * (fK - f0)
+            else:
+                U_ff += info
+                g_f += info * (k - k0)
         improved = False
         while lam <= 1e6:
             dV = np.maximum(np.einsum("pii->pi", V), 1e-9)
             Vinv = np.linalg.inv(V + lam * dV[:, :, None] * eye3 + 1e-12 * eye3)
             dU = np.maximum(np.einsum("cii->ci", U), 1e-9)
             Ud = U + lam * dU[:, :, None] * np.eye(6)
-            df = 0.0
-            if focal_sigma is not None:
-                # the reduced system with one more unknown: [S, s_cf; s_cf^T, s_ff] [dc; df] = [b; b_f]
-                s_cf, s_ff, b_f = _focal_schur(U_cf, U_ff * (1.0 + lam), g_f, W_fp, Vinv, gp, W, cam, pt, free_idx)
+            dq = 0.0
+            if mode is not None:
+                # the reduced system with one more unknown: [S, s_cf; s_cf^T, s_ff] [dc; dq] = [b; b_f]
+                s_cf, s_ff, b_f = _intrinsic_schur(U_cf, U_ff * (1.0 + lam), g_f, W_fp, Vinv, gp, W, cam, pt,
+                                                   free_idx)
             if nf:
                 S, b = _schur(Ud, gc, Vinv, gp, W, cam, free_idx, order, starts)
-                if focal_sigma is not None:
+                if mode is not None:
                     S = np.block([[S, s_cf.reshape(-1, 1)], [s_cf.reshape(1, -1), np.array([[s_ff]])]])
                     b = np.append(b, b_f)
                 try:
                     sol = np.linalg.solve(S, b)
                 except np.linalg.LinAlgError:
                     sol = np.linalg.lstsq(S, b, rcond=None)[0]
-                if focal_sigma is not None:
-                    sol, df = sol[:-1], float(sol[-1])
+                if mode is not None:
+                    sol, dq = sol[:-1], float(sol[-1])
                 dcam = sol.reshape(nf, 6)
             else:
                 dcam = np.zeros((0, 6))
-                if focal_sigma is not None:
-                    df = b_f / max(s_ff, 1e-12)
-            dpt = _point_steps(Vinv, gp + W_fp * df if focal_sigma is not None else gp, W, dcam, cam, pt, free_idx)
+                if mode is not None:
+                    dq = b_f / max(s_ff, 1e-12)
+            dpt = _point_steps(Vinv, gp + W_fp * dq if mode is not None else gp, W, dcam, cam, pt, free_idx)
             new_poses = poses.copy()
             for c in np.flatnonzero(free):  # a handful of keyframes
                 xi = dcam[free_idx[c]]
                 new_poses[c] = tf.make_transform(tf.so3_exp(xi[:3]), xi[3:]) @ poses[c]
             new_points = points + dpt
-            new_K = K.copy()
-            new_K[0, 0], new_K[1, 1] = K[0, 0] * (1.0 + df), K[1, 1] * (1.0 + df)
-            new_cost = _huber_cost(_residuals(new_poses, new_points, cam, pt, uv, new_K), cfg.huber_px) + \
-                prior_cost(new_K)
+            new_K, new_k, new_uv = K, k, uv_c
+            if mode == "focal":
+                new_K = K.copy()
+                new_K[0, 0], new_K[1, 1] = K[0, 0] * (1.0 + dq), K[1, 1] * (1.0 + dq)
+            elif mode == "radial":
+                new_k = k + dq
+                new_uv = correct_radial(uv, K, new_k)
+            new_cost = _huber_cost(_residuals(new_poses, new_points, cam, pt, new_uv, new_K), cfg.huber_px) + \
+                prior_cost(new_K, new_k)
             if new_cost < cost:
                 converged = cost - new_cost < 1e-6 * cost
-                poses, points, K, cost, lam = new_poses, new_points, new_K, new_cost, max(lam / 3, 1e-7)
+                poses, points, K, k, uv_c = new_poses, new_points, new_K, new_k, new_uv
+                cost, lam = new_cost, max(lam / 3, 1e-7)
                 improved = True
                 break
             lam *= 5
         if not improved or converged:
             break
-    err = np.linalg.norm(_residuals(poses, points, cam, pt, uv, K), axis=1)
+    err = np.linalg.norm(_residuals(poses, points, cam, pt, uv_c, K), axis=1)
     final_rmse = float(np.sqrt(np.mean(err ** 2))) if O else 0.0
-    return BundleResult(poses, points, err, init_rmse, final_rmse, it, K)
+    return BundleResult(poses, points, err, init_rmse, final_rmse, it, K, k)

@@ -111,16 +111,29 @@ class BundleConfig:
     scale_check_keyframes: Int = Field(5, ge=1)
     scale_check_min_points: Int = Field(20, ge=1)  # fewer shared points: no estimate for that keyframe
     final_global: Bool = False  # one adjustment over all keyframes at the end (KITTI seq 2: scale drifts, off)
-    # monocular: the local adjustment also refines one focal length shared by every keyframe (fx, fy together),
-    # with a Gaussian prior of ``focal_sigma`` (relative) about the estimate before the adjustment. The scale
-    # grows in a turn when the focal length the VO assumes is off: the rotation's flow then leaks into the
-    # structure (bench/diagnostics/vo_scale_turns.py: the run's own tracks, adjusted from the ground truth, drift
-    # +16 % through 07_160's first turn, a focal 2-3 % smaller removes it; ground-truth projections + noise do
-    # not drift). Rotation makes the focal length observable, straight forward motion does not (there the
-    # prior holds it). Stereo keeps its calibration (its depths come from it).
-    refine_focal: Bool = True
+    # Monocular: the local adjustment also refines one intrinsic parameter shared by every keyframe. The scale
+    # grows in a turn when the pixels do not follow the pinhole model the VO assumes: the rotation's flow then
+    # leaks into the structure (bench/diagnostics/vo_scale_turns.py: the run's own tracks, adjusted from the
+    # ground truth, drift +16 % through 07_160's first turn with KLT and with ORB tracks; ground-truth
+    # projections + 0.3-0.6 px noise do not drift). Rotation makes the parameter observable, straight forward
+    # motion hardly (the prior holds it there). Stereo keeps its calibration (its depths come from it).
+    # - a focal scale (fx, fy together; prior sigma relative, about the last estimate): fixes the scale but not
+    #   the rotation (07_160: ATE 0.552 -> 0.170 % of path, but fx -3.7 % turns the second turn 91.0 deg
+    #   against 88.0 true, final heading error 0.50 -> 2.35 deg): off
+    refine_focal: Bool = False
     focal_sigma: Pos = 0.01
     focal_max_change: Fraction = 0.1  # the refined focal length stays within this of the calibration's
+    # - a radial correction x <- x (1 + k r^2) of the normalised pixels (bundle.correct_radial), prior sigma
+    #   ``radial_sigma`` about 0 (no correction) in every adjustment. All three KITTI sequences settle at
+    #   k = -0.008 to -0.011. bench/diagnostics/vo_scale_turns.py, ATE % of path 07_160 / 06_0-50 / turn_51:
+    #   off 0.552 / 0.127 / 0.182; sigma 0.003: 0.447 / 0.094 / 0.161; 0.005: 0.337 / 0.082 / 0.141;
+    #   0.008: 0.211 / 0.049 / 0.090; 0.01: 0.128 / 0.033 / 0.086; 0.013: 0.161 / 0.070 / 0.124; 0.02: 0.438 /
+    #   0.194 / 0.206 (a weaker prior overshoots, k -0.02 to -0.05); about the last estimate instead (a random
+    #   walk, sigma 0.005): 0.692 / 0.363 / 0.194. The final heading error stays 0.2-0.4 / 0.96 / 0.98 deg.
+    refine_radial: Bool = True
+    radial_sigma: Pos = 0.01
+    radial_max: Pos = 0.1  # |k| of the refined radial correction stays below this
+    radial_prior_on_estimate: Bool = False  # the prior about the last estimate (a random walk), else about 0
 
 
 @typed_config

@@ -54,7 +54,7 @@ class MonoVO(FrameTracker):
                 self._start_reference(gray, rec)
             return False
         try:
-            tv = relative_pose(self.tracks.birth_uv, self.tracks.uv, self.K, self.cfg.two_view,
+            tv = relative_pose(self._pix(self.tracks.birth_uv), self._pix(self.tracks.uv), self.K, self.cfg.two_view,
                                self.cfg.triangulation)
             if tv.point_mask.sum() < MIN_INIT_POINTS:
                 raise RegistrationError(f"only {int(tv.point_mask.sum())} points triangulated")
@@ -124,13 +124,14 @@ class MonoVO(FrameTracker):
             if sel.sum() < self.cfg.tracking.min_pnp_inliers:
                 continue
             obj = self.lms.xyz[[lm_of[i] for i in ids[sel].tolist()]]
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, uv[sel].astype(np.float64), self.K, None,
+            img = self._pix(uv[sel].astype(np.float64))
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, self.K, None,
                                                      reprojectionError=self.cfg.tracking.pnp_reprojection_px,
                                                      flags=cv2.SOLVEPNP_EPNP)
             if not ok or inl is None or len(inl) < self.cfg.tracking.min_pnp_inliers:
                 continue
             inl = inl.ravel()
-            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], uv[sel][inl].astype(np.float64), self.K, None, rvec, tvec)
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
             T = tf.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
             rec.ref_kf, rec.T_rel = k0, T @ tf.invert(self.kfs[k0].T_cw)
             rec.map_matches = len(inl)
@@ -141,6 +142,9 @@ class MonoVO(FrameTracker):
 
     def _focal_sigma(self) -> float | None:
         return self.cfg.bundle.focal_sigma if self.cfg.bundle.refine_focal else None
+
+    def _radial_sigma(self) -> float | None:
+        return self.cfg.bundle.radial_sigma if self.cfg.bundle.refine_radial else None
 
 
 def run_mono(frames: Iterable[tuple[float, np.ndarray]], K: np.ndarray, config: VOConfig | None = None,

@@ -15,7 +15,7 @@ from mapfuse import transforms as tf
 from mapfuse.cloud import PointCloud
 from mapfuse.errors import InputError, RegistrationError
 from mapfuse.trajectory import Trajectory
-from mapfuse.vo.bundle import bundle_adjust
+from mapfuse.vo.bundle import bundle_adjust, correct_radial
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.features import detect_bucketed, homography_guess, to_gray, track_klt, track_orb
 from mapfuse.vo.keyframes import Keyframe, needs_keyframe, window_start
@@ -50,7 +50,7 @@ class VOResult:
     posed: np.ndarray  # frame indices in the trajectory
     trajectory_vo: Trajectory | None = None  # with corner recovery: the uncorrected VO trajectory
     scale_consistency: dict | None = None  # per keyframe: map depths against the poses' baseline (see FrameTracker)
-    focal: dict | None = None  # mono with bundle.refine_focal: the calibrated and the refined focal length
+    intrinsics: dict | None = None  # mono, bundle.refine_radial / refine_focal: the refined parameter's summary
 
     def metrics(self) -> dict:
         fr = self.frames
@@ -73,7 +73,7 @@ class VOResult:
             "fps": float(len(times) / max(times.sum(), 1e-9)),
             "events": self.events,
             **({"scale_consistency": self.scale_consistency} if self.scale_consistency is not None else {}),
-            **({"focal": self.focal} if self.focal is not None else {}),
+            **({"intrinsics": self.intrinsics} if self.intrinsics is not None else {}),
         }
 
 
@@ -82,6 +82,8 @@ class FrameTracker:
         self.K = np.asarray(K, float)
         self.K_calibrated = self.K.copy()  # self.K may be refined (mono: bundle.refine_focal)
         self.focal_history: list[tuple[int, float]] = []  # (frame, fx) after each adjustment that refined it
+        self.radial_k = 0.0  # radial correction of the pixels (mono: bundle.refine_radial; bundle.correct_radial)
+        self.radial_history: list[tuple[int, float]] = []
         self.cfg = config or VOConfig()
         self.image_size = image_size
         self.lms = Landmarks()
@@ -160,9 +162,16 @@ class FrameTracker:
             Pc = self.lms.xyz[self.tracks.lm[has]] @ T[:3, :3].T + T[:3, 3]
             front = Pc[:, 2] > 1e-6
             z = np.where(front, Pc[:, 2], 1.0)
-            uv = Pc[:, :2] / z[:, None] * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
+            x = Pc[:, :2] / z[:, None]
+            if self.radial_k:  # the image's pixels: the correction undone to first order
+                x = x * (1.0 - self.radial_k * np.sum(x * x, axis=1))[:, None]
+            uv = x * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
             guess[has[front]] = uv[front]
         return guess
+
+    def _pix(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels as the pinhole model sees them: the refined radial correction applied (none: unchanged)."""
+        return correct_radial(np.asarray(uv, float), self.K, self.radial_k)
 
     def _lose(self, rec: FrameRecord) -> None:
         if self.initialized:
@@ -178,7 +187,7 @@ class FrameTracker:
             self._lose(rec)
             return
         obj = self.lms.xyz[self.tracks.lm[has]]
-        img = self.tracks.uv[has].astype(np.float64)
+        img = self._pix(self.tracks.uv[has].astype(np.float64))
         guess = self.velocity @ self.last_T_cw
         rvec, _ = cv2.Rodrigues(guess[:3, :3])
         tvec = guess[:3, 3].reshape(3, 1).copy()
@@ -252,8 +261,8 @@ class FrameTracker:
         for birth in np.unique(self.tracks.birth_kf[cand]):  # one batch per birth keyframe (a handful)
             sel = cand[self.tracks.birth_kf[cand] == birth]
             T_a = self.kfs[birth].T_cw
-            X, ok = triangulate(self.K, T_a, T_b, self.tracks.birth_uv[sel].astype(float),
-                                self.tracks.uv[sel].astype(float), self.cfg.triangulation)
+            X, ok = triangulate(self.K, T_a, T_b, self._pix(self.tracks.birth_uv[sel]),
+                                self._pix(self.tracks.uv[sel]), self.cfg.triangulation)
             if ok.any():
                 ra, rb = X[ok] + T_a[:3, :3].T @ T_a[:3, 3], X[ok] - c_b
                 norms = np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1)
@@ -315,9 +324,13 @@ class FrameTracker:
         poses = np.array([self.kfs[i].T_cw for i in kf_ids])
         fixed = np.zeros(len(kf_ids), bool)
         fixed[:min(self._fixed_count() if fixed_count is None else fixed_count, len(kf_ids))] = True
-        sigma = self._focal_sigma()
+        sigma, r_sigma = self._focal_sigma(), self._radial_sigma()
         res = bundle_adjust(poses, self.lms.xyz[lm_ids], cam, pt, self.obs.uv[use], self.K, fixed, bc,
-                            focal_sigma=sigma)
+                            focal_sigma=sigma, radial_sigma=r_sigma, radial_k=self.radial_k,
+                            radial_prior=None if bc.radial_prior_on_estimate else 0.0)
+        if r_sigma is not None:
+            self.radial_k = float(np.clip(res.radial_k, -bc.radial_max, bc.radial_max))
+            self.radial_history.append((self.kfs[k].frame, self.radial_k))
         if sigma is not None:
             f0 = self.K_calibrated[0, 0]
             f = float(np.clip(res.K[0, 0], f0 * (1 - bc.focal_max_change), f0 * (1 + bc.focal_max_change)))
@@ -339,6 +352,10 @@ class FrameTracker:
         """Prior sigma of the focal-length refinement in the adjustments; None: the calibration is kept."""
         return None
 
+    def _radial_sigma(self) -> float | None:
+        """Prior sigma of the radial-correction refinement in the adjustments; None: none is refined."""
+        return None
+
     def _unlink_outliers(self, k: int) -> None:
         """Live tracks whose landmark now reprojects badly in the current keyframe lose the link."""
         has = np.flatnonzero(self.tracks.lm >= 0)
@@ -348,7 +365,7 @@ class FrameTracker:
         Pc = self.lms.xyz[self.tracks.lm[has]] @ T[:3, :3].T + T[:3, 3]
         z = np.where(Pc[:, 2] > 1e-9, Pc[:, 2], 1e-9)
         uv = Pc[:, :2] / z[:, None] * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
-        err = np.linalg.norm(uv - self.tracks.uv[has], axis=1)
+        err = np.linalg.norm(uv - self._pix(self.tracks.uv[has]), axis=1)
         bad = (err > self.cfg.bundle.max_error_px) | (Pc[:, 2] <= 0)
         self.tracks.lm[has[bad]] = -1
 
@@ -374,14 +391,21 @@ class FrameTracker:
         col = np.repeat(self.lms.color[seen][:, None], 3, axis=1)
         cloud = PointCloud(self.lms.xyz[seen], colors=col, labels=self.lms.n_obs[seen])  # labels: observation count
         return VOResult(traj, kf_traj, cloud, self.frames, self.events, np.array([f.index for f in posed], int),
-                        scale_consistency=self._scale_consistency(), focal=self._focal_summary())
+                        scale_consistency=self._scale_consistency(), intrinsics=self._intrinsics_summary())
 
-    def _focal_summary(self) -> dict | None:
+    def _intrinsics_summary(self) -> dict | None:
+        """metrics.json's 'intrinsics': the refined radial correction (or focal length) over the run."""
+        if self.radial_history:
+            k = np.array([v for _, v in self.radial_history])
+            return {"model": "radial correction x <- x (1 + k r^2) of the normalised pixels",
+                    "final_k": float(k[-1]), "min_k": float(k.min()), "max_k": float(k.max()),
+                    "adjustments": int(len(k))}
         if not self.focal_history:
             return None
         f = np.array([v for _, v in self.focal_history])
         f0 = float(self.K_calibrated[0, 0])
-        return {"calibrated_px": f0, "final_px": float(f[-1]), "min_px": float(f.min()), "max_px": float(f.max()),
+        return {"model": "focal length", "calibrated_px": f0, "final_px": float(f[-1]), "min_px": float(f.min()),
+                "max_px": float(f.max()),
                 "final_change": float(f[-1] / f0 - 1), "adjustments": int(len(f))}
 
     def _scale_consistency(self) -> dict:
@@ -412,8 +436,8 @@ class FrameTracker:
                 continue
             T_unit = T_kj.copy()
             T_unit[:3, 3] /= base
-            X, ok = triangulate(self.K, np.eye(4), T_unit, self.obs.uv[in_j][ij], self.obs.uv[in_k][ik],
-                                self.cfg.triangulation)
+            X, ok = triangulate(self.K, np.eye(4), T_unit, self._pix(self.obs.uv[in_j][ij]),
+                                self._pix(self.obs.uv[in_k][ik]), self.cfg.triangulation)
             z_map = (self.lms.xyz[common] @ T_j[:3, :3].T + T_j[:3, 3])[:, 2]
             ok &= z_map > 0
             if ok.sum() < bc.scale_check_min_points:
