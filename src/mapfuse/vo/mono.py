@@ -54,8 +54,8 @@ class MonoVO(FrameTracker):
                 self._start_reference(gray, rec)
             return False
         try:
-            tv = relative_pose(self._pix(self.tracks.birth_uv), self._pix(self.tracks.uv), self.K, self.cfg.two_view,
-                               self.cfg.triangulation)
+            tv = relative_pose(self._pix(self.tracks.birth_uv), self._pix(self.tracks.uv), self.K,
+                               self.cfg.two_view, self.cfg.triangulation)
             if tv.point_mask.sum() < MIN_INIT_POINTS:
                 raise RegistrationError(f"only {int(tv.point_mask.sum())} points triangulated")
         except RegistrationError as exc:

@@ -80,7 +80,7 @@ class VOResult:
 class FrameTracker:
     def __init__(self, K: np.ndarray, config: VOConfig | None = None, image_size: tuple[int, int] | None = None):
         self.K = np.asarray(K, float)
-        self.K_calibrated = self.K.copy()  # self.K may be refined (mono: bundle.refine_focal)
+        self.K_calibrated = self.K.copy()  # self.K may be refined (mono, bundle.refine_focal)
         self.focal_history: list[tuple[int, float]] = []  # (frame, fx) after each adjustment that refined it
         self.radial_k = 0.0  # radial correction of the pixels (mono: bundle.refine_radial; bundle.correct_radial)
         self.radial_history: list[tuple[int, float]] = []
@@ -405,8 +405,7 @@ class FrameTracker:
         f = np.array([v for _, v in self.focal_history])
         f0 = float(self.K_calibrated[0, 0])
         return {"model": "focal length", "calibrated_px": f0, "final_px": float(f[-1]), "min_px": float(f.min()),
-                "max_px": float(f.max()),
-                "final_change": float(f[-1] / f0 - 1), "adjustments": int(len(f))}
+                "max_px": float(f.max()), "final_change": float(f[-1] / f0 - 1), "adjustments": int(len(f))}
 
     def _scale_consistency(self) -> dict:
         """Per keyframe k, how well the map's scale agrees with the poses': the points that keyframe k and
