@@ -16,7 +16,11 @@ truth drifts the same way (07: +16 % through the first turn; with ORB tracks too
 observations (the same landmarks, ground-truth projections + 0.3-0.6 px noise) do not drift at all: the
 tracks carry a systematic, focal-length-like inconsistency. ``--focal-scale 0.98`` (the unchanged VO with fx,
 fy 2 % smaller): 07_160 0.552 -> 0.318 %, 06_0-50 0.127 -> 0.124 %, turn_51 0.182 -> 0.103 %; 0.97: 0.229 /
-0.113 / 0.214 %.
+0.113 / 0.214 %. But a smaller focal length also scales the rotations (refined in the adjustment, fx -3.7 %: the
+second turn 91.0 deg against 88.0 true); a radial correction x <- x (1 + k r^2) does not (the run's tracks
+adjusted from the ground truth with k = -0.02: cost lower than at k = 0, the turns 95.5 / 87.2 deg against
+96.0 / 87.6). With it refined in the local adjustment (bundle.refine_radial, the default): 07_160 0.128 %
+(turn step ratios 0.99-1.04 / 0.99-1.06), 06_0-50 0.033 %, turn_51 0.086 %, k -0.008 to -0.011 on all three.
 """
 from __future__ import annotations
 
