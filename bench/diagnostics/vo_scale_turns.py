@@ -29,10 +29,10 @@ import sys
 from pathlib import Path
 
 sys.path[:0] = [str(Path(__file__).resolve().parents[1] / d) for d in ("suites", ".")]
-import vo_kitti as vk  # noqa: E402  (pins the threads)
 import numpy as np  # noqa: E402
+import vo_kitti as vk  # noqa: E402  (pins the threads)
 
-from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.core import transforms as tf
 from mapfuse.eval import ate  # noqa: E402
 from mapfuse.io import read_trajectory  # noqa: E402
 from mapfuse.vo.images import iter_images, load_calibration  # noqa: E402
