@@ -179,6 +179,23 @@ class PlanarCornerConfig:
 
 
 @typed_config
+class RecoveryConfig:
+    """Stereo corner recovery (the corner-recovery paper; `mapfuse vo --corner-recovery`): the SGM clouds, their
+    Euclidean segmentation and the ICP between the flagged frames."""
+
+    min_depth_m: Pos = 1.0  # sets SGBM's disparity range: its left margin of that many columns is lost
+    max_depth_m: Pos = 10.0
+    stripe_m: tuple[float, float] | None = None  # keep camera heights (y, down) in this band: drops floor/ceiling
+    voxel_m: Pos = 0.15  # ICP voxel
+    # Euclidean clusters (the corner-recovery study's segmentation) on the voxelised cloud
+    cluster_tolerance_m: Pos = 0.3
+    min_cluster_points: Int = 20  # smaller clusters (SGBM speckles, streaks at depth edges) are dropped
+    max_correspondence_m: Pos = 0.3
+    yaw_starts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -40.0, 40.0, -60.0, 60.0)  # ICP starts around the prior
+    min_fitness: Fraction = 0.5  # an ICP below this is not trusted (the frame keeps the VO motion)
+
+
+@typed_config
 class VOConfig:
     features: FeatureConfig = field(default_factory=FeatureConfig)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
@@ -188,6 +205,7 @@ class VOConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     stereo: StereoVOConfig = field(default_factory=StereoVOConfig)
     corner: CornerConfig = field(default_factory=CornerConfig)
+    recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)

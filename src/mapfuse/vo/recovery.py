@@ -15,29 +15,14 @@ from mapfuse.core import transforms as tf
 from mapfuse.core.cloud import PointCloud
 from mapfuse.core.errors import InputError, RegistrationError
 from mapfuse.core.trajectory import Trajectory
-from mapfuse.core.typed_config import Int, Num, typed_config
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import stereo_to_cloud
-from mapfuse.vo.config import VOConfig
+from mapfuse.vo.config import RecoveryConfig, VOConfig
 from mapfuse.vo.corner import CornerDecision, chain, choose_motions
 from mapfuse.vo.pipeline import run_stereo_frames
 from mapfuse.vo.tracker import VOResult
 
 log = logging.getLogger(__name__)
-
-
-@typed_config
-class RecoveryConfig:
-    min_depth_m: Num = 1.0  # sets SGBM's disparity range: its left margin of that many columns is lost
-    max_depth_m: Num = 10.0
-    stripe_m: tuple[float, float] | None = None  # keep camera heights (y, down) in this band: drops floor/ceiling
-    voxel_m: Num = 0.15  # ICP voxel
-    # Euclidean clusters (the corner-recovery study's segmentation) on the voxelised cloud
-    cluster_tolerance_m: Num = 0.3
-    min_cluster_points: Int = 20  # smaller clusters (SGBM speckles, streaks at depth edges) are dropped
-    max_correspondence_m: Num = 0.3
-    yaw_starts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -40.0, 40.0, -60.0, 60.0)  # ICP starts around the prior
-    min_fitness: Num = 0.5  # an ICP below this is not trusted (the frame keeps the VO motion)
 
 
 @dataclass
@@ -109,7 +94,7 @@ def recover_corners(frames: Sequence[tuple[float, np.ndarray, np.ndarray]], cali
                     config: VOConfig | None = None, recovery: RecoveryConfig | None = None) -> RecoveryResult:
     """``frames`` must allow random access (a list, or a lazy sequence): the ICP revisits flagged frames."""
     cfg = config or VOConfig()
-    rc = recovery or RecoveryConfig()
+    rc = recovery or cfg.recovery
     n = len(frames)
     if n < 2:
         raise InputError("corner recovery needs at least two stereo frames")
