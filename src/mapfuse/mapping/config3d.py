@@ -138,7 +138,16 @@ class Loop3DConfig:
     verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
     verify_tolerance_factor: Pos = 1e-3  # x voxel: a loop edge is one registration, refined further than a step
     free_space_tolerance_factor: Pos = 1.5  # x voxel: a point this close to a surface seen is not in free space
-    robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    # a verified loop is measured again against the candidate's submap (keyframes within this many of it,
+    # placed by the odometry), finer (refine_voxel_factor x voxel, matched within refine_correspondence_factor
+    # x voxel): the verification's scan-to-scan fit at the odometry voxel is too coarse to be the loop's
+    # measurement. bench/suites/mapping3d_real.py (hkumb, 0.77 m voxel, 273 loops): error against the
+    # reference 6.9 -> 4.5 cm / 0.36 -> 0.19 deg median, ATE with loops 0.161 -> 0.076 m (odometry 0.078);
+    # hku2 4.3 -> 3.0 cm / 0.21 -> 0.14 deg. Scan-to-scan at 0.5 voxel: hkumb 3.2 cm but hku2 3.8 cm. 0: off
+    refine_submap_keyframes: Int = Field(3, ge=0)
+    refine_voxel_factor: Pos = 0.5  # the keyframe scans' own (map) voxel: the finest the mapper keeps
+    refine_correspondence_factor: Pos = 1.0
+    robust_kernel: Literal["dcs", "cauchy", "huber", "none"] = "cauchy"
     # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
     # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;
     # at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres off is still weighted ~1e-3

@@ -67,8 +67,8 @@ def _yaw_about(up_axis: int, yaw: float) -> np.ndarray:
 class LoopDetector3D:
     def __init__(self, cfg: Loop3DConfig, voxel: float, max_range: float, num_threads: int = 2):
         self.cfg, self.voxel, self.max_range, self.num_threads = cfg, voxel, max_range, num_threads
-        if cfg.robust_kernel not in ("none", "cauchy", "huber"):
-            raise InputError(f"loops3d.robust_kernel: unknown {cfg.robust_kernel!r}; use none, cauchy or huber")
+        if cfg.robust_kernel not in ("none", "cauchy", "huber", "dcs"):
+            raise InputError(f"loops3d.robust_kernel: unknown {cfg.robust_kernel!r}; use dcs, cauchy, huber or none")
         if cfg.up_axis not in (0, 1, 2):
             raise InputError(f"loops3d.up_axis must be 0, 1 or 2, got {cfg.up_axis!r}")
         self.sc_cfg = ScanContextConfig(rings=cfg.sc_rings, sectors=cfg.sc_sectors,
@@ -76,6 +76,7 @@ class LoopDetector3D:
         self.descriptors: dict[int, ScanContext] = {}
         self._prepared: dict[int, PreparedCloud] = {}
         self._trees: dict[int, KdTree] = {}  # of each keyframe's points as given (the tight fitness's target)
+        self._submaps: dict[int, PreparedCloud] = {}  # candidate keyframe -> its submap (refine's target)
 
     def describe(self, k: int, points: np.ndarray) -> None:
         if self.cfg.scan_context:
@@ -186,6 +187,47 @@ class LoopDetector3D:
         if chk.accepted:
             chk.covariance = body_covariance(r, T).tolist()
         return chk
+
+    def refine(self, chk: LoopCheck3D, pts_k: np.ndarray, j: int, submap_j) -> None:
+        """Re-register a verified loop, the query's keyframe scan onto the candidate's submap (its neighbouring
+        keyframes placed by the odometry, in the candidate's frame) at refine_voxel_factor x voxel and within
+        refine_correspondence_factor x voxel, from the verified pose: the verification's scan-to-scan fit at
+        the odometry voxel decides right from wrong but is too coarse to be the loop's measurement (hkumb,
+        0.77 m voxel: 6.9 cm / 0.36 deg median error against the reference, more than the odometry's own
+        5.4 cm / 0.22 deg between the loop's ends; refined 4.5 cm / 0.19 deg). The refined pose replaces the
+        verified one (and its covariance the verified one's) only when it stays within the reverse check's
+        tolerance of it, and a loop it moves farther is refused; ``submap_j``: a callable giving the submap's points (built once per candidate)."""
+        cfg = self.cfg
+        if cfg.refine_submap_keyframes <= 0 or not chk.accepted:
+            return
+        v = cfg.refine_voxel_factor * self.voxel
+        if j not in self._submaps:
+            self._submaps[j] = PreparedCloud.prepare(submap_j(), v, k_neighbors=cfg.verify_k_neighbors,
+                                                     num_threads=self.num_threads)
+        src = PreparedCloud.prepare(pts_k, v, k_neighbors=cfg.verify_k_neighbors, num_threads=self.num_threads)
+        fine = FineConfig(method="gicp", voxel_size=0.0, k_neighbors=cfg.verify_k_neighbors,
+                          num_threads=self.num_threads, translation_tolerance=cfg.verify_tolerance_factor * self.voxel,
+                          max_iterations=cfg.verify_max_iterations)
+        T = np.array(chk.relative_pose)
+        try:
+            r = register(src, self._submaps[j], init=T, config=fine,
+                         max_correspondence_distance=cfg.refine_correspondence_factor * self.voxel)
+        except MapfuseError as exc:
+            chk.extra["refine"] = f"failed: {exc}"
+            return
+        E = tf.invert(T) @ r.T_target_source
+        dt, dr = float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.linalg.norm(tf.so3_log(E[:3, :3]))))
+        chk.extra["refine_change_m"], chk.extra["refine_change_deg"] = dt, dr
+        if r.degenerate or dt > cfg.max_reverse_factor * self.voxel or dr > cfg.max_reverse_deg:
+            # the finer fit leaves the verified pose: the loop sits in a wide or double minimum, not a loop
+            chk.accepted = False
+            chk.extra["refine"] = "rejected"
+            chk.reason = (f"the refinement against the candidate's submap moves it by {dt:.3g} m / {dr:.2g} deg"
+                          + (" (degenerate)" if r.degenerate else ""))
+            return
+        chk.extra["refine"] = "refined"
+        chk.relative_pose = r.T_target_source.tolist()
+        chk.covariance = body_covariance(r, r.T_target_source).tolist()
 
     def _reverse_check(self, chk: LoopCheck3D, src: PreparedCloud, tgt: PreparedCloud, T: np.ndarray,
                        fine: FineConfig) -> list[str]:

@@ -161,6 +161,15 @@ class _OnlineGraph:
             self.est[m] = cur.atPose3(m).matrix()
 
 
+def _submap(odo: Odometry3DResult, j: int, half_width: int) -> np.ndarray:
+    """The keyframe scans within half_width keyframes of keyframe j, placed by the odometry in j's frame."""
+    kfs = [int(k) for k in odo.keyframes]
+    i = kfs.index(int(j))
+    Tj = tf.invert(odo.poses[j])
+    return np.vstack([tf.apply(Tj @ odo.poses[m], odo.keyframe_points[m])
+                      for m in kfs[max(i - half_width, 0):i + half_width + 1]])
+
+
 def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> list[LoopCheck3D]:
     lc = cfg.loops3d
     det = LoopDetector3D(lc, odo.voxel_size, odo.max_range, cfg.odometry3d.num_threads)
@@ -181,6 +190,7 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
         for j, source, d, T0 in det.candidates(int(k), old, est, dist):
             chk = det.verify(int(k), j, odo.keyframe_points[int(k)], odo.keyframe_points[j], T0, source, d,
                              tf.invert(est[j]) @ est[k], float(dist[k] - dist[j]))
+            det.refine(chk, odo.keyframe_points[int(k)], j, lambda j=j: _submap(odo, j, lc.refine_submap_keyframes))
             checks.append(chk)
             if chk.accepted:
                 cov = np.array(chk.covariance) * lc.covariance_inflation

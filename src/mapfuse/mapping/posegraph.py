@@ -20,7 +20,7 @@ from mapfuse.io.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 
-ROBUST_KERNELS = ("none", "cauchy", "huber")
+ROBUST_KERNELS = ("none", "cauchy", "huber", "dcs")
 
 
 @dataclass
@@ -227,6 +227,8 @@ def _noise(gtsam, e: Edge, dim: int):
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(e.robust_scale), model)
     if e.robust == "huber":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(e.robust_scale), model)
+    if e.robust == "dcs":  # dynamic covariance scaling (Agarwal et al. 2013): robust_scale is its phi, in chi-square
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.DCS.Create(e.robust_scale), model)
     return model
 
 
