@@ -71,6 +71,19 @@ class Odometry3DConfig:
     # without the coarse level (smooth motion: the cut-scan bench, bench/suites/mapping3d.py: CPU 31.7 -> 20.7 ms a scan;
     # hand-held keyframes' predictions fit 0.26-0.6 where the usual is 0.99, so they keep every start)
     close_prediction_ratio: Fraction = 0.9
+    # a best start fitting below close_prediction_ratio x the usual is registered again from the same starts
+    # with matches only within this factor x voxel (no coarse level) and the better fit wins: hku2 scan 115
+    # (starts 0.17-0.22 m / 7-8 deg off) slid 1.25-1.38 m through the coarse level's 3-voxel cells and the
+    # capped 10-voxel threshold (tight fitness 0.81, the true pose 0.98); within 0.5 m it lands 0.07 m off
+    # (0.98), within 1 or 2 m it slides again. 0: off
+    retry_threshold_factor: NonNeg = 1.0
+    # ... and so is one whose registration moved it more than this x voxel from its start: hand-held keyframes
+    # step 0.19 m (median, max 0.6 m), the slides along hku2's repeated structure are 1.2-1.4 m (3.3-3.7
+    # voxels); scan 64 slid 1.4 m from a start 0.18 m / 3.5 deg off and still fit 0.83 (usual 0.91)
+    retry_correction_factor: Pos = 2.0
+    # a run of at most this many doubtful scans followed by a trusted one is placed between its trusted
+    # neighbours (interpolated) instead of at its untrusted registration; longer runs keep their poses
+    bridge_max_scans: Int = Field(3, ge=0)
     # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
     # starts at the last pose), with a warning and a line in metrics.json
     lost_after: Int = Field(3, ge=1)
@@ -79,6 +92,10 @@ class Odometry3DConfig:
     # global registration (features, no guess) against the local map: "always" for sequences whose
     # steps exceed what a local ICP pulls in (a turntable turned by 45-90 deg), "on_failure" to recover
     global_registration: Literal["never", "on_failure", "always"] = "on_failure"  # never | on_failure | always
+    # "on_failure" also for a trusted scan fitting below this x the usual after the narrow retry, and the
+    # better tight fit wins: hku2 scan 138 (starts 12-15 deg off) slid 1.2-2.5 m from every start and reach
+    # (tight fitness 0.46-0.63, usual 0.97; the true pose 0.95, the global registration 0.06 m off, 0.94)
+    global_fit_ratio: Fraction = 0.8
     global_max_iterations: Int = Field(100, ge=1)  # its fine stage's; large steps of RGB-D frames converge slowly
     sensor_at_origin: Bool = True  # each scan's sensor sits at its frame origin: free-space checks apply
     deskew: Literal["auto", "azimuth", "none"] = "auto"  # auto (per-point stamps when the scan has them) | azimuth (from the beam angle) | none

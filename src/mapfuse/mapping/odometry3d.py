@@ -165,7 +165,7 @@ class Odometry3D:
         self.events = {"global_registrations": 0, "global_untrusted": 0, "registration_failed": 0, "degenerate": 0,
                        "low_fitness": 0, "not_converged": 0,
                        "skipped_scans": 0, "deskewed_scans": 0, "kept_out_of_map": 0, "doubtful": 0,
-                       "tracking_lost": 0}
+                       "tracking_lost": 0, "narrow_retries": 0, "bridged_scans": 0}
         self.failures_in_a_row = 0
         self.lost_spans: list[list[int]] = []  # [first, last] scan of each run of lost_after+ doubtful scans
         self._trusted_fitness: list[float] = []
@@ -248,6 +248,7 @@ class Odometry3D:
             pose, cov, ok = self._register(map_pts, self._predictions(pred), thr)
             if ok:  # a fallback's zero correction would shrink the threshold towards the next failure
                 self.threshold.update(tf.invert(pred) @ pose, tf.invert(self.poses[-1]) @ pose)
+                self._bridge(pose)
             self._count_failure(not ok)
         pose = orthonormalized(pose)
         self.thresholds.append(self.threshold.value)
@@ -283,6 +284,23 @@ class Odometry3D:
             out.append(self.poses[-1].copy())
         return out
 
+    def _bridge(self, pose: np.ndarray) -> None:
+        """A trusted scan after a short run of doubtful ones: those stood at their best (untrusted) pose, which
+        can be a slide (hku2 scan 202: every start 12-15 deg off, 0.89 m / 4.9 deg off); they are placed
+        between the last trusted pose and this one instead (geodesic, by scan index), where the steps of
+        0.19 m put them within a step of the truth."""
+        n = self.failures_in_a_row
+        a = len(self.poses) - n - 1  # the last trusted scan
+        if n == 0 or n > self.cfg.bridge_max_scans or a < 0:
+            return
+        T0 = self.poses[a]
+        rel = tf.invert(T0) @ pose
+        w, t = tf.so3_log(rel[:3, :3]), rel[:3, 3]
+        for m in range(1, n + 1):
+            f = m / (n + 1)
+            self.poses[a + m] = orthonormalized(T0 @ tf.make_transform(tf.so3_exp(f * w), f * t))
+        self.events["bridged_scans"] += n
+
     def _count_failure(self, failed: bool) -> None:
         i = len(self.poses)
         if not failed:
@@ -317,11 +335,18 @@ class Odometry3D:
         trusted = ok and fit >= floor
         if ok and not trusted:
             self.events["doubtful"] += 1
-        if not trusted and cfg.global_registration == "on_failure":
+        # trusted, but still fitting worse than the scans usually do after the narrow retry: a start 12-15 deg
+        # off can slide whatever the reach, and the global registration does not depend on the start
+        poor = usual is not None and fit < cfg.global_fit_ratio * usual
+        if (not trusted or poor) and cfg.global_registration == "on_failure":
             found = self._register_global(pts, preds[0])
+            if found is not None and trusted and cfg.retry_threshold_factor > 0:
+                # polished as the narrow retry registers (the global stage's own fine pass is looser)
+                p2, c2, ok2 = self._register_local(src, found[0], cfg.retry_threshold_factor * self.voxel, False)
+                found = (p2, c2) if ok2 else found
             if found is not None:
                 found_fit = self._tight_fitness(src[0], found[0])
-                if found_fit >= max(fit, floor):
+                if found_fit >= max(fit, floor) and (not trusted or found_fit > fit):
                     self._trusted_fitness.append(found_fit)
                     return (*found, True)
         if trusted:
@@ -344,6 +369,7 @@ class Odometry3D:
             # neither another start nor the coarse level's reach is needed (smooth motion: the cut-scan case;
             # a stationary stereo frame: 2.4 mm at a 0.24 m voxel, 5.1 mm through the coarse level)
             preds, coarse_first = preds[:1], False
+        moved = 0.0  # how far the best registration moved from its start
         for pred in preds:
             pose, cov, ok = self._register_local(src, pred, thr, coarse_first)
             if not ok:
@@ -351,6 +377,21 @@ class Odometry3D:
             fit = self._tight_fitness(probe, pose)
             if fit > best_fit or not best_ok:
                 best_fit, best_pose, best_cov, best_ok = fit, pose, cov, True
+                moved = float(np.linalg.norm((tf.invert(pred) @ pose)[:3, 3]))
+        if self.cfg.retry_threshold_factor > 0 and usual is not None and \
+                (best_fit < self.cfg.close_prediction_ratio * usual or
+                 moved > self.cfg.retry_correction_factor * self.voxel):
+            # the best start fits worse than the scans usually do: the wide reach (coarse cells, an adaptive
+            # threshold at its cap) may have slid it into a neighbouring minimum along repeated structure;
+            # the same starts matched only within a tight reach cannot slide that far
+            self.events["narrow_retries"] += 1
+            for pred in preds:
+                pose, cov, ok = self._register_local(src, pred, self.cfg.retry_threshold_factor * self.voxel, False)
+                if not ok:
+                    continue
+                fit = self._tight_fitness(probe, pose)
+                if fit > best_fit or not best_ok:
+                    best_fit, best_pose, best_cov, best_ok = fit, pose, cov, True
         return best_fit, best_pose, best_cov, best_ok
 
     def _usual_tight_fitness(self) -> float | None:
