@@ -164,11 +164,26 @@ class Loop3DConfig:
     refine_submap_keyframes: Int = Field(3, ge=0)
     refine_voxel_factor: Pos = 0.5  # the keyframe scans' own (map) voxel: the finest the mapper keeps
     refine_correspondence_factor: Pos = 1.0
-    robust_kernel: Literal["dcs", "cauchy", "huber", "none"] = "cauchy"
-    # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
-    # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;
-    # at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres off is still weighted ~1e-3
+    # with at least this many accepted loops, the final optimisation weighs loops and odometry by a fit of the
+    # loops' disagreement with the odometry (mapper3d.calibrate_weights) instead of the registration
+    # covariances; fewer (bunny: 4) say too little about either, and keep robust_kernel / robust_scale on
+    # the registration covariances. 0: never. bench/suites/mapping3d_real.py: see calibrate_weights
+    calibrate_min_loops: Int = Field(20, ge=0)
+    # the fit's floors, only against a singular information (the fits: loops 1.3 cm / 0.05-0.08 deg, the
+    # odometry's drift 0-9 mm and 0.008-0.012 deg per sqrt(m); the registration floors, 2 mm / 0.05 deg a
+    # step, would set the drift instead of the data: hkumb 0.089 m ATE with them)
+    calibrated_floor_m: Pos = 1e-4
+    calibrated_floor_deg: Pos = 1e-3
+    # calibrated loops: DCS (switchable-constraint-like: full weight within sqrt(phi) sigmas, then scaled
+    # down), phi 10 (hkumb: ATE 0.073 m against 0.078 with Cauchy 10 on the same weights; hku2 0.058 either)
+    robust_kernel: Literal["dcs", "cauchy", "huber", "none"] = "dcs"
     robust_scale: Pos = 10.0
+    # uncalibrated loops (few): Cauchy, in sigmas of the whitened loop residual: the odometry's drift
+    # between the loop's ends is already many loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at
+    # 1 sigma weighted the true loop ~1 / 80; at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres
+    # off is still weighted ~1e-3
+    uncalibrated_kernel: Literal["dcs", "cauchy", "huber", "none"] = "cauchy"
+    uncalibrated_scale: Pos = 10.0
     covariance_inflation: Pos = 4.0
     sigma_floor_m: NonNeg = 0.002  # the odometry edges' floors: a loop is one registration, like an odometry step
     sigma_floor_deg: NonNeg = 0.05

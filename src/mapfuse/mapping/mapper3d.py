@@ -41,6 +41,7 @@ class Mapping3DResult:
     timings_s: dict = field(default_factory=dict)
     skipped: list[dict] = field(default_factory=list)  # scans that could not be used: index and why
     keyframe_colors: dict[int, PointCloud] = field(default_factory=dict)  # keyframe -> its coloured scan (sensor frame)
+    loop_weights: dict | None = None  # calibrate_weights' fit (None: the registration covariances were kept)
 
 
 class KeyframeColors:
@@ -195,12 +196,57 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
             if chk.accepted:
                 cov = np.array(chk.covariance) * lc.covariance_inflation
                 info = _information(cov, lc.sigma_floor_m, np.deg2rad(lc.sigma_floor_deg))
-                accepted.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.robust_kernel,
-                                     lc.robust_scale))
+                accepted.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.uncalibrated_kernel,
+                                     lc.uncalibrated_scale))
         if accepted:
             graph.edges.extend(accepted)
             online.add_loops(accepted)
     return checks
+
+
+def calibrate_weights(graph: PoseGraph, poses: np.ndarray, cfg: MapConfig) -> dict | None:
+    """Loop and odometry covariances from the accepted loops themselves: each loop's disagreement with the
+    odometry between its ends is the loop's own error plus the odometry's drift over the path between them,
+    so a least-squares fit of the squared disagreement (translation, rotation) against that path gives the
+    loop variance (the intercept) and the odometry's drift variance per metre (the slope). The registration
+    covariances are far too confident for both (hku2 / hkumb: the reference's increments sit at a chi-square
+    median of 40-72 per step, its loops at 15-23 after a x4 inflation; a scan registered to the map is not
+    a sum of independent point residuals) and their ratio decides where a loop's correction goes. With
+    them, loops made the ATE worse on both shared sequences at every inflation tried (1-1024). The graph's
+    loop and odometry edges get isotropic covariances from the fit (a failed or bridged step keeps its
+    stand-in covariance), never below loops3d.calibrated_floor_m / _deg.
+    Returns the fit, or None (graph unchanged) with fewer than loops3d.calibrate_min_loops loops."""
+    lc = cfg.loops3d
+    loops = [e for e in graph.edges if e.kind == "loop"]
+    if lc.calibrate_min_loops <= 0 or len(loops) < lc.calibrate_min_loops:
+        return None
+    dist, _ = path_travel(poses)
+    rows = []
+    for e in loops:
+        E = tf.invert(tf.invert(poses[e.i]) @ poses[e.j]) @ e.measurement
+        rows.append((abs(dist[e.j] - dist[e.i]), float(E[:3, 3] @ E[:3, 3]), float(np.sum(tf.so3_log(E[:3, :3]) ** 2))))
+    rows = np.array(rows)
+    A = np.c_[np.ones(len(rows)), rows[:, 0]]
+    # per axis (/ 3); a negative intercept or slope (noise) is no variance
+    ct = np.maximum(np.linalg.lstsq(A, rows[:, 1], rcond=None)[0], 0.0) / 3.0
+    cr = np.maximum(np.linalg.lstsq(A, rows[:, 2], rcond=None)[0], 0.0) / 3.0
+    fm, fr = lc.calibrated_floor_m ** 2, np.deg2rad(lc.calibrated_floor_deg) ** 2
+    loop_cov = np.diag([max(cr[0], fr)] * 3 + [max(ct[0], fm)] * 3)
+    loop_info = np.linalg.inv(loop_cov[np.ix_(_G2O, _G2O)])
+    failed = (0.5 * cfg.odometry3d.failed_sigma_m) ** 2
+    for e in graph.edges:
+        if e.kind == "loop":
+            e.information = loop_info.copy()
+            e.robust, e.robust_scale = lc.robust_kernel, lc.robust_scale
+            continue
+        if np.linalg.inv(e.information)[0, 0] >= failed:  # a bridged or failed step keeps its stand-in
+            continue
+        step = float(np.linalg.norm(e.measurement[:3, 3]))
+        e.information = np.diag(1.0 / np.r_[[max(ct[1] * step, fm)] * 3, [max(cr[1] * step, fr)] * 3])
+    return {"loops": len(loops), "loop_sigma_m": float(np.sqrt(loop_cov[3, 3])),
+            "loop_sigma_deg": float(np.degrees(np.sqrt(loop_cov[0, 0]))),
+            "odometry_drift_m_per_sqrt_m": float(np.sqrt(ct[1])),
+            "odometry_drift_deg_per_sqrt_m": float(np.degrees(np.sqrt(cr[1])))}
 
 
 def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.ndarray, cfg: MapConfig,
@@ -213,8 +259,11 @@ def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.
     graph = odometry_graph(odo.poses, odo.covariances, cfg)
     loops = search_loops(odo, graph, cfg) if cfg.loops3d.enabled and len(odo.keyframes) > 2 else []
     t2 = time.perf_counter()
-    opt, poses = None, odo.poses.copy()
+    opt, poses, weights = None, odo.poses.copy(), None
     if any(e.kind == "loop" for e in graph.edges):
+        weights = calibrate_weights(graph, odo.poses, cfg)
+        if weights is not None:
+            log.info("loop and odometry weights from %d loops: %s", weights["loops"], weights)
         pg = cfg.posegraph
         opt = optimize(graph, "lm", pg.max_iterations, pg.relative_error_tol, pg.absolute_error_tol)
         poses = np.array([opt.graph.poses[i] for i in range(len(poses))])
@@ -222,7 +271,7 @@ def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.
     return Mapping3DResult(np.asarray(stamps, float), odo.poses, poses, odo, loops,
                            opt.graph if opt is not None else graph, opt,
                            {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2}, skipped,
-                           keyframe_colors)
+                           keyframe_colors, weights)
 
 
 def map_cloud_3d(result: Mapping3DResult, voxel: float) -> PointCloud:

@@ -25,6 +25,7 @@ def metrics_3d(result: Mapping3DResult) -> dict:
                   "by_scan_context": int(sum(c.source == "scan_context" for c in loops)),
                   "by_proximity": int(sum(c.source == "proximity" for c in loops))},
         "optimisation": opt.summary() if opt is not None else None,
+        "loop_weights": result.loop_weights,
         "events": odo.events,
         "tracking_lost": odo.lost_spans,  # [first, last] scan of each run the motion could not be followed
         "skipped_scans": result.skipped,
