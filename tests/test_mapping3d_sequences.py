@@ -86,9 +86,10 @@ def _kitti_poses(path) -> np.ndarray:
 def test_hand_held_keyframes_with_their_loop_against_the_slam_reference(data_dir):
     """hku2: 266 real solid-state keyframes of a hand-held walk (58.5 m, turning 7 deg a step and reversing)
     with the defaults of `mapfuse map`: ATE against the SLAM reference (FAST-LIO2 + SC-PGO, ~2 cm locally),
-    the start-end loop found and no loop accepted that the reference contradicts. Measured: ATE 0.106 m
-    (odometry 0.095 m; was 9.1 m before the robust odometry; KISS-ICP 0.83 m with its defaults, 0.49 m at a
-    0.5 m voxel), 218 loops right, 0 wrong."""
+    the start-end loop found, no loop accepted that the reference contradicts and no scan slid along the
+    hall's repeated structure. Measured: ATE 0.058 m (odometry 0.057 m, max 0.15 m; before the narrow retry
+    and the calibrated loop weights 0.106 / 0.095 m with scan 115 slid 1.25 m; 9.1 m before the robust
+    odometry; KISS-ICP 0.83 m with its defaults, 0.49 m at a 0.5 m voxel), ~200 loops right, 0 wrong."""
     from mapfuse.eval import ate
     from mapfuse.io import read_cloud
     from mapfuse.mapping.config import MapConfig
@@ -100,8 +101,9 @@ def test_hand_held_keyframes_with_their_loop_against_the_slam_reference(data_dir
     stamps = np.loadtxt(seq / "times.txt")
     scans = ((read_cloud(p), None) for p in sorted((seq / "Scans").glob("*.pcd")))
     res = map_scans(scans, stamps, MapConfig())
-    assert ate(Trajectory(stamps, ref), Trajectory(stamps, res.poses), align="se3").rmse_m < 0.2
-    assert ate(Trajectory(stamps, ref), Trajectory(stamps, res.odometry_poses), align="se3").rmse_m < 0.2
+    assert ate(Trajectory(stamps, ref), Trajectory(stamps, res.poses), align="se3").rmse_m < 0.1
+    odo = ate(Trajectory(stamps, ref), Trajectory(stamps, res.odometry_poses), align="se3")
+    assert odo.rmse_m < 0.1 and odo.translation["max_m"] < 0.5  # a slid scan is 1.2-1.4 m off
     accepted = [c for c in res.loops if c.accepted]
     for c in accepted:  # right loops are within 0.25 m / 1 deg of the reference's (itself ~0.2 m off there)
         E = tf.invert(tf.invert(ref[c.candidate]) @ ref[c.query]) @ np.array(c.relative_pose)
