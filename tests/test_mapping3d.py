@@ -356,3 +356,43 @@ def test_point_hash_nearest_and_knn_match_a_kd_tree_within_one_cell(lidar_pair):
     within = dk[:, -1] < cell
     assert within.mean() > 0.5
     np.testing.assert_allclose(kth[within], dk[within, -1] ** 2, rtol=1e-12)
+
+
+def test_calibrated_loop_weights_correct_drift_and_survive_wrong_loops():
+    """The loop and odometry weights fitted from the loops' disagreement with the odometry
+    (mapper3d.calibrate_weights): two laps of 8 m radius (240 poses) whose odometry drifts (a random walk
+    of 0.3 deg and 1 cm a step), loops of 2 cm / 0.1 deg noise between poses 10, 30 and 120 steps apart
+    (the last at the same place a lap later) and 5 wrong loops 2-4 m off, DCS on the loops: the fit finds
+    the drift, the wrong loops are weighted out and the laps are corrected."""
+    from mapfuse.mapping.mapper3d import calibrate_weights, odometry_graph
+    from mapfuse.mapping.posegraph import Edge, optimize
+
+    rng = np.random.default_rng(3)
+    truth = loop_path(240, 8.0, turns=2.0)
+    odo = [truth[0]]
+    for a, b in zip(truth[:-1], truth[1:]):
+        noise = tf.make_transform(tf.euler_zyx_to_matrix(*rng.normal(0, np.deg2rad(0.3), 3)), rng.normal(0, 0.01, 3))
+        odo.append(odo[-1] @ tf.invert(a) @ b @ noise)
+    odo = np.array(odo)
+    cfg = MapConfig()
+    g = odometry_graph(odo, np.tile(np.diag([1e-6] * 6), (len(odo), 1, 1)), cfg)
+    info = np.eye(6) * 1e6  # the registration's over-confidence: the fit replaces it
+    for k in range(0, 240, 4):
+        for gap in (10, 30, 120):
+            if k - gap >= 0:
+                T = tf.invert(truth[k - gap]) @ truth[k] @ tf.make_transform(
+                    tf.euler_zyx_to_matrix(*rng.normal(0, np.deg2rad(0.1), 3)), rng.normal(0, 0.02, 3))
+                g.edges.append(Edge(k - gap, k, T, info, "loop"))
+    for k in rng.choice(np.arange(130, 240), 5, replace=False):
+        off = rng.normal(size=3)
+        off[2] = 0
+        T = tf.invert(truth[k - 120]) @ truth[k] @ tf.make_transform(t=off / np.linalg.norm(off) * rng.uniform(2, 4))
+        g.edges.append(Edge(int(k - 120), int(k), T, info, "loop"))
+    weights = calibrate_weights(g, odo, cfg)
+    assert weights is not None and weights["loop_sigma_m"] < 0.1 and weights["odometry_drift_deg_per_sqrt_m"] > 0.01
+    poses = optimize(g).graph.poses
+    before = np.linalg.norm(odo[:, :3, 3] - truth[:, :3, 3], axis=1)
+    after = np.linalg.norm(np.array([poses[i][:3, 3] for i in range(len(odo))]) - truth[:, :3, 3], axis=1)
+    print(weights, before.max(), after.max())
+    assert before.max() > 1.0  # the drift is metres
+    assert after.max() < 0.2 * before.max()

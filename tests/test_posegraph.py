@@ -89,7 +89,8 @@ def _with_wrong_loops(graph, n, robust, seed=0):
     return g
 
 
-def test_cauchy_kernel_keeps_the_result_against_wrong_loops(garage):
+@pytest.mark.parametrize("kernel", ["cauchy", "dcs"])
+def test_robust_kernel_keeps_the_result_against_wrong_loops(garage, kernel):
     """Measured by how well the result still satisfies the graph's real edges (their gtsam cost).
 
     Positions are no measure here: the garage's rotation information is weak (about 1 rad sigma per
@@ -103,8 +104,8 @@ def test_cauchy_kernel_keeps_the_result_against_wrong_loops(garage):
 
     clean = real_cost(optimize(garage))
     plain = real_cost(optimize(_with_wrong_loops(garage, 20, "none")))
-    robust = real_cost(optimize(_with_wrong_loops(garage, 20, "cauchy")))
-    # measured: clean 0.63, 20 wrong loops plain 6322, with Cauchy 2.75
+    robust = real_cost(optimize(_with_wrong_loops(garage, 20, kernel)))
+    # measured: clean 0.63, 20 wrong loops plain 6322, with Cauchy 2.75, with DCS (phi 1) 0.95
     assert plain > 100 * clean
     assert robust < 10 * clean
 

@@ -227,23 +227,51 @@ def calibrate_weights(graph: PoseGraph, poses: np.ndarray, cfg: MapConfig) -> di
         rows.append((abs(dist[e.j] - dist[e.i]), float(E[:3, 3] @ E[:3, 3]), float(np.sum(tf.so3_log(E[:3, :3]) ** 2))))
     rows = np.array(rows)
     A = np.c_[np.ones(len(rows)), rows[:, 0]]
-    # per axis (/ 3); a negative intercept or slope (noise) is no variance
-    ct = np.maximum(np.linalg.lstsq(A, rows[:, 1], rcond=None)[0], 0.0) / 3.0
-    cr = np.maximum(np.linalg.lstsq(A, rows[:, 2], rcond=None)[0], 0.0) / 3.0
+    span = rows[:, 0]
+    short = span <= np.percentile(span, 25)
+    fits, inliers = [], []
+    for d2 in (rows[:, 1], rows[:, 2]):
+        # medians, not least squares: a wrong loop that passed the checks (metres off) would dominate a fit
+        # of squares, and a drift that is not a random walk (a rotation error moving positions by the lever
+        # of the path) bends the line until the intercept, the loops' own error, goes to zero. The loop
+        # variance: the median over the shortest quarter of the loops (their drift is least); the drift: the
+        # median of the remainder per metre. Loops beyond the 99 % chi-square (3 axes) of that model are
+        # left out of the next estimate until the set settles
+        keep = d2 <= 10.0 * np.median(d2) + 1e-18
+        for _ in range(10):
+            a = float(np.median(d2[keep & short])) if np.any(keep & short) else float(np.median(d2[keep]))
+            rest = keep & ~short & (span > 0)
+            b = float(np.median(np.maximum(d2[rest] - a, 0.0) / span[rest])) if np.any(rest) else 0.0
+            c = np.array([a, b])
+            new = d2 <= (11.34 / 3.0) * np.maximum(A @ c, 1e-18)
+            if new.sum() < 3 or np.array_equal(new, keep):
+                break
+            keep = new
+        fits.append(c / 3.0)  # per axis; a negative intercept or slope (noise) is no variance
+        inliers.append(keep)
+    ct, cr = fits
+    consistent = inliers[0] & inliers[1]
     fm, fr = lc.calibrated_floor_m ** 2, np.deg2rad(lc.calibrated_floor_deg) ** 2
     loop_cov = np.diag([max(cr[0], fr)] * 3 + [max(ct[0], fm)] * 3)
     loop_info = np.linalg.inv(loop_cov[np.ix_(_G2O, _G2O)])
     failed = (0.5 * cfg.odometry3d.failed_sigma_m) ** 2
+    n = 0
     for e in graph.edges:
         if e.kind == "loop":
             e.information = loop_info.copy()
-            e.robust, e.robust_scale = lc.robust_kernel, lc.robust_scale
+            # the robust kernel judges the loop's residual in its own sigmas, where the drift the loop is there
+            # to correct already counts many: a loop the fit explains (within its 99 % bound) keeps full
+            # weight at the odometry's poses, the others start at robust_scale
+            chi2 = rows[n, 1] / loop_cov[3, 3] + rows[n, 2] / loop_cov[0, 0]
+            e.robust = lc.robust_kernel
+            e.robust_scale = max(lc.robust_scale, 2.0 * chi2) if consistent[n] else lc.robust_scale
+            n += 1
             continue
         if np.linalg.inv(e.information)[0, 0] >= failed:  # a bridged or failed step keeps its stand-in
             continue
         step = float(np.linalg.norm(e.measurement[:3, 3]))
         e.information = np.diag(1.0 / np.r_[[max(ct[1] * step, fm)] * 3, [max(cr[1] * step, fr)] * 3])
-    return {"loops": len(loops), "loop_sigma_m": float(np.sqrt(loop_cov[3, 3])),
+    return {"loops": len(loops), "consistent_loops": int(consistent.sum()), "loop_sigma_m": float(np.sqrt(loop_cov[3, 3])),
             "loop_sigma_deg": float(np.degrees(np.sqrt(loop_cov[0, 0]))),
             "odometry_drift_m_per_sqrt_m": float(np.sqrt(ct[1])),
             "odometry_drift_deg_per_sqrt_m": float(np.degrees(np.sqrt(cr[1])))}
