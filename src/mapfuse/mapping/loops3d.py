@@ -196,7 +196,8 @@ class LoopDetector3D:
         0.77 m voxel: 6.9 cm / 0.36 deg median error against the reference, more than the odometry's own
         5.4 cm / 0.22 deg between the loop's ends; refined 4.5 cm / 0.19 deg). The refined pose replaces the
         verified one (and its covariance the verified one's) only when it stays within the reverse check's
-        tolerance of it, and a loop it moves farther is refused; ``submap_j``: a callable giving the submap's points (built once per candidate)."""
+        tolerance of it, and a loop it moves farther is refused; ``submap_j``: a callable giving the submap's
+        points (built once per candidate)."""
         cfg = self.cfg
         if cfg.refine_submap_keyframes <= 0 or not chk.accepted:
             return

@@ -207,14 +207,16 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
 def calibrate_weights(graph: PoseGraph, poses: np.ndarray, cfg: MapConfig) -> dict | None:
     """Loop and odometry covariances from the accepted loops themselves: each loop's disagreement with the
     odometry between its ends is the loop's own error plus the odometry's drift over the path between them,
-    so a least-squares fit of the squared disagreement (translation, rotation) against that path gives the
-    loop variance (the intercept) and the odometry's drift variance per metre (the slope). The registration
+    so the squared disagreement (translation, rotation) against that path gives the loop variance (where
+    the path is shortest) and the odometry's drift variance per metre (the growth beyond). The registration
     covariances are far too confident for both (hku2 / hkumb: the reference's increments sit at a chi-square
     median of 40-72 per step, its loops at 15-23 after a x4 inflation; a scan registered to the map is not
     a sum of independent point residuals) and their ratio decides where a loop's correction goes. With
     them, loops made the ATE worse on both shared sequences at every inflation tried (1-1024). The graph's
     loop and odometry edges get isotropic covariances from the fit (a failed or bridged step keeps its
-    stand-in covariance), never below loops3d.calibrated_floor_m / _deg.
+    stand-in covariance), never below loops3d.calibrated_floor_m / _deg. bench/suites/mapping3d_real.py on
+    one odometry: hku2 ATE 0.0596 -> 0.0567 m (odometry alone 0.0566), hkumb 0.0906 -> 0.0760 (0.0762);
+    a synthetic two-lap drift of 1.45 m with 5 wrong loops: 0.18 m (tests/test_mapping3d.py).
     Returns the fit, or None (graph unchanged) with fewer than loops3d.calibrate_min_loops loops."""
     lc = cfg.loops3d
     loops = [e for e in graph.edges if e.kind == "loop"]
@@ -247,7 +249,7 @@ def calibrate_weights(graph: PoseGraph, poses: np.ndarray, cfg: MapConfig) -> di
             if new.sum() < 3 or np.array_equal(new, keep):
                 break
             keep = new
-        fits.append(c / 3.0)  # per axis; a negative intercept or slope (noise) is no variance
+        fits.append(c / 3.0)  # per axis
         inliers.append(keep)
     ct, cr = fits
     consistent = inliers[0] & inliers[1]
@@ -271,7 +273,8 @@ def calibrate_weights(graph: PoseGraph, poses: np.ndarray, cfg: MapConfig) -> di
             continue
         step = float(np.linalg.norm(e.measurement[:3, 3]))
         e.information = np.diag(1.0 / np.r_[[max(ct[1] * step, fm)] * 3, [max(cr[1] * step, fr)] * 3])
-    return {"loops": len(loops), "consistent_loops": int(consistent.sum()), "loop_sigma_m": float(np.sqrt(loop_cov[3, 3])),
+    return {"loops": len(loops), "consistent_loops": int(consistent.sum()),
+            "loop_sigma_m": float(np.sqrt(loop_cov[3, 3])),
             "loop_sigma_deg": float(np.degrees(np.sqrt(loop_cov[0, 0]))),
             "odometry_drift_m_per_sqrt_m": float(np.sqrt(ct[1])),
             "odometry_drift_deg_per_sqrt_m": float(np.degrees(np.sqrt(cr[1])))}
