@@ -108,10 +108,10 @@ def test_reader_survives_mutations(seeds, tmp_path, name):
 def test_native_reader_survives_mutations_in_a_memory_capped_process(seeds, tmp_path, name):
     """LASzip (Rust) and libE57Format (C++) decode in native code: run them where an abort fails one test."""
     _, seed, header_len, _ = seeds[name]
-    here = Path(__file__).parent
+    tests = Path(__file__).parents[1]  # the fuzzing helper's folder; the repository's src/ beside it
     code = ("import resource; resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))\n"
             "from pathlib import Path; from fuzzing import run_property; from mapfuse.io import read_cloud\n"
             f"run_property(read_cloud, Path({str(seed)!r}), Path({str(tmp_path)!r}), {header_len}, False, {EXAMPLES})")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(here.parent / "src"), str(here)]))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tests.parent / "src"), str(tests)]))
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert run.returncode == 0, (run.stdout + run.stderr)[-3000:]

@@ -208,7 +208,7 @@ def test_demo_other_seeds(seed):
 
 
 def test_rigid_drone_map_without_fix_is_never_confidently_wrong(data_dir, tmp_path):
-    """Real urban tile (4_6_crop.las, US survey feet), a metric drone map cut from it (tests/distributed/fleet_cases.py,
+    """Real urban tile (4_6_crop.las, US survey feet), a metric drone map cut from it (tests/fleet_cases.py,
     seed 5), no initial guess: the answer must be right or refused, never trusted and wrong. The global
     stage lays this map upside down and 37 ft off (fitness 0.965 at its 10-ft threshold); the drone's
     positions then lie under the tile's surface, which refuses it."""

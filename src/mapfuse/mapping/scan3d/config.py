@@ -71,6 +71,19 @@ class Odometry3DConfig:
     # without the coarse level (smooth motion: the cut-scan bench, bench/suites/mapping3d.py: CPU 31.7 -> 20.7 ms a scan;
     # hand-held keyframes' predictions fit 0.26-0.6 where the usual is 0.99, so they keep every start)
     close_prediction_ratio: Fraction = 0.9
+    # a best start fitting below close_prediction_ratio x the usual is registered again from the same starts
+    # with matches only within this factor x voxel (no coarse level) and the better fit wins: hku2 scan 115
+    # (starts 0.17-0.22 m / 7-8 deg off) slid 1.25-1.38 m through the coarse level's 3-voxel cells and the
+    # capped 10-voxel threshold (tight fitness 0.81, the true pose 0.98); within 0.5 m it lands 0.07 m off
+    # (0.98), within 1 or 2 m it slides again. 0: off
+    retry_threshold_factor: NonNeg = 1.0
+    # ... and so is one whose registration moved it more than this x voxel from its start: hand-held keyframes
+    # step 0.19 m (median, max 0.6 m), the slides along hku2's repeated structure are 1.2-1.4 m (3.3-3.7
+    # voxels); scan 64 slid 1.4 m from a start 0.18 m / 3.5 deg off and still fit 0.83 (usual 0.91)
+    retry_correction_factor: Pos = 2.0
+    # a run of at most this many doubtful scans followed by a trusted one is placed between its trusted
+    # neighbours (interpolated) instead of at its untrusted registration; longer runs keep their poses
+    bridge_max_scans: Int = Field(3, ge=0)
     # doubtful scans in a row after which the motion is no longer predicted forward (from then on each scan
     # starts at the last pose), with a warning and a line in metrics.json
     lost_after: Int = Field(3, ge=1)
@@ -79,6 +92,10 @@ class Odometry3DConfig:
     # global registration (features, no guess) against the local map: "always" for sequences whose
     # steps exceed what a local ICP pulls in (a turntable turned by 45-90 deg), "on_failure" to recover
     global_registration: Literal["never", "on_failure", "always"] = "on_failure"  # never | on_failure | always
+    # "on_failure" also for a trusted scan fitting below this x the usual after the narrow retry, and the
+    # better tight fit wins: hku2 scan 138 (starts 12-15 deg off) slid 1.2-2.5 m from every start and reach
+    # (tight fitness 0.46-0.63, usual 0.97; the true pose 0.95, the global registration 0.06 m off, 0.94)
+    global_fit_ratio: Fraction = 0.8
     global_max_iterations: Int = Field(100, ge=1)  # its fine stage's; large steps of RGB-D frames converge slowly
     sensor_at_origin: Bool = True  # each scan's sensor sits at its frame origin: free-space checks apply
     deskew: Literal["auto", "azimuth", "none"] = "auto"  # auto (per-point stamps when the scan has them) | azimuth (from the beam angle) | none
@@ -138,11 +155,35 @@ class Loop3DConfig:
     verify_max_iterations: Int = Field(50, ge=1)  # a loop starts from a Scan Context yaw, farther than an odometry step
     verify_tolerance_factor: Pos = 1e-3  # x voxel: a loop edge is one registration, refined further than a step
     free_space_tolerance_factor: Pos = 1.5  # x voxel: a point this close to a surface seen is not in free space
-    robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
-    # in sigmas of the whitened loop residual: the odometry's drift between the loop's ends is already many
-    # loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at 1 sigma weighted the true loop ~1 / 80;
-    # at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres off is still weighted ~1e-3
+    # a verified loop is measured again against the candidate's submap (keyframes within this many of it,
+    # placed by the odometry), finer (refine_voxel_factor x voxel, matched within refine_correspondence_factor
+    # x voxel): the verification's scan-to-scan fit at the odometry voxel is too coarse to be the loop's
+    # measurement. bench/suites/mapping3d_real.py (hkumb, 0.77 m voxel, 273 loops): error against the
+    # reference 6.9 -> 4.5 cm / 0.36 -> 0.19 deg median, ATE with loops 0.161 -> 0.076 m (odometry 0.078);
+    # hku2 4.3 -> 3.0 cm / 0.21 -> 0.14 deg. Scan-to-scan at 0.5 voxel: hkumb 3.2 cm but hku2 3.8 cm. 0: off
+    refine_submap_keyframes: Int = Field(3, ge=0)
+    refine_voxel_factor: Pos = 0.5  # the keyframe scans' own (map) voxel: the finest the mapper keeps
+    refine_correspondence_factor: Pos = 1.0
+    # with at least this many accepted loops, the final optimisation weighs loops and odometry by a fit of the
+    # loops' disagreement with the odometry (mapper3d.calibrate_weights) instead of the registration
+    # covariances; fewer (bunny: 4) say too little about either, and keep robust_kernel / robust_scale on
+    # the registration covariances. 0: never. bench/suites/mapping3d_real.py: see calibrate_weights
+    calibrate_min_loops: Int = Field(20, ge=0)
+    # the fit's floors, only against a singular information (the fits: loops 1.3 cm / 0.05-0.08 deg, the
+    # odometry's drift 0-9 mm and 0.008-0.012 deg per sqrt(m); the registration floors, 2 mm / 0.05 deg a
+    # step, would set the drift instead of the data: hkumb 0.089 m ATE with them)
+    calibrated_floor_m: Pos = 1e-4
+    calibrated_floor_deg: Pos = 1e-3
+    # calibrated loops: DCS (switchable-constraint-like: full weight within sqrt(phi) sigmas, then scaled
+    # down), phi 10 (hkumb: ATE 0.073 m against 0.078 with Cauchy 10 on the same weights; hku2 0.058 either)
+    robust_kernel: Literal["dcs", "cauchy", "huber", "none"] = "dcs"
     robust_scale: Pos = 10.0
+    # uncalibrated loops (few): Cauchy, in sigmas of the whitened loop residual: the odometry's drift
+    # between the loop's ends is already many loop sigmas (bunny: 0.45 deg against 0.05 deg), and Cauchy at
+    # 1 sigma weighted the true loop ~1 / 80; at 10 it pulls (bun315: 0.45 -> 0.09 deg) while a loop metres
+    # off is still weighted ~1e-3
+    uncalibrated_kernel: Literal["dcs", "cauchy", "huber", "none"] = "cauchy"
+    uncalibrated_scale: Pos = 10.0
     covariance_inflation: Pos = 4.0
     sigma_floor_m: NonNeg = 0.002  # the odometry edges' floors: a loop is one registration, like an odometry step
     sigma_floor_deg: NonNeg = 0.05

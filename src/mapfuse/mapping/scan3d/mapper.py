@@ -43,6 +43,7 @@ class Mapping3DResult:
     timings_s: dict = field(default_factory=dict)
     skipped: list[dict] = field(default_factory=list)  # scans that could not be used: index and why
     keyframe_colors: dict[int, PointCloud] = field(default_factory=dict)  # keyframe -> its coloured scan (sensor frame)
+    loop_weights: dict | None = None  # calibrate_weights' fit (None: the registration covariances were kept)
 
 
 class KeyframeColors:
@@ -163,6 +164,15 @@ class _OnlineGraph:
             self.est[m] = cur.atPose3(m).matrix()
 
 
+def _submap(odo: Odometry3DResult, j: int, half_width: int) -> np.ndarray:
+    """The keyframe scans within half_width keyframes of keyframe j, placed by the odometry in j's frame."""
+    kfs = [int(k) for k in odo.keyframes]
+    i = kfs.index(int(j))
+    Tj = tf.invert(odo.poses[j])
+    return np.vstack([tf.apply(Tj @ odo.poses[m], odo.keyframe_points[m])
+                      for m in kfs[max(i - half_width, 0):i + half_width + 1]])
+
+
 def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> list[LoopCheck3D]:
     lc = cfg.loops3d
     det = LoopDetector3D(lc, odo.voxel_size, odo.max_range, cfg.odometry3d.num_threads)
@@ -183,16 +193,93 @@ def search_loops(odo: Odometry3DResult, graph: PoseGraph, cfg: MapConfig) -> lis
         for j, source, d, T0 in det.candidates(int(k), old, est, dist):
             chk = det.verify(int(k), j, odo.keyframe_points[int(k)], odo.keyframe_points[j], T0, source, d,
                              tf.invert(est[j]) @ est[k], float(dist[k] - dist[j]))
+            det.refine(chk, odo.keyframe_points[int(k)], j, lambda j=j: _submap(odo, j, lc.refine_submap_keyframes))
             checks.append(chk)
             if chk.accepted:
                 cov = np.array(chk.covariance) * lc.covariance_inflation
                 info = _information(cov, lc.sigma_floor_m, np.deg2rad(lc.sigma_floor_deg))
-                accepted.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.robust_kernel,
-                                     lc.robust_scale))
+                accepted.append(Edge(j, int(k), np.array(chk.relative_pose), info, "loop", lc.uncalibrated_kernel,
+                                     lc.uncalibrated_scale))
         if accepted:
             graph.edges.extend(accepted)
             online.add_loops(accepted)
     return checks
+
+
+def calibrate_weights(graph: PoseGraph, poses: np.ndarray, cfg: MapConfig) -> dict | None:
+    """Loop and odometry covariances from the accepted loops themselves: each loop's disagreement with the
+    odometry between its ends is the loop's own error plus the odometry's drift over the path between them,
+    so the squared disagreement (translation, rotation) against that path gives the loop variance (where
+    the path is shortest) and the odometry's drift variance per metre (the growth beyond). The registration
+    covariances are far too confident for both (hku2 / hkumb: the reference's increments sit at a chi-square
+    median of 40-72 per step, its loops at 15-23 after a x4 inflation; a scan registered to the map is not
+    a sum of independent point residuals) and their ratio decides where a loop's correction goes. With
+    them, loops made the ATE worse on both shared sequences at every inflation tried (1-1024). The graph's
+    loop and odometry edges get isotropic covariances from the fit (a failed or bridged step keeps its
+    stand-in covariance), never below loops3d.calibrated_floor_m / _deg. bench/suites/mapping3d_real.py on
+    one odometry: hku2 ATE 0.0596 -> 0.0567 m (odometry alone 0.0566), hkumb 0.0906 -> 0.0760 (0.0762);
+    a synthetic two-lap drift of 1.45 m with 5 wrong loops: 0.18 m (tests/mapping/test_mapping3d.py).
+    Returns the fit, or None (graph unchanged) with fewer than loops3d.calibrate_min_loops loops."""
+    lc = cfg.loops3d
+    loops = [e for e in graph.edges if e.kind == "loop"]
+    if lc.calibrate_min_loops <= 0 or len(loops) < lc.calibrate_min_loops:
+        return None
+    dist, _ = path_travel(poses)
+    rows = []
+    for e in loops:
+        E = tf.invert(tf.invert(poses[e.i]) @ poses[e.j]) @ e.measurement
+        rows.append((abs(dist[e.j] - dist[e.i]), float(E[:3, 3] @ E[:3, 3]), float(np.sum(tf.so3_log(E[:3, :3]) ** 2))))
+    rows = np.array(rows)
+    A = np.c_[np.ones(len(rows)), rows[:, 0]]
+    span = rows[:, 0]
+    short = span <= np.percentile(span, 25)
+    fits, inliers = [], []
+    for d2 in (rows[:, 1], rows[:, 2]):
+        # medians, not least squares: a wrong loop that passed the checks (metres off) would dominate a fit
+        # of squares, and a drift that is not a random walk (a rotation error moving positions by the lever
+        # of the path) bends the line until the intercept, the loops' own error, goes to zero. The loop
+        # variance: the median over the shortest quarter of the loops (their drift is least); the drift: the
+        # median of the remainder per metre. Loops beyond the 99 % chi-square (3 axes) of that model are
+        # left out of the next estimate until the set settles
+        keep = d2 <= 10.0 * np.median(d2) + 1e-18
+        for _ in range(10):
+            a = float(np.median(d2[keep & short])) if np.any(keep & short) else float(np.median(d2[keep]))
+            rest = keep & ~short & (span > 0)
+            b = float(np.median(np.maximum(d2[rest] - a, 0.0) / span[rest])) if np.any(rest) else 0.0
+            c = np.array([a, b])
+            new = d2 <= (11.34 / 3.0) * np.maximum(A @ c, 1e-18)
+            if new.sum() < 3 or np.array_equal(new, keep):
+                break
+            keep = new
+        fits.append(c / 3.0)  # per axis
+        inliers.append(keep)
+    ct, cr = fits
+    consistent = inliers[0] & inliers[1]
+    fm, fr = lc.calibrated_floor_m ** 2, np.deg2rad(lc.calibrated_floor_deg) ** 2
+    loop_cov = np.diag([max(cr[0], fr)] * 3 + [max(ct[0], fm)] * 3)
+    loop_info = np.linalg.inv(loop_cov[np.ix_(_G2O, _G2O)])
+    failed = (0.5 * cfg.odometry3d.failed_sigma_m) ** 2
+    n = 0
+    for e in graph.edges:
+        if e.kind == "loop":
+            e.information = loop_info.copy()
+            # the robust kernel judges the loop's residual in its own sigmas, where the drift the loop is there
+            # to correct already counts many: a loop the fit explains (within its 99 % bound) keeps full
+            # weight at the odometry's poses, the others start at robust_scale
+            chi2 = rows[n, 1] / loop_cov[3, 3] + rows[n, 2] / loop_cov[0, 0]
+            e.robust = lc.robust_kernel
+            e.robust_scale = max(lc.robust_scale, 2.0 * chi2) if consistent[n] else lc.robust_scale
+            n += 1
+            continue
+        if np.linalg.inv(e.information)[0, 0] >= failed:  # a bridged or failed step keeps its stand-in
+            continue
+        step = float(np.linalg.norm(e.measurement[:3, 3]))
+        e.information = np.diag(1.0 / np.r_[[max(ct[1] * step, fm)] * 3, [max(cr[1] * step, fr)] * 3])
+    return {"loops": len(loops), "consistent_loops": int(consistent.sum()),
+            "loop_sigma_m": float(np.sqrt(loop_cov[3, 3])),
+            "loop_sigma_deg": float(np.degrees(np.sqrt(loop_cov[0, 0]))),
+            "odometry_drift_m_per_sqrt_m": float(np.sqrt(ct[1])),
+            "odometry_drift_deg_per_sqrt_m": float(np.degrees(np.sqrt(cr[1])))}
 
 
 def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.ndarray, cfg: MapConfig,
@@ -205,8 +292,11 @@ def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.
     graph = odometry_graph(odo.poses, odo.covariances, cfg)
     loops = search_loops(odo, graph, cfg) if cfg.loops3d.enabled and len(odo.keyframes) > 2 else []
     t2 = time.perf_counter()
-    opt, poses = None, odo.poses.copy()
+    opt, poses, weights = None, odo.poses.copy(), None
     if any(e.kind == "loop" for e in graph.edges):
+        weights = calibrate_weights(graph, odo.poses, cfg)
+        if weights is not None:
+            log.info("loop and odometry weights from %d loops: %s", weights["loops"], weights)
         pg = cfg.posegraph
         opt = optimize(graph, "lm", pg.max_iterations, pg.relative_error_tol, pg.absolute_error_tol)
         poses = np.array([opt.graph.poses[i] for i in range(len(poses))])
@@ -214,7 +304,7 @@ def map_scans(scans: Iterable[tuple[PointCloud | None, str | None]], stamps: np.
     return Mapping3DResult(np.asarray(stamps, float), odo.poses, poses, odo, loops,
                            opt.graph if opt is not None else graph, opt,
                            {"odometry": t1 - t0, "loop_search": t2 - t1, "optimisation": t3 - t2}, skipped,
-                           keyframe_colors)
+                           keyframe_colors, weights)
 
 
 def map_cloud_3d(result: Mapping3DResult, voxel: float) -> PointCloud:
