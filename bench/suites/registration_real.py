@@ -1,7 +1,7 @@
 """Registration on every real pair in ../shared/data, one default config, mapfuse and its peers interleaved.
 
     python bench/suites/registration_real.py [--draws 3] [--poses 3] [--threads 2] [--cases fine,global]
-                                             [--pairs 3dmatch,lidar,bunny,rgbd] [--json bench/results/registration_real.json]
+                                             [--pairs 3dmatch,lidar,bunny,rgbd] [--methods rigid,scale,peers] [--json bench/results/registration_real.json]
 
 Pairs (each cloud as stored, no per-pair settings): the LiDAR pair (small_gicp's reference), the bunny scans
 bun045 / top2 / top3 -> bun000 (bun.conf), the four 3DMatch fragment pairs (benchmark ground truth, SVD-projected)
@@ -191,7 +191,7 @@ def k_seed(name: str) -> int:
 
 
 # ---------------------------------------------------------------- global
-def global_rows(pairs: dict, poses: int, threads: int) -> list[dict]:
+def global_rows(pairs: dict, poses: int, threads: int, which: tuple[str, ...] = ("rigid", "scale", "peers")) -> list[dict]:
     from mapfuse.registration import FineConfig, GlobalConfig, register_coarse_to_fine
 
     rows = []
@@ -199,10 +199,10 @@ def global_rows(pairs: dict, poses: int, threads: int) -> list[dict]:
         extent = float(np.linalg.norm(tgt.max(0) - tgt.min(0)))
         rng = np.random.default_rng(k_seed(name) + 1)
         gvoxel = rms_radius(tgt) / VOXEL_DIVISOR
-        methods = ["mapfuse rigid", "mapfuse unknown scale"]
-        if peers.available("kiss_matcher"):
+        methods = [m for m, w in (("mapfuse rigid", "rigid"), ("mapfuse unknown scale", "scale")) if w in which]
+        if peers.available("kiss_matcher") and "peers" in which:
             methods.append("KISS-Matcher")
-        if peers.available("open3d"):
+        if peers.available("open3d") and "peers" in which:
             methods += ["open3d FPFH+RANSAC", "open3d FPFH+FGR"]
         stats = {m: {"right": 0, "trusted": 0, "trusted_wrong": 0, "scale_off": 0, "n": 0, "times": [],
                      "scale_errors_trusted": [], "errors": [], "reasons": []} for m in methods}
@@ -255,7 +255,7 @@ def global_rows(pairs: dict, poses: int, threads: int) -> list[dict]:
                                max_trusted_scale_error=max(st["scale_errors_trusted"], default=None))
             rows.append(row)
         for missing, label in (("kiss_matcher", "KISS-Matcher"), ("open3d", "open3d FPFH+RANSAC / FGR")):
-            if not peers.available(missing):
+            if not peers.available(missing) and "peers" in which:
                 rows.append({"case": "global", "data": name, "method": label, "error": "missing (not importable)"})
         print(f"global {name}: {time.perf_counter() - t_pair:.1f} s", file=sys.stderr, flush=True)
     return rows
@@ -310,6 +310,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=THREADS)
     ap.add_argument("--cases", default="fine,global")
     ap.add_argument("--pairs", default="3dmatch,lidar,bunny,rgbd", help="groups: 3dmatch, lidar, bunny, rgbd")
+    ap.add_argument("--methods", default="rigid,scale,peers",
+                    help="global: which to run (rigid, scale: mapfuse's; peers: KISS-Matcher / Open3D where importable)")
     ap.add_argument("--only", default="", help="comma-separated substrings of pair names to keep")
     ap.add_argument("--json", default="bench/results/registration_real.json")
     args = ap.parse_args()
@@ -322,7 +324,7 @@ def main() -> int:
     if "fine" in cases:
         rows += fine_rows(pairs, args.draws, args.repeats, args.threads)
     if "global" in cases:
-        rows += global_rows(pairs, args.poses, args.threads)
+        rows += global_rows(pairs, args.poses, args.threads, tuple(args.methods.split(",")))
     print(f"load average before {load_before:.2f}, after {os.getloadavg()[0]:.2f} ({os.cpu_count()} cores), "
           f"{args.threads} threads")
     print_tables(rows)

@@ -230,6 +230,17 @@ class GlobalConfig:
     source_viewpoint: Viewpoint = None
     target_viewpoint: Viewpoint = None
     max_free_space_violation: Fraction = 0.08  # true poses <= 0.064, wrong ones >= 0.10 (bunny, LiDAR)
+    # the source's up direction in its own frame (gravity, as a drone's VO / VIO map knows it): given, the search
+    # turns the source about the target's up only (yaw), and an answer tilting one up from the other by more than
+    # max_up_tilt_deg is refused. A VIO's roll / pitch are observable (about 1 deg); the wrong answers this rules
+    # out on the aerial / ground cases of tests/test_georef.py are tilted 40-180 deg (flips, walls laid on roofs)
+    source_up: Viewpoint = None
+    target_up: Viewpoint = (0.0, 0.0, 1.0)  # the target's up (a geo-referenced map: z)
+    max_up_tilt_deg: Pos = Field(5.0, le=45)
+    # the clique search with source_up: the yaw test (two agreements per pair) prunes the top-k graph enough for the
+    # full search, which finds the truth where the greedy cliques of mutual matches do not (a drone map over the
+    # urban tile, tests/fleet_cases.py seed 4: greedy consensus 6, 46 deg off and trusted; full 306, 0.05 deg)
+    up_clique_search: Literal["greedy", "full"] = "full"
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
     # with viewpoints and an unknown scale: hypotheses whose best candidate overlaps most evenly get that whole share
@@ -272,6 +283,12 @@ class GlobalConfig:
     num_threads: Int = Field(2, ge=0)  # neighbour search and refinements; 0: every core
 
     def __post_init__(self):
+        for name in ("source_up", "target_up"):
+            v = getattr(self, name)
+            if v is not None and not np.linalg.norm(v) > 0:
+                raise InputError(f"GlobalConfig.{name}: a direction must not be zero, got {v}")
+        if self.source_up is not None and self.target_up is None:
+            raise InputError("GlobalConfig.target_up: needed with source_up (the target's up direction)")
         lo, hi = self.scale_range
         if not lo < hi:
             raise InputError(f"GlobalConfig.scale_range: the lower bound must be below the upper, got ({lo}, {hi})")

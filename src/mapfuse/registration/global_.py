@@ -40,6 +40,8 @@ from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, rob
     overlap,
     pair_candidates,
     robust_similarity,
+    rotation_onto,
+    tilt_deg,
     top_k_both_ways,
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
@@ -207,6 +209,18 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
     over the full compatibility graph (``escalate_to_full``): slower, but it finds the few true matches of a
     small overlap among many more wrong ones. Its answer replaces the first only if it is trusted."""
     cfg = replace(config or GlobalConfig(), **overrides)
+    if cfg.source_up is not None:
+        # the source turned so that its up is the target's: the search then turns it about that axis only, and
+        # the answer found for the turned source is composed with the turn
+        R0 = rotation_onto(cfg.source_up, cfg.target_up)
+        vp = None if cfg.source_viewpoint is None else tuple(R0 @ as_viewpoint(cfg.source_viewpoint, "source"))
+        res = _register_global(as_points(source) @ R0.T, target,
+                               replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search))
+        return replace(res, T_target_source=res.T_target_source @ tf.make_transform(R0))
+    return _register_global(source, target, cfg)
+
+
+def _register_global(source, target, cfg: GlobalConfig) -> GlobalResult:
     t0 = time.perf_counter()
     first = _register_once(source, target, cfg)
     if (first.trustworthy or not cfg.escalate_to_full or cfg.clique_search != "greedy" or cfg.with_scale
@@ -242,6 +256,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     # both sensors known: normals get their true sign, features keep it, and oriented pairs propose poses
     oriented = both_viewpoints(cfg)
     eps = cfg.inlier_factor * vt
+    # the source already turned onto the target's up (register_global): rotations about it only
+    up = None if cfg.source_up is None else np.asarray(cfg.target_up, float) / np.linalg.norm(cfg.target_up)
+    sin_tilt = float(np.sin(np.radians(cfg.max_up_tilt_deg)))
 
     if cfg.with_scale:
         hyps = prior * cfg.scale_hypothesis_span ** np.linspace(-1, 1, cfg.scale_hypotheses)
@@ -299,7 +316,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         src_d, n_s, f_s = features
         if cfg.clique_search == "full":
             si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t, cfg.num_threads)
-            found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
+            found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg, up, sin_tilt)
         else:
             # one pair of feature queries for every matcher of this hypothesis
             nb = feature_neighbours(f_s, f_t, tree_t, cfg.num_threads, back_for_nearest_only=not oriented)
@@ -307,7 +324,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                                     neighbours=nb)
             if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
                 si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, neighbours=nb)
-            found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
+            found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds,
+                                      up, sin_tilt)
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
                                        num_threads=cfg.num_threads)
@@ -326,6 +344,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             report.append(rep)
             if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
                 rep["rejected"] = "scale left its hypothesis band"
+                continue
+            if up is not None and tilt_deg(T, up) > cfg.max_up_tilt_deg:  # an oriented pair's pose may tilt
+                rep["rejected"] = "tilts the source's up"
                 continue
             fitness, coverage, rmse = overlap(T, coarse_s, coarse_t, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
@@ -351,7 +372,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     # the full-graph search's (small-overlap) candidates get narrowing refinements: one wide window drags them off
     narrowing = cfg.clique_search == "full" and not oriented and not cfg.with_scale
     best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep,
-                  schedules=cfg.low_overlap_refine_windows if narrowing else None)
+                  schedules=cfg.low_overlap_refine_windows if narrowing else None, up=up)
     stability = None
     if not oriented and not cfg.with_scale and (cfg.clique_search == "full" or
                                                 np.sqrt(best.fitness * best.coverage) < cfg.min_overlap):
@@ -372,10 +393,13 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                               constraint=constraint, full_graph=cfg.clique_search == "full",
                               stability_deg=None if stability is None else stability.rotation_deg,
                               stability_voxels=None if stability is None else stability.translation_voxels,
-                              rival_scale_ratio=best.rival_scale_ratio, scale_change=rescaled)
+                              rival_scale_ratio=best.rival_scale_ratio, scale_change=rescaled,
+                              tilt_deg=None if up is None else tilt_deg(best.T, up))
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     if failure is None and stability is not None:
         T_c = polish_low_overlap(best.T, src_c, tgt_c, eps, vt, cfg)
+        if up is not None and tilt_deg(T_c, up) > cfg.max_up_tilt_deg:
+            T_c = best.T
         T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),

@@ -20,8 +20,9 @@ from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoint
 from mapfuse.registration.fine import gicp_covariance_for, neighbours_for, register, voxel_downsample
 from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
+from mapfuse.registration.candidates import tilt_deg
 from mapfuse.registration.trust import (free_space, scale_not_pinned, scale_not_settled, scale_profile,
-                                        sensor_below_surface)
+                                        sensor_below_surface, up_tilted)
 from mapfuse.registration.visibility import alignment_violation
 
 log = logging.getLogger(__name__)
@@ -166,6 +167,10 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         problems.append(f"scale unstable: global {g.scale:.4g}, refined {fine.scale:.4g}")
     if free_space(violation, gcfg):
         problems.append(free_space(violation, gcfg))
+    if gcfg.source_up is not None:  # the fine stage turns freely; its answer must keep the given up
+        tilted = up_tilted(tilt_deg(fine.T_target_source, gcfg.source_up, gcfg.target_up), gcfg)
+        if tilted:
+            problems.append(tilted)
     if source_positions is not None and len(source_positions):
         below = sensor_below_surface(tf.apply(fine.T_target_source, np.asarray(source_positions, float)), tgt,
                                      up_axis, g_voxel, gcfg)

@@ -38,6 +38,8 @@ class GlobalEvidence:
     rival_scale_ratio: float | None = None  # verify's best distinct rival's scale / the answer's (None: no rival)
     # verify.scale_change (None: not measured): refinements from a perturbed scale end this far from the answer's
     scale_change: float | None = None
+    # with the source's up given (GlobalConfig.source_up): the answer's angle between the two ups (None: not given)
+    tilt_deg: float | None = None
 
 
 def stable(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
@@ -154,9 +156,21 @@ def _ambiguity(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     return None
 
 
+def up_tilted(tilt: float | None, cfg: GlobalConfig) -> str | None:
+    """Shared by the global stage and the pipeline's final pose: the source's up, given, must stay up."""
+    if tilt is not None and tilt > cfg.max_up_tilt_deg:
+        return (f"the answer tilts the source's given up {tilt:.1f} deg from the target's "
+                f"(max_up_tilt_deg {cfg.max_up_tilt_deg:g})")
+    return None
+
+
+def _tilt(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
+    return up_tilted(e.tilt_deg, cfg)
+
+
 # in the order they are reported: the global stage names the first that fails
-GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _fitness, _coverage, _overlap, _coincidence,
-                              _scale_range, _scale_pinned, _ambiguity]
+GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _tilt, _fitness, _coverage, _overlap,
+                              _coincidence, _scale_range, _scale_pinned, _ambiguity]
 
 
 def first_failure(checks: list[Check], evidence: GlobalEvidence, cfg: GlobalConfig) -> str | None:

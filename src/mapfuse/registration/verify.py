@@ -14,7 +14,7 @@ import numpy as np
 from mapfuse import transforms as tf
 from mapfuse.errors import MapfuseError
 from mapfuse.geometry.neighbors import NeighborIndex
-from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
+from mapfuse.registration.candidates import Candidate, distinct_poses, overlap, tilt_deg
 from mapfuse.registration.fine import register
 from mapfuse.registration.pool import resolve_threads, run_jobs
 from mapfuse.registration.prepared import PreparedCloud
@@ -115,7 +115,8 @@ def _map_in_order(fn, jobs: list, num_threads: int, warm) -> list:
 
 
 def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented: bool = False,
-           tgt_prep: PreparedCloud | None = None, schedules: tuple | None = None) -> Verified:
+           tgt_prep: PreparedCloud | None = None, schedules: tuple | None = None,
+           up: np.ndarray | None = None) -> Verified:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
     at a tight threshold: coarse consensus alone cannot separate look-alike poses. When a clearly
     different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1).
@@ -123,7 +124,9 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     rivals: a pose that the observations rule out is not an alternative. With both viewpoints
     (``oriented``) the refinement closes its window and the score subtracts the contradictions, since
     the overlaps compared there can be small. ``schedules``: rigid narrowing refinements (refine_narrowing's
-    windows), each candidate judged once per schedule, instead of the default refinement."""
+    windows), each candidate judged once per schedule, instead of the default refinement. ``up``: both clouds'
+    up (the source turned onto the target's, GlobalConfig.source_up): a refinement that tilts it more than
+    ``max_up_tilt_deg`` is implausible, neither chosen nor a rival."""
     # one prepared target (tree, normals) for every refinement below instead of one per call
     tgt_fit = tgt_prep if tgt_prep is not None else PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS)
     # what stays the same across candidates is made once: the target's range image, and per source
@@ -147,6 +150,8 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
         viol = alignment_violation(r.T_target_source, cand.src_d, tgt_d, *viewpoints, tolerance=eps,
                                    source_image=source_image, target_image=target_image)
         plausible = viol is None or viol <= cfg.max_free_space_violation
+        if up is not None and tilt_deg(r.T_target_source, up) > cfg.max_up_tilt_deg:
+            plausible = False
         if oriented:
             # min, not the geometric mean: shrinking the source raises its fitness but never the coverage
             score = min(fitness, coverage) - cfg.free_space_weight * viol
