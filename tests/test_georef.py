@@ -225,3 +225,53 @@ def test_rigid_drone_map_without_fix_is_never_confidently_wrong(data_dir, tmp_pa
     except RegistrationError:
         return  # refused: acceptable
     assert res.metrics["trajectory"]["corrected"]["rmse_m"] < 2.0  # feet; with a rough fix it is 0.11
+
+
+def _moving_up(traj: Trajectory, gt: Trajectory) -> np.ndarray:
+    """The moving map's up in its own frame, as a VIO knows gravity: its first pose's orientation against the
+    ground truth's (the drift makes it a little off)."""
+    return traj.poses[0][:3, :3] @ gt.poses[0][:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_rigid_drone_map_without_fix_solved_with_up(data_dir, tmp_path, seed):
+    """The drone maps of tests/fleet_cases.py (real urban tile, no initial guess) with the moving map's up given
+    (GlobalConfig.source_up): the search turns the map about the vertical only and must find the pose. Without
+    it, seed 5 is refused (its positions under the surface) and seed 4 laid 131 deg off."""
+    from fleet_cases import drone_job, read_urban
+
+    from mapfuse.georef import GeorefConfig
+
+    ref = read_urban(data_dir)
+    drone_job(ref, seed, tmp_path / "job", with_init=False)
+    job = tmp_path / "job"
+    traj, gt = read_trajectory(job / "traj.tum"), read_trajectory(job / "gt.tum")
+    up = _moving_up(traj, gt)
+    res = georeference(ref, read_cloud(job / "map.ply"), traj, gt, None,
+                       GeorefConfig(with_scale=False, global_config={"source_up": list(up)}))
+    assert res.metrics["trajectory"]["corrected"]["rmse_m"] < 2.0  # feet; with a rough fix it is 0.11
+
+
+def test_cli_georef_up_tolerates_a_gravity_a_few_degrees_off(data_dir, tmp_path, capsys):
+    """`mapfuse georef --up X,Y,Z` with the up 2 deg off (a VIO's gravity is good to about 1 deg): still solved;
+    an up pointing sideways (a wrong axis) is refused, not laid on its side."""
+    from fleet_cases import drone_job, read_urban
+
+    ref = read_urban(data_dir)
+    drone_job(ref, 4, tmp_path / "job", with_init=False)
+    job = tmp_path / "job"
+    traj, gt = read_trajectory(job / "traj.tum"), read_trajectory(job / "gt.tum")
+    up = _moving_up(traj, gt)
+    side = np.cross(up, [1.0, 0.0, 0.0])
+    off = tf.so3_exp(np.radians(2.0) * side / np.linalg.norm(side)) @ up
+    base = ["georef", "--reference", str(data_dir / "lidar_urban_las_pdal/4_6_crop.las"), "--moving",
+            str(job / "map.ply"), "--trajectory", str(job / "traj.tum"), "--ground-truth", str(job / "gt.tum"),
+            "--no-scale"]
+    assert main(base + ["--up=" + ",".join(f"{x:.6f}" for x in off), "-o", str(tmp_path / "out")]) == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["trajectory"]["corrected"]["rmse_m"] < 2.0
+    capsys.readouterr()
+    sideways = np.cross(up, side)
+    assert main(base + ["--up=" + ",".join(f"{x:.6f}" for x in sideways), "-o", str(tmp_path / "out2")]) == 3
+    assert "unreliable" in capsys.readouterr().err
+    assert not (tmp_path / "out2").exists()

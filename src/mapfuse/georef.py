@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +152,9 @@ def georeference(reference: PointCloud, moving: PointCloud, trajectory: Trajecto
     if ground_truth is not None:  # fail before the expensive work when the stamps cannot match
         associate(ground_truth, trajectory, "interpolate", cfg.max_dt)
     gcfg = config_from_dict(GlobalConfig, cfg.global_config, "GeorefConfig.global_config")
+    if gcfg.source_up is not None and "target_up" not in cfg.global_config:
+        # the moving map's up is given: the reference's is its up_axis
+        gcfg = replace(gcfg, target_up=tuple(float(a == cfg.up_axis) for a in range(3)))
     fcfg = cfg.fine()
     reg = register_coarse_to_fine(moving, reference, init=init, with_scale=cfg.with_scale, global_config=gcfg,
                                   fine_config=fcfg, min_fitness=cfg.min_fitness,

@@ -137,6 +137,20 @@ finite_float = ranged(float)
 positive_float = ranged(float, 0.0, lo_open=True)
 nonnegative_float = ranged(float, 0.0)
 positive_int = ranged(int, 1)
+
+
+def direction(text: str) -> tuple[float, float, float]:
+    """A ``type=`` for a direction "X,Y,Z" (three finite numbers, not all zero), e.g. ``--up 0,0,1``."""
+    import argparse
+    import math
+
+    parts = str(text).split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a direction as X,Y,Z (e.g. 0,0,1)")
+    v = tuple(_number(p.strip()) for p in parts)
+    if math.hypot(*v) == 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: a direction must not be zero")
+    return v
 nonnegative_int = ranged(int, 0)
 
 

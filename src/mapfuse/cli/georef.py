@@ -6,7 +6,7 @@ import argparse
 from dataclasses import fields
 from pathlib import Path
 
-from mapfuse.cli.common import examples, load_yaml, positive_float, status
+from mapfuse.cli.common import direction, examples, load_yaml, positive_float, status
 from mapfuse.errors import InputError
 from mapfuse.choices import REGISTRATION_METHODS as METHODS, TRAJECTORY_FORMATS
 
@@ -28,6 +28,10 @@ def add_parser(sub) -> None:
     p.add_argument("--trajectory-format", choices=TRAJECTORY_FORMATS, help="when the extension does not tell")
     p.add_argument("--init", help="rough T_reference_moving (4x4 similarity text file)")
     p.add_argument("--method", choices=METHODS, help="fine registration method (default gicp)")
+    p.add_argument("--up", type=direction, metavar="X,Y,Z",
+                   help="the moving map's up direction in its own frame (gravity, as a drone's VO / VIO map knows it; "
+                        "e.g. 0,0,1); the reference's up is its up_axis (z). The search then turns the moving map "
+                        "about it only (yaw), and an answer that tilts it is refused (a leading minus: --up=-1,0,0)")
     p.add_argument("--no-scale", action="store_true", help="the moving map is metric: estimate SE(3) only")
     p.add_argument("--units-per-metre", type=positive_float,
                    help="reference units per metre (default: from the reference's CRS, else 1); an override")
@@ -60,6 +64,9 @@ def config_from_args(args: argparse.Namespace):
         data["with_scale"] = False
     if args.units_per_metre is not None:
         data["units_per_metre"] = args.units_per_metre
+    if getattr(args, "up", None) is not None:
+        gc = data.get("global_config") if isinstance(data.get("global_config"), dict) else {}
+        data["global_config"] = {**gc, "source_up": list(args.up)}
     try:  # nested keys are checked here too: a bad one is named now, not after minutes of work
         return GeorefConfig(**data)
     except InputError as exc:

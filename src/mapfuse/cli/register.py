@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from mapfuse.cli.common import (examples, finite_float, nonnegative_float, positive_float, positive_int, ranged,
-                                status, write_json)
+from mapfuse.cli.common import (direction, examples, finite_float, nonnegative_float, positive_float, positive_int,
+                                ranged, status, write_json)
 from mapfuse.choices import CLOUD_FORMATS, REGISTRATION_METHODS as METHODS, ROBUST_KERNELS as KERNELS
 from mapfuse.errors import DegenerateGeometryError, RegistrationError
 
@@ -37,6 +37,10 @@ def add_parser(sub) -> None:
         p.add_argument(f"--{who}-viewpoint", type=finite_float, nargs=3, metavar=("X", "Y", "Z"),
                        help=f"sensor position in the {who} cloud's frame (a single scan); orients normals and, "
                             "with --global, rejects alignments that put points where a sensor saw empty space")
+    p.add_argument("--up", type=direction, metavar="X,Y,Z",
+                   help="with --global: the source's up direction in its own frame (gravity, e.g. 0,0,1 from a VIO "
+                        "map), the target being z-up; the search then turns the source about it only, and an answer "
+                        "that tilts it is refused (a leading minus: --up=-1,0,0)")
     p.add_argument("--format", choices=CLOUD_FORMATS, help="input format when the extension does not tell")
     p.add_argument("--output-cloud", help="write the transformed source here")
     p.add_argument("-o", "--output", help="write the result as JSON")
@@ -60,6 +64,10 @@ def run(args: argparse.Namespace) -> int:
     tgt = read_cloud(args.target, args.format)
     status(f"source {len(src)} points, target {len(tgt)} points")
     init = read_transform(args.init) if args.init else None
+    if args.up is not None and not args.use_global:
+        from mapfuse.errors import InputError
+
+        raise InputError("--up narrows the global search: give it with --global")
     fine = FineConfig(method=args.method, with_scale=args.scale, voxel_size=args.voxel,
                       max_correspondence_distance=args.max_distance, max_iterations=args.max_iterations,
                       kernel=args.kernel, kernel_scale=args.kernel_scale, pyramid_levels=args.pyramid,
@@ -67,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     refusal = None  # the error to exit with, raised only after the result file is written
     if args.use_global:
         res = register_coarse_to_fine(src, tgt, init=init, with_scale=args.scale, global_config=GlobalConfig(
-            source_viewpoint=args.source_viewpoint, target_viewpoint=args.target_viewpoint),
+            source_viewpoint=args.source_viewpoint, target_viewpoint=args.target_viewpoint, source_up=args.up),
                                       fine_config=fine)
         out = res.to_dict()
         fine_res = res.fine_result
