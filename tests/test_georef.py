@@ -207,17 +207,19 @@ def test_demo_other_seeds(seed):
     assert r.metrics["trajectory"]["corrected"]["rmse_m"] < 1.3 * sc.drift_floor_rmse_m
 
 
-def test_rigid_drone_map_without_fix_is_never_confidently_wrong(data_dir, tmp_path):
-    """Real urban tile (4_6_crop.las, US survey feet), a metric drone map cut from it (tests/fleet_cases.py,
-    seed 5), no initial guess: the answer must be right or refused, never trusted and wrong. The global
-    stage lays this map upside down and 37 ft off (fitness 0.965 at its 10-ft threshold); the drone's
-    positions then lie under the tile's surface, which refuses it."""
+@pytest.mark.parametrize("seed", [4, 5])
+def test_rigid_drone_map_without_fix_is_never_confidently_wrong(data_dir, tmp_path, seed):
+    """Real urban tile (4_6_crop.las, US survey feet), a metric drone map cut from it (tests/fleet_cases.py),
+    no initial guess: the answer must be right or refused, never trusted and wrong. The greedy cliques lay
+    seed 5's map upside down and 37 ft off (fitness 0.965 at its 10-ft threshold), seed 4's 131 deg off on 6
+    matches (trusted before the escalation below 10 matches); the drone's positions under the tile's surface
+    make the first implausible, and the full-graph search then finds both (0.02-0.05 deg)."""
     from fleet_cases import drone_job, read_urban
 
     from mapfuse.georef import GeorefConfig
 
     ref = read_urban(data_dir)
-    drone_job(ref, 5, tmp_path / "job", with_init=False)
+    drone_job(ref, seed, tmp_path / "job", with_init=False)
     job = tmp_path / "job"
     try:
         res = georeference(ref, read_cloud(job / "map.ply"), read_trajectory(job / "traj.tum"),

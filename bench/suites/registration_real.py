@@ -205,7 +205,7 @@ def global_rows(pairs: dict, poses: int, threads: int, which: tuple[str, ...] = 
         if peers.available("open3d") and "peers" in which:
             methods += ["open3d FPFH+RANSAC", "open3d FPFH+FGR"]
         stats = {m: {"right": 0, "trusted": 0, "trusted_wrong": 0, "scale_off": 0, "n": 0, "times": [],
-                     "scale_errors_trusted": [], "errors": [], "reasons": []} for m in methods}
+                     "scale_errors_trusted": [], "errors": [], "reasons": [], "consensus": []} for m in methods}
         t_pair = time.perf_counter()
         for _ in range(poses):
             P = tf.make_transform(tf.so3_exp(_random_rotvec(rng)), rng.uniform(-extent, extent, 3))
@@ -214,7 +214,7 @@ def global_rows(pairs: dict, poses: int, threads: int, which: tuple[str, ...] = 
             moved = tf.apply(P, src)
             for m in methods:  # interleaved: every method sees this pose in turn
                 scaled = m == "mapfuse unknown scale"
-                trusted = None
+                trusted = consensus = None
                 t0 = time.perf_counter()
                 try:
                     if m.startswith("mapfuse"):
@@ -222,6 +222,7 @@ def global_rows(pairs: dict, poses: int, threads: int, which: tuple[str, ...] = 
                                                     global_config=GlobalConfig(num_threads=threads),
                                                     fine_config=FineConfig(method="gicp", num_threads=threads))
                         T, trusted, reason = r.T_target_source, r.trustworthy, r.reason
+                        consensus = None if r.global_result is None else r.global_result.consensus
                     elif m == "KISS-Matcher":
                         T, reason = peers.kiss_matcher_global(gvoxel)(moved, tgt), ""
                     else:
@@ -237,6 +238,8 @@ def global_rows(pairs: dict, poses: int, threads: int, which: tuple[str, ...] = 
                 st["right"] += int(right)
                 st["errors"].append([round(e["rotation_error_deg"], 2), round(e["translation_error"], 4),
                                      round(e["scale_error"], 4)])
+                if consensus is not None:
+                    st["consensus"].append([int(consensus), bool(trusted), bool(right)])
                 if trusted is not None:
                     st["trusted"] += int(trusted)
                     st["trusted_wrong"] += int(trusted and not right)
@@ -249,7 +252,9 @@ def global_rows(pairs: dict, poses: int, threads: int, which: tuple[str, ...] = 
             row = {"case": "global", "data": name, "method": m, "poses": st["n"], "right": st["right"],
                    "median_time_s": float(np.median(st["times"])), "errors": st["errors"]}
             if m.startswith("mapfuse"):
-                row.update(trusted=st["trusted"], trusted_wrong=st["trusted_wrong"], refusals=st["reasons"])
+                # the global stage's consensus per pose, with trusted and right
+                row.update(trusted=st["trusted"], trusted_wrong=st["trusted_wrong"], refusals=st["reasons"],
+                           consensus=st["consensus"])
                 if m == "mapfuse unknown scale":
                     row.update(scale_off=st["scale_off"],
                                max_trusted_scale_error=max(st["scale_errors_trusted"], default=None))

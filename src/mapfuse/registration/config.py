@@ -218,6 +218,10 @@ class GlobalConfig:
     # greedy, rigid, no viewpoints: an untrusted answer is searched again with "full" (scanner crops at 12-18 %
     # overlap by area: found 6 of 9 poses vs 2 of 12 greedy; BENCHMARKS.md)
     escalate_to_full: Bool = True
+    # ... and so is a trusted answer of fewer matches than this: near-flat terrain fits a wrong pose of a handful of
+    # matches (urban tile, tests/fleet_cases.py seed 4: consensus 6, 131 deg off, fitness 0.99; the full search: 239
+    # matches, 0.05 deg); the true answers on every real pair of bench/suites/registration_real.py: >= 11
+    escalate_below_consensus: Int = Field(10, ge=0)
     max_graph_matches: Int = Field(12_000, ge=3)  # "full": matches in the graph (n^2 bytes of adjacency)
     graph_tolerance: Pos = 0.5  # "full": pairwise distances agree within this x the inlier threshold
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing

@@ -202,38 +202,56 @@ def _climb(evaluate, n: int, start: int, beyond: int, clear_ratio: float, decisi
 
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
-                    config: GlobalConfig | None = None, **overrides) -> GlobalResult:
+                    config: GlobalConfig | None = None, *, source_positions: np.ndarray | None = None,
+                    up_axis: int = 2, **overrides) -> GlobalResult:
     """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
 
     A rigid pair without sensor positions that the greedy clique search cannot trust is searched again
     over the full compatibility graph (``escalate_to_full``): slower, but it finds the few true matches of a
-    small overlap among many more wrong ones. Its answer replaces the first only if it is trusted."""
+    small overlap among many more wrong ones. Its answer replaces the first only if it is trusted. So is a
+    trusted answer of a small consensus (``escalate_below_consensus``), which the full search must not contradict.
+
+    ``source_positions``: where the source's sensor was (its trajectory, source frame). A candidate that puts most
+    of them under the target's lowest surface along ``up_axis`` (trust.positions_below_surface) is implausible in
+    the verification: neither chosen nor a rival, so a pose that fits alike upside down does not make the
+    answer ambiguous, nor win."""
     cfg = replace(config or GlobalConfig(), **overrides)
     if cfg.source_up is not None:
         # the source turned so that its up is the target's: the search then turns it about that axis only, and
         # the answer found for the turned source is composed with the turn
         R0 = rotation_onto(cfg.source_up, cfg.target_up)
         vp = None if cfg.source_viewpoint is None else tuple(R0 @ as_viewpoint(cfg.source_viewpoint, "source"))
+        turned = None if source_positions is None else np.asarray(source_positions, float).reshape(-1, 3) @ R0.T
         res = _register_global(as_points(source) @ R0.T, target,
-                               replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search))
+                               replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search), turned, up_axis)
         return replace(res, T_target_source=res.T_target_source @ tf.make_transform(R0))
-    return _register_global(source, target, cfg)
+    return _register_global(source, target, cfg, source_positions, up_axis)
 
 
-def _register_global(source, target, cfg: GlobalConfig) -> GlobalResult:
+def _register_global(source, target, cfg: GlobalConfig, positions=None, up_axis: int = 2) -> GlobalResult:
     t0 = time.perf_counter()
-    first = _register_once(source, target, cfg)
-    if (first.trustworthy or not cfg.escalate_to_full or cfg.clique_search != "greedy" or cfg.with_scale
-            or both_viewpoints(cfg)):
+    first = _register_once(source, target, cfg, positions, up_axis)
+    weak = first.trustworthy and first.consensus < cfg.escalate_below_consensus
+    if ((first.trustworthy and not weak) or not cfg.escalate_to_full or cfg.clique_search != "greedy"
+            or cfg.with_scale or both_viewpoints(cfg)):
         return first
-    full = _register_once(source, target, replace(cfg, clique_search="full"))
-    chosen = full if full.trustworthy else first
-    if not full.trustworthy:
+    full = _register_once(source, target, replace(cfg, clique_search="full"), positions, up_axis)
+    if full.trustworthy:
+        chosen = full
+    elif not first.trustworthy:
         chosen = replace(first, reason=f"{first.reason} (the full-graph search: {full.reason})")
+    elif (full.consensus > first.consensus and
+          distinct_poses(full.T_target_source, first.T_target_source, cfg.inlier_factor * first.voxel_size_target)):
+        # a weakly supported answer that a larger consensus elsewhere contradicts is not trusted
+        chosen = replace(first, trustworthy=False, low_overlap=False,
+                         reason=f"consensus {first.consensus} only, and the full-graph search's best pose "
+                                f"(consensus {full.consensus}) lies elsewhere ({full.reason})")
+    else:
+        chosen = first
     return replace(chosen, time_s=time.perf_counter() - t0)
 
 
-def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
+def _register_once(source, target, cfg: GlobalConfig, positions=None, up_axis: int = 2) -> GlobalResult:
     t0 = time.perf_counter()
     src_all, tgt_all = as_points(source), as_points(target)
     for name, pts in (("source", src_all), ("target", tgt_all)):
@@ -241,6 +259,10 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             raise InputError(f"{name} cloud has {len(pts)} points; global registration needs at least 20")
     cs, ct = src_all.mean(axis=0), tgt_all.mean(axis=0)
     src_c, tgt_c = src_all - cs, tgt_all - ct
+    if positions is not None and len(positions) and cfg.max_positions_below_surface < 1.0:
+        positions = _every_nth(np.asarray(positions, float).reshape(-1, 3), 500) - cs
+    else:
+        positions = None
     # the clouds are centred here, so are the sensor positions
     viewpoints = tuple(None if v is None else as_viewpoint(v, name) - c for v, name, c in
                        ((cfg.source_viewpoint, "source", cs), (cfg.target_viewpoint, "target", ct)))
@@ -372,7 +394,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     # the full-graph search's (small-overlap) candidates get narrowing refinements: one wide window drags them off
     narrowing = cfg.clique_search == "full" and not oriented and not cfg.with_scale
     best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep,
-                  schedules=cfg.low_overlap_refine_windows if narrowing else None, up=up)
+                  schedules=cfg.low_overlap_refine_windows if narrowing else None, up=up,
+                  positions=positions, up_axis=up_axis, voxel=vt)
     stability = None
     if not oriented and not cfg.with_scale and (cfg.clique_search == "full" or
                                                 np.sqrt(best.fitness * best.coverage) < cfg.min_overlap):
@@ -394,7 +417,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                               stability_deg=None if stability is None else stability.rotation_deg,
                               stability_voxels=None if stability is None else stability.translation_voxels,
                               rival_scale_ratio=best.rival_scale_ratio, scale_change=rescaled,
-                              tilt_deg=None if up is None else tilt_deg(best.T, up))
+                              tilt_deg=None if up is None else tilt_deg(best.T, up),
+                              positions_below=best.positions_below)
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     if failure is None and stability is not None:
         T_c = polish_low_overlap(best.T, src_c, tgt_c, eps, vt, cfg)

@@ -80,7 +80,7 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     try:
-        g = register_global(src, tgt, gcfg)
+        g = register_global(src, tgt, gcfg, source_positions=source_positions, up_axis=up_axis)
     except RegistrationError as exc:
         if init is None:
             raise

@@ -40,6 +40,8 @@ class GlobalEvidence:
     scale_change: float | None = None
     # with the source's up given (GlobalConfig.source_up): the answer's angle between the two ups (None: not given)
     tilt_deg: float | None = None
+    # with the source's sensor positions given: the fraction of them under the target's surface (None: not tested)
+    positions_below: float | None = None
 
 
 def stable(e: GlobalEvidence, cfg: GlobalConfig) -> bool:
@@ -168,9 +170,16 @@ def _tilt(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
     return up_tilted(e.tilt_deg, cfg)
 
 
+def _positions_below(e: GlobalEvidence, cfg: GlobalConfig) -> str | None:
+    if e.positions_below is not None and e.positions_below > cfg.max_positions_below_surface:
+        return (f"{e.positions_below:.0%} of the sensor positions lie below the target's surface "
+                f"(max {cfg.max_positions_below_surface:.0%}): upside down or inside solids")
+    return None
+
+
 # in the order they are reported: the global stage names the first that fails
-GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _tilt, _fitness, _coverage, _overlap,
-                              _coincidence, _scale_range, _scale_pinned, _ambiguity]
+GLOBAL_CHECKS: list[Check] = [_consensus, _free_space, _contradictions, _tilt, _positions_below, _fitness, _coverage,
+                              _overlap, _coincidence, _scale_range, _scale_pinned, _ambiguity]
 
 
 def first_failure(checks: list[Check], evidence: GlobalEvidence, cfg: GlobalConfig) -> str | None:

@@ -18,7 +18,7 @@ from mapfuse.registration.candidates import Candidate, distinct_poses, overlap, 
 from mapfuse.registration.fine import register
 from mapfuse.registration.pool import resolve_threads, run_jobs
 from mapfuse.registration.prepared import PreparedCloud
-from mapfuse.registration.trust import probed_scale_change
+from mapfuse.registration.trust import positions_below_surface, probed_scale_change
 from mapfuse.registration.visibility import alignment_violation, observed
 
 REFINE_NEIGHBOURS = 10  # normals of the short verification refinements (coarse clouds)
@@ -35,6 +35,7 @@ class Verdict:
     candidate: Candidate
     violation: float | None
     windows: tuple | None = None  # the narrowing refinement's windows that made T (None: the default one)
+    below: float | None = None  # fraction of the sensor positions under the target's surface (None: not tested)
 
     def rank(self) -> tuple:
         return (self.plausible, self.score, self.key)
@@ -56,6 +57,7 @@ class Verified:
     # the best distinct plausible rival's scale / the winner's (None: no rival): near-equal scores at clearly
     # different scales leave the scale undecided
     rival_scale_ratio: float | None = None
+    positions_below: float | None = None  # the winner's Verdict.below
 
 
 def refine_wide(src_d, tgt_d, T0, eps, with_scale):
@@ -116,7 +118,8 @@ def _map_in_order(fn, jobs: list, num_threads: int, warm) -> list:
 
 def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented: bool = False,
            tgt_prep: PreparedCloud | None = None, schedules: tuple | None = None,
-           up: np.ndarray | None = None) -> Verified:
+           up: np.ndarray | None = None, positions: np.ndarray | None = None, up_axis: int = 2,
+           voxel: float | None = None) -> Verified:
     """Refine the leading candidates with a short point-to-plane ICP and keep the one the data fits best
     at a tight threshold: coarse consensus alone cannot separate look-alike poses. When a clearly
     different pose fits almost as well, the answer is ambiguous and says so (``ambiguity`` near 1).
@@ -126,7 +129,9 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     the overlaps compared there can be small. ``schedules``: rigid narrowing refinements (refine_narrowing's
     windows), each candidate judged once per schedule, instead of the default refinement. ``up``: both clouds'
     up (the source turned onto the target's, GlobalConfig.source_up): a refinement that tilts it more than
-    ``max_up_tilt_deg`` is implausible, neither chosen nor a rival."""
+    ``max_up_tilt_deg`` is implausible, neither chosen nor a rival. ``positions``: the source's sensor positions
+    (same frame as its points): a refinement that puts more than ``max_positions_below_surface`` of them under the
+    target's lowest surface along ``up_axis`` (columns and tolerance in ``voxel``) is implausible too."""
     # one prepared target (tree, normals) for every refinement below instead of one per call
     tgt_fit = tgt_prep if tgt_prep is not None else PreparedCloud(tgt_d, k_neighbors=REFINE_NEIGHBOURS)
     # what stays the same across candidates is made once: the target's range image, and per source
@@ -152,12 +157,19 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
         plausible = viol is None or viol <= cfg.max_free_space_violation
         if up is not None and tilt_deg(r.T_target_source, up) > cfg.max_up_tilt_deg:
             plausible = False
+        below = None
+        if positions is not None:
+            frac, tested = positions_below_surface(tf.apply(r.T_target_source, positions), tgt_d, up_axis,
+                                                   cfg.below_surface_cell_voxels * voxel,
+                                                   cfg.below_surface_tolerance_voxels * voxel)
+            below = frac if tested else None
+            plausible = plausible and not (tested and frac > cfg.max_positions_below_surface)
         if oriented:
             # min, not the geometric mean: shrinking the source raises its fitness but never the coverage
             score = min(fitness, coverage) - cfg.free_space_weight * viol
         else:
             score = np.sqrt(fitness * coverage)
-        return Verdict(plausible, float(score), cand.key, r.T_target_source, cand, viol, windows)
+        return Verdict(plausible, float(score), cand.key, r.T_target_source, cand, viol, windows, below)
 
     def judged(job):
         cand, src_fit, windows, T0 = job
@@ -201,7 +213,7 @@ def verify(pool: list[Candidate], tgt_d, index_t, eps, cfg, viewpoints, oriented
     rival_scale_ratio = (float(tf.sim3_decompose(rivals[0].T)[0] / tf.sim3_decompose(top.T)[0]) if rivals else None)
     fitness, coverage, rmse = overlap(top.T, top.candidate.src_d, tgt_d, index_t, eps, source_aids(top.candidate.src_d)[0])
     return Verified(top.T, top.candidate, fitness, coverage, rmse, ambiguity, top.violation, top.score, top.windows,
-                    rival_scale_ratio)
+                    rival_scale_ratio, top.below)
 
 
 def overlap_constraint(T: np.ndarray, src_d: np.ndarray, index_t: NeighborIndex, target_normals: np.ndarray,
