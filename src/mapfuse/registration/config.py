@@ -245,6 +245,10 @@ class GlobalConfig:
     # full search, which finds the truth where the greedy cliques of mutual matches do not (a drone map over the
     # urban tile, tests/fleet_cases.py seed 4: greedy consensus 6, 46 deg off and trusted; full 306, 0.05 deg)
     up_clique_search: Literal["greedy", "full"] = "full"
+    # ... and its scale search, which no decisive candidate ends: under a small drone map, near-flat terrain fits a
+    # larger scale with a wider overlap (seed 4: 1.35x, sqrt(fitness x coverage) 0.71, 121 matches, decisive; the
+    # true scale, never reached by the climb: 274 matches, coverage 0.34); the yaw-consistent consensus tells them apart
+    up_scale_search: Literal["all", "climb"] = "all"
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
     # with viewpoints and an unknown scale: hypotheses whose best candidate overlaps most evenly get that whole share

@@ -81,7 +81,10 @@ def _oriented_normals(points: np.ndarray, radius: float, viewpoint: np.ndarray) 
 
 
 def _decisive(pool, cfg: GlobalConfig) -> bool:
-    """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus."""
+    """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus
+    (never with the source's up given: GlobalConfig.up_scale_search)."""
+    if cfg.source_up is not None:
+        return False
     return any(len(c.inliers) >= cfg.decisive_consensus and np.sqrt(c.fitness * c.coverage) >= cfg.decisive_overlap
                for c in pool)
 
@@ -223,7 +226,8 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         vp = None if cfg.source_viewpoint is None else tuple(R0 @ as_viewpoint(cfg.source_viewpoint, "source"))
         turned = None if source_positions is None else np.asarray(source_positions, float).reshape(-1, 3) @ R0.T
         res = _register_global(as_points(source) @ R0.T, target,
-                               replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search), turned, up_axis)
+                               replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search,
+                                       scale_search=cfg.up_scale_search), turned, up_axis)
         return replace(res, T_target_source=res.T_target_source @ tf.make_transform(R0))
     return _register_global(source, target, cfg, source_positions, up_axis)
 
