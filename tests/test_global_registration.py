@@ -156,3 +156,31 @@ def test_feature_matching_takes_the_configs_thread_count(bunny_pair):
         assert len(one[0]) > 100
         for other in (two, every):
             assert np.array_equal(one[0], other[0]) and np.array_equal(one[1], other[1])
+
+
+def test_cli_register_global_with_up(lidar_pair, tmp_path, capsys):
+    """`mapfuse register --global --up X,Y,Z` on the real LiDAR pair turned by a random rotation: the source's up
+    (the target's z carried into it) narrows the search to a yaw and the answer holds; an up pointing sideways
+    is refused (exit 3, the result file says trusted: false); --up without --global is a usage error."""
+    import json
+
+    from mapfuse.cli.main import main
+    from mapfuse.io import write_cloud
+
+    src, tgt, T_gt = lidar_pair
+    P = tf.make_transform(tf.so3_exp([0.3, -2.0, 0.8]), [30.0, -12.0, 4.0])
+    write_cloud(tmp_path / "src.ply", src.transformed(P))
+    write_cloud(tmp_path / "tgt.ply", tgt)
+    up = (P @ tf.invert(T_gt))[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    base = ["register", str(tmp_path / "src.ply"), str(tmp_path / "tgt.ply"), "--global"]
+    assert main(base + ["--up=" + ",".join(f"{x:.6f}" for x in up), "-o", str(tmp_path / "r.json")]) == 0
+    out = json.loads((tmp_path / "r.json").read_text())
+    assert out["trusted"]
+    rot, trans, _ = _errors_in_source_frame(np.asarray(out["T_target_source"]), P, T_gt)
+    assert rot < 1.0 and trans < 0.5, (rot, trans)
+    sideways = np.cross(up, [1.0, 0.0, 0.0])
+    assert main(base + ["--up=" + ",".join(f"{x:.6f}" for x in sideways), "-o", str(tmp_path / "r2.json")]) == 3
+    assert json.loads((tmp_path / "r2.json").read_text())["trusted"] is False
+    capsys.readouterr()
+    assert main(["register", str(tmp_path / "src.ply"), str(tmp_path / "tgt.ply"), "--up", "0,0,1"]) == 2
+    assert "--global" in capsys.readouterr().err
