@@ -249,6 +249,9 @@ class GlobalConfig:
     # larger scale with a wider overlap (seed 4: 1.35x, sqrt(fitness x coverage) 0.71, 121 matches, decisive; the
     # true scale, never reached by the climb: 274 matches, coverage 0.34); the yaw-consistent consensus tells them apart
     up_scale_search: Literal["all", "climb"] = "all"
+    # ... and its graph's matches (max_graph_matches with the up): the yaw test leaves the true clique large in a
+    # sample (seed 4, unknown scale: 132 of 274 matches at 4,000, the same pose 0.39 deg off) at a third of the time
+    up_max_graph_matches: Int = Field(4000, ge=3)
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
     # with viewpoints and an unknown scale: hypotheses whose best candidate overlaps most evenly get that whole share

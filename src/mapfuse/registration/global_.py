@@ -227,7 +227,9 @@ def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.nda
         turned = None if source_positions is None else np.asarray(source_positions, float).reshape(-1, 3) @ R0.T
         res = _register_global(as_points(source) @ R0.T, target,
                                replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search,
-                                       scale_search=cfg.up_scale_search), turned, up_axis)
+                                       scale_search=cfg.up_scale_search,
+                                       max_graph_matches=min(cfg.max_graph_matches, cfg.up_max_graph_matches)),
+                               turned, up_axis)
         return replace(res, T_target_source=res.T_target_source @ tf.make_transform(R0))
     return _register_global(source, target, cfg, source_positions, up_axis)
 
