@@ -26,9 +26,9 @@ sys.path.insert(0, str(ROOT / "tests"))  # fleet_cases: the cases the tests buil
 
 from fleet_cases import drone_job, read_urban  # noqa: E402
 
-from mapfuse.errors import RegistrationError  # noqa: E402
-from mapfuse.georef import GeorefConfig, georeference  # noqa: E402
+from mapfuse.core.errors import RegistrationError  # noqa: E402
 from mapfuse.io import read_cloud, read_trajectory  # noqa: E402
+from mapfuse.jobs.georef import GeorefConfig, georeference  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 RIGHT_FT = 2.0
