@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Literal, Optional
 
+import numpy as np
 from pydantic import Field
 
 from mapfuse.core.errors import InputError
@@ -136,6 +137,10 @@ class GlobalConfig:
     # greedy, rigid, no viewpoints: an untrusted answer is searched again with "full" (scanner crops at 12-18 %
     # overlap by area: found 6 of 9 poses vs 2 of 12 greedy; BENCHMARKS.md)
     escalate_to_full: Bool = True
+    # ... and so is a trusted answer of fewer matches than this: near-flat terrain fits a wrong pose of a handful of
+    # matches (urban tile, tests/fleet_cases.py seed 4: consensus 6, 131 deg off, fitness 0.99; the full search: 239
+    # matches, 0.05 deg); the true answers on every real pair of bench/suites/registration_real.py: >= 11
+    escalate_below_consensus: Int = Field(10, ge=0)
     max_graph_matches: Int = Field(12_000, ge=3)  # "full": matches in the graph (n^2 bytes of adjacency)
     graph_tolerance: Pos = 0.5  # "full": pairwise distances agree within this x the inlier threshold
     verify_candidates: Int = Field(5, ge=1)  # candidates refined by ICP before choosing
@@ -148,6 +153,24 @@ class GlobalConfig:
     source_viewpoint: Viewpoint = None
     target_viewpoint: Viewpoint = None
     max_free_space_violation: Fraction = 0.08  # true poses <= 0.064, wrong ones >= 0.10 (bunny, LiDAR)
+    # the source's up direction in its own frame (gravity, as a drone's VO / VIO map knows it): given, the search
+    # turns the source about the target's up only (yaw), and an answer tilting one up from the other by more than
+    # max_up_tilt_deg is refused. A VIO's roll / pitch are observable (about 1 deg); the wrong answers this rules
+    # out on the aerial / ground cases of tests/jobs/test_georef.py are tilted 40-180 deg (flips, walls laid on roofs)
+    source_up: Viewpoint = None
+    target_up: Viewpoint = (0.0, 0.0, 1.0)  # the target's up (a geo-referenced map: z)
+    max_up_tilt_deg: Pos = Field(5.0, le=45)
+    # the clique search with source_up: the yaw test (two agreements per pair) prunes the top-k graph enough for the
+    # full search, which finds the truth where the greedy cliques of mutual matches do not (a drone map over the
+    # urban tile, tests/fleet_cases.py seed 4: greedy consensus 6, 46 deg off and trusted; full 306, 0.05 deg)
+    up_clique_search: Literal["greedy", "full"] = "full"
+    # ... and its scale search, which no decisive candidate ends: under a small drone map, near-flat terrain fits a
+    # larger scale with a wider overlap (seed 4: 1.35x, sqrt(fitness x coverage) 0.71, 121 matches, decisive; the
+    # true scale, never reached by the climb: 274 matches, coverage 0.34); the yaw-consistent consensus tells them apart
+    up_scale_search: Literal["all", "climb"] = "all"
+    # ... and its graph's matches (max_graph_matches with the up): the yaw test leaves the true clique large in a
+    # sample (seed 4, unknown scale: 132 of 274 matches at 4,000, the same pose 0.39 deg off) at a third of the time
+    up_max_graph_matches: Int = Field(4000, ge=3)
     free_space_weight: NonNeg = 5.0  # with both viewpoints: score = min(fitness, coverage) - weight x violation
     verify_per_hypothesis: Int = Field(12, ge=1)  # with viewpoints: candidates screened per scale hypothesis
     # with viewpoints and an unknown scale: hypotheses whose best candidate overlaps most evenly get that whole share
@@ -190,6 +213,12 @@ class GlobalConfig:
     num_threads: Int = Field(2, ge=0)  # neighbour search and refinements; 0: every core
 
     def __post_init__(self):
+        for name in ("source_up", "target_up"):
+            v = getattr(self, name)
+            if v is not None and not np.linalg.norm(v) > 0:
+                raise InputError(f"GlobalConfig.{name}: a direction must not be zero, got {v}")
+        if self.source_up is not None and self.target_up is None:
+            raise InputError("GlobalConfig.target_up: needed with source_up (the target's up direction)")
         lo, hi = self.scale_range
         if not lo < hi:
             raise InputError(f"GlobalConfig.scale_range: the lower bound must be below the upper, got ({lo}, {hi})")

@@ -40,6 +40,8 @@ from mapfuse.registration.candidates import (  # noqa: F401 (greedy_cliques, rob
     overlap,
     pair_candidates,
     robust_similarity,
+    rotation_onto,
+    tilt_deg,
     top_k_both_ways,
 )
 from mapfuse.registration.config import GlobalConfig, both_viewpoints
@@ -85,7 +87,10 @@ def _oriented_normals(points: np.ndarray, radius: float, viewpoint: np.ndarray) 
 
 
 def _decisive(pool, cfg: GlobalConfig) -> bool:
-    """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus."""
+    """A candidate that no other scale hypothesis is likely to beat: wide overlap and a large consensus
+    (never with the source's up given: GlobalConfig.up_scale_search)."""
+    if cfg.source_up is not None:
+        return False
     return any(len(c.inliers) >= cfg.decisive_consensus and np.sqrt(c.fitness * c.coverage) >= cfg.decisive_overlap
                for c in pool)
 
@@ -206,26 +211,59 @@ def _climb(evaluate, n: int, start: int, beyond: int, clear_ratio: float, decisi
 
 
 def register_global(source: PointCloud | np.ndarray, target: PointCloud | np.ndarray,
-                    config: GlobalConfig | None = None, **overrides) -> GlobalResult:
+                    config: GlobalConfig | None = None, *, source_positions: np.ndarray | None = None,
+                    up_axis: int = 2, **overrides) -> GlobalResult:
     """Estimate T_target_source (a similarity when ``with_scale``) with no initial guess.
 
     A rigid pair without sensor positions that the greedy clique search cannot trust is searched again
     over the full compatibility graph (``escalate_to_full``): slower, but it finds the few true matches of a
-    small overlap among many more wrong ones. Its answer replaces the first only if it is trusted."""
+    small overlap among many more wrong ones. Its answer replaces the first only if it is trusted. So is a
+    trusted answer of a small consensus (``escalate_below_consensus``), which the full search must not contradict.
+
+    ``source_positions``: where the source's sensor was (its trajectory, source frame). A candidate that puts most
+    of them under the target's lowest surface along ``up_axis`` (trust.positions_below_surface) is implausible in
+    the verification: neither chosen nor a rival, so a pose that fits alike upside down does not make the
+    answer ambiguous, nor win."""
     cfg = replace(config or GlobalConfig(), **overrides)
+    if cfg.source_up is not None:
+        # the source turned so that its up is the target's: the search then turns it about that axis only, and
+        # the answer found for the turned source is composed with the turn
+        R0 = rotation_onto(cfg.source_up, cfg.target_up)
+        vp = None if cfg.source_viewpoint is None else tuple(R0 @ as_viewpoint(cfg.source_viewpoint, "source"))
+        turned = None if source_positions is None else np.asarray(source_positions, float).reshape(-1, 3) @ R0.T
+        res = _register_global(as_points(source) @ R0.T, target,
+                               replace(cfg, source_viewpoint=vp, clique_search=cfg.up_clique_search,
+                                       scale_search=cfg.up_scale_search,
+                                       max_graph_matches=min(cfg.max_graph_matches, cfg.up_max_graph_matches)),
+                               turned, up_axis)
+        return replace(res, T_target_source=res.T_target_source @ tf.make_transform(R0))
+    return _register_global(source, target, cfg, source_positions, up_axis)
+
+
+def _register_global(source, target, cfg: GlobalConfig, positions=None, up_axis: int = 2) -> GlobalResult:
     t0 = time.perf_counter()
-    first = _register_once(source, target, cfg)
-    if (first.trustworthy or not cfg.escalate_to_full or cfg.clique_search != "greedy" or cfg.with_scale
-            or both_viewpoints(cfg)):
+    first = _register_once(source, target, cfg, positions, up_axis)
+    weak = first.trustworthy and first.consensus < cfg.escalate_below_consensus
+    if ((first.trustworthy and not weak) or not cfg.escalate_to_full or cfg.clique_search != "greedy"
+            or cfg.with_scale or both_viewpoints(cfg)):
         return first
-    full = _register_once(source, target, replace(cfg, clique_search="full"))
-    chosen = full if full.trustworthy else first
-    if not full.trustworthy:
+    full = _register_once(source, target, replace(cfg, clique_search="full"), positions, up_axis)
+    if full.trustworthy:
+        chosen = full
+    elif not first.trustworthy:
         chosen = replace(first, reason=f"{first.reason} (the full-graph search: {full.reason})")
+    elif (full.consensus > first.consensus and
+          distinct_poses(full.T_target_source, first.T_target_source, cfg.inlier_factor * first.voxel_size_target)):
+        # a weakly supported answer that a larger consensus elsewhere contradicts is not trusted
+        chosen = replace(first, trustworthy=False, low_overlap=False,
+                         reason=f"consensus {first.consensus} only, and the full-graph search's best pose "
+                                f"(consensus {full.consensus}) lies elsewhere ({full.reason})")
+    else:
+        chosen = first
     return replace(chosen, time_s=time.perf_counter() - t0)
 
 
-def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
+def _register_once(source, target, cfg: GlobalConfig, positions=None, up_axis: int = 2) -> GlobalResult:
     t0 = time.perf_counter()
     src_all, tgt_all = as_points(source), as_points(target)
     for name, pts in (("source", src_all), ("target", tgt_all)):
@@ -233,6 +271,10 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             raise InputError(f"{name} cloud has {len(pts)} points; global registration needs at least 20")
     cs, ct = src_all.mean(axis=0), tgt_all.mean(axis=0)
     src_c, tgt_c = src_all - cs, tgt_all - ct
+    if positions is not None and len(positions) and cfg.max_positions_below_surface < 1.0:
+        positions = _every_nth(np.asarray(positions, float).reshape(-1, 3), 500) - cs
+    else:
+        positions = None
     # the clouds are centred here, so are the sensor positions
     viewpoints = tuple(None if v is None else as_viewpoint(v, name) - c for v, name, c in
                        ((cfg.source_viewpoint, "source", cs), (cfg.target_viewpoint, "target", ct)))
@@ -248,6 +290,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     # both sensors known: normals get their true sign, features keep it, and oriented pairs propose poses
     oriented = both_viewpoints(cfg)
     eps = cfg.inlier_factor * vt
+    # the source already turned onto the target's up (register_global): rotations about it only
+    up = None if cfg.source_up is None else np.asarray(cfg.target_up, float) / np.linalg.norm(cfg.target_up)
+    sin_tilt = float(np.sin(np.radians(cfg.max_up_tilt_deg)))
 
     if cfg.with_scale:
         hyps = prior * cfg.scale_hypothesis_span ** np.linspace(-1, 1, cfg.scale_hypotheses)
@@ -305,7 +350,7 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
         src_d, n_s, f_s = features
         if cfg.clique_search == "full":
             si, ti = top_k_both_ways(f_s, f_t, cfg.top_k_matches, tree_t, cfg.num_threads)
-            found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg)
+            found = full_graph_candidates(src_d[si], tgt_d[ti], s_h, band, eps, cfg, up, sin_tilt)
         else:
             # one pair of feature queries for every matcher of this hypothesis
             nb = feature_neighbours(f_s, f_t, tree_t, cfg.num_threads, back_for_nearest_only=not oriented)
@@ -313,7 +358,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                                     neighbours=nb)
             if len(si) < 100:  # filters too strict for this pair: fall back to plain nearest features
                 si, ti = match_features(f_s, f_t, False, 1.0, cfg.max_correspondences, neighbours=nb)
-            found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds)
+            found = robust_similarity(src_d[si], tgt_d[ti], s_h, band, eps, cfg.with_scale, cfg.clique_seeds,
+                                      up, sin_tilt)
         if oriented:
             wi, wj = nearest_both_ways(f_s, f_t, tree_t, neighbours=nb if cfg.clique_search != "full" else None,
                                        num_threads=cfg.num_threads)
@@ -332,6 +378,9 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
             report.append(rep)
             if cfg.with_scale and not (s_h / band ** 2 <= scale <= s_h * band ** 2):
                 rep["rejected"] = "scale left its hypothesis band"
+                continue
+            if up is not None and tilt_deg(T, up) > cfg.max_up_tilt_deg:  # an oriented pair's pose may tilt
+                rep["rejected"] = "tilts the source's up"
                 continue
             fitness, coverage, rmse = overlap(T, coarse_s, coarse_t, index_t, eps, index_s)
             rep.update(fitness=fitness, coverage=coverage)
@@ -357,7 +406,8 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
     # the full-graph search's (small-overlap) candidates get narrowing refinements: one wide window drags them off
     narrowing = cfg.clique_search == "full" and not oriented and not cfg.with_scale
     best = verify(chosen, tgt_d, index_t, eps, cfg, viewpoints, oriented, tgt_prep,
-                  schedules=cfg.low_overlap_refine_windows if narrowing else None)
+                  schedules=cfg.low_overlap_refine_windows if narrowing else None, up=up,
+                  positions=positions, up_axis=up_axis, voxel=vt)
     stability = None
     if not oriented and not cfg.with_scale and (cfg.clique_search == "full" or
                                                 np.sqrt(best.fitness * best.coverage) < cfg.min_overlap):
@@ -378,10 +428,14 @@ def _register_once(source, target, cfg: GlobalConfig) -> GlobalResult:
                               constraint=constraint, full_graph=cfg.clique_search == "full",
                               stability_deg=None if stability is None else stability.rotation_deg,
                               stability_voxels=None if stability is None else stability.translation_voxels,
-                              rival_scale_ratio=best.rival_scale_ratio, scale_change=rescaled)
+                              rival_scale_ratio=best.rival_scale_ratio, scale_change=rescaled,
+                              tilt_deg=None if up is None else tilt_deg(best.T, up),
+                              positions_below=best.positions_below)
     failure = first_failure(GLOBAL_CHECKS, evidence, cfg)
     if failure is None and stability is not None:
         T_c = polish_low_overlap(best.T, src_c, tgt_c, eps, vt, cfg)
+        if up is not None and tilt_deg(T_c, up) > cfg.max_up_tilt_deg:
+            T_c = best.T
         T = tf.translation_matrix(ct) @ T_c @ tf.translation_matrix(-cs)
     return GlobalResult(
         T_target_source=T, scale=scale, consensus=evidence.consensus, num_correspondences=int(best.candidate.matches),

@@ -16,6 +16,7 @@ import numpy as np
 from mapfuse.core import transforms as tf
 from mapfuse.core.cloud import PointCloud, as_points
 from mapfuse.core.errors import MapfuseError, RegistrationError
+from mapfuse.registration.candidates import tilt_deg
 from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoints
 from mapfuse.registration.fine import gicp_covariance_for, neighbours_for, register, voxel_downsample
 from mapfuse.registration.global_search import default_voxel, distinct_poses, register_global
@@ -26,6 +27,7 @@ from mapfuse.registration.trust import (
     scale_not_settled,
     scale_profile,
     sensor_below_surface,
+    up_tilted,
 )
 from mapfuse.registration.visibility import alignment_violation
 
@@ -84,7 +86,7 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     try:
-        g = register_global(src, tgt, gcfg)
+        g = register_global(src, tgt, gcfg, source_positions=source_positions, up_axis=up_axis)
     except RegistrationError as exc:
         if init is None:
             raise
@@ -171,6 +173,10 @@ def register_coarse_to_fine(source: PointCloud | np.ndarray, target: PointCloud 
         problems.append(f"scale unstable: global {g.scale:.4g}, refined {fine.scale:.4g}")
     if free_space(violation, gcfg):
         problems.append(free_space(violation, gcfg))
+    if gcfg.source_up is not None:  # the fine stage turns freely; its answer must keep the given up
+        tilted = up_tilted(tilt_deg(fine.T_target_source, gcfg.source_up, gcfg.target_up), gcfg)
+        if tilted:
+            problems.append(tilted)
     if source_positions is not None and len(source_positions):
         below = sensor_below_surface(tf.apply(fine.T_target_source, np.asarray(source_positions, float)), tgt,
                                      up_axis, g_voxel, gcfg)
