@@ -48,6 +48,21 @@ def test_georef_from_moving_images(demo_run, tmp_path, capsys):
     assert (out / "vo/trajectory.tum").is_file() and (out / "vo/map.ply").is_file()
 
 
+def test_georef_moving_images_take_the_vo_settings(demo_run, tmp_path, capsys):
+    """The VO behind --moving-images is configurable: --features (klt / orb) and a --vo-config file."""
+    inp = demo_run / "inputs"
+    (tmp_path / "vo.yaml").write_text("bundle:\n  window: 6\n")
+    rc = main(["georef", "--reference", str(inp / "reference_map.ply"), "--moving-images", str(inp / "images"),
+               "--calib", str(inp / "calib.yaml"), "--init", str(inp / "init_guess.txt"), "--features", "klt",
+               "--vo-config", str(tmp_path / "vo.yaml"), "-o", str(tmp_path / "g")])
+    assert rc == 0
+    used = json.loads((tmp_path / "g/vo/config.json").read_text())["vo"]
+    assert used["features"]["detector"] == "klt" and used["bundle"]["window"] == 6
+    rc = main(["georef", "--reference", str(inp / "reference_map.ply"), "--moving", str(inp / "reference_map.ply"),
+               "--trajectory", str(inp / "drone_ground_truth.tum"), "--features", "orb", "-o", str(tmp_path / "h")])
+    assert rc == InputError.exit_code and "set the VO of --moving-images" in capsys.readouterr().err
+
+
 def test_georef_moving_images_needs_a_calibration(demo_run, tmp_path, capsys):
     inp = demo_run / "inputs"
     rc = main(["georef", "--reference", str(inp / "reference_map.ply"), "--moving-images", str(inp / "images"),

@@ -25,6 +25,9 @@ def add_parser(sub) -> None:
                    "(folder, glob or video); mapfuse vo makes its map and trajectory (needs --calib)")
     p.add_argument("--calib", help="calibration of --moving-images (any format `mapfuse vo` reads)")
     p.add_argument("--right-images", help="right images for --moving-images: stereo VO (metric)")
+    p.add_argument("--vo-config", help="with --moving-images: YAML of the VO's settings (`mapfuse defaults vo`)")
+    p.add_argument("--features", choices=["klt", "orb"], help="with --moving-images: the VO's front end, KLT tracks "
+                   "(default) or ORB keypoints as the aerial/ground paper uses (overrides features.detector)")
     p.add_argument("--ground-truth", help="ground-truth trajectory of the moving robot in the reference frame")
     p.add_argument("--trajectory-format", choices=TRAJECTORY_FORMATS, help="when the extension does not tell")
     p.add_argument("--init", help="rough T_reference_moving (4x4 similarity text file)")
@@ -81,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     from mapfuse.jobs.georef import georeference, write_outputs
 
     inputs = [args.reference, args.moving, args.trajectory, args.ground_truth, args.init, args.config,
-              args.moving_images, args.right_images, args.calib]
+              args.moving_images, args.right_images, args.calib, args.vo_config]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
     cfg = config_from_args(args)
     geo = resolve_geo(args.reference, args.crs)
@@ -90,8 +93,10 @@ def run(args: argparse.Namespace) -> int:
     ref = read_cloud(args.reference)
     vo = None
     if args.moving_images:
-        vo = moving_from_images(args)
+        vo, vo_cfg = moving_from_images(args)
         mov, traj = vo.map, vo.trajectory
+    elif args.vo_config or args.features:
+        raise InputError("--vo-config / --features set the VO of --moving-images")
     elif not (args.moving and args.trajectory):
         raise InputError("give --moving and --trajectory, or --moving-images with --calib")
     else:
@@ -105,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         res.metrics["crs"] = geo.describe()
     extras = []
     if vo is not None:  # inside the output set: a failed run leaves nothing behind, a kill no half of it
-        extras.append(lambda tmp: write_vo_folder(args, vo, tmp / "vo"))
+        extras.append(lambda tmp: write_vo_folder(args, vo, vo_cfg, tmp / "vo"))
     if args.lod:
         extras.append(lambda tmp: write_viewer(tmp / "viewer", ref, res, gt))
     written = write_outputs(res, ref, mov, args.output, gt, {"command": vars_for_config(args)},
@@ -142,17 +147,22 @@ def moving_from_images(args: argparse.Namespace):
         raise InputError("--moving-images replaces --moving and --trajectory; give one or the other")
     if not args.calib:
         raise InputError("--moving-images needs --calib")
+    from mapfuse.cli.vo import vo_config
+
+    cfg = vo_config(args.vo_config)
+    if args.features:
+        cfg.features.detector = args.features
     vo = run_vo(args.moving_images, load_calibration(args.calib, monocular=not args.right_images),
-                args.right_images)
+                args.right_images, cfg)
     status(f"VO: {len(vo.trajectory)} of {len(vo.frames)} frames posed, {len(vo.map)} map points")
-    return vo
+    return vo, cfg
 
 
-def write_vo_folder(args: argparse.Namespace, vo, folder: Path) -> None:
+def write_vo_folder(args: argparse.Namespace, vo, cfg, folder: Path) -> None:
     from mapfuse.vo.output import write_vo_files
 
     write_vo_files(vo, folder, {"moving_images": args.moving_images, "calib": args.calib,
-                                  "right_images": args.right_images})
+                                "right_images": args.right_images, "vo": cfg.to_dict()})
 
 
 def vars_for_config(args: argparse.Namespace) -> dict:
