@@ -36,6 +36,8 @@ def add_parser(sub) -> None:
                    help="max timestamp difference for association [s] (default 0.01)")
     p.add_argument("--horizontal", action="store_true", help="headline numbers from x, y only")
     p.add_argument("--rpe-delta", type=positive_int, help="also compute RPE over this many frames")
+    p.add_argument("--spike-factor", type=positive_float, default=5.0, help="motion spikes: steps whose error "
+                   "against the reference's step exceeds this x the median step error (and 5 cm); default 5")
     p.add_argument("--spline", action="store_true", help="also the windowed distance to a ground-truth spline")
     p.add_argument("--format", choices=TRAJECTORY_FORMATS, help="trajectory format when the extension does not tell")
     p.add_argument("--gt-times", help="timestamps file for a KITTI ground truth (one per line)")
@@ -51,7 +53,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mapfuse.eval import ate, repeated_runs, rpe, spline_distance
+    from mapfuse.eval import ate, deviation_report, repeated_runs, rpe, spline_distance
     from mapfuse.io import read_trajectory
     from mapfuse.io.outputs import OutputSet
 
@@ -91,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
             d["rpe"] = rpe(gt, est, args.rpe_delta, "frames", args.assoc, args.max_dt)
         if args.spline:
             d["spline"] = spline_distance(gt, est.transformed(r.alignment))
+        d["deviation"] = deviation_report(r, args.spike_factor)
         per[path] = d
         results.append((path, r))
         _warn_if_poorly_matched(path, r.matched_poses, len(est), gt, est, args.assoc)
@@ -110,6 +113,13 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         print(f"{Path(row[0]).name[:40]:40s} {row[1]:7d} {row[2]:10.6f} {row[3]:10.6f} {row[4]:10.6f} {row[7]:10.6f} "
               f"{row[8]:9.5f}")
+    for path in args.estimates:
+        dv = per[path]["deviation"]
+        x, y = dv["axes"]["x"], dv["axes"]["y"]
+        spikes = dv["spikes"]
+        print(f"{Path(path).name[:40]}: deviation x max {x['max_abs_m']:.4f} m (t {x['at_max_s']:.2f}), y max "
+              f"{y['max_abs_m']:.4f} m (t {y['at_max_s']:.2f}); {len(spikes)} motion spike(s)"
+              + (f", first at t {spikes[0]['t']:.2f} ({spikes[0]['step_error_m']:.3f} m)" if spikes else ""))
     if len(ests) > 1:
         s = out["summary"]
         print(f"trueness rmse {s['trueness']['rmse_m']:.6f} m, repeatability mean {s['repeatability']['mean_m']:.6f} m, "

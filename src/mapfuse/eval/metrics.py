@@ -218,3 +218,28 @@ def spline_distance(reference: Trajectory, estimate: Trajectory, window_s: float
         best[i:i + chunk] = np.sqrt(np.einsum("nwk,nwk->nw", diff, diff).min(axis=1))
     return jsonable({"distance": error_stats(best), "evaluated": int(len(best)), "ignored": int((~inside).sum()),
                       "window_s": window_s})
+
+
+def deviation_report(result: ATEResult, spike_factor: float = 5.0, min_spike_m: float = 0.05) -> dict:
+    """Along the trajectory, the corner-recovery paper's view of an estimate: the deviation per axis (reference
+    minus aligned estimate; X and Y are the horizontal plane) and the motion spikes, the steps whose error
+    against the reference's own step exceeds ``spike_factor`` x the median step error and ``min_spike_m`` (a
+    jump a turn or a lost track leaves; the median step error is the run's usual noise, and 5 cm keeps the
+    ordinary errors of long keyframe steps out: EuRoC V1_02's visual-inertial keyframes, 0.5-2 m apart, reach 2.8 cm)."""
+    t, d = result.timestamps, result.reference_xyz - result.estimate_xyz
+    axes = {}
+    for k, name in enumerate("xyz"):
+        i = int(np.argmax(np.abs(d[:, k])))
+        axes[name] = {"mean_m": float(d[:, k].mean()), "rmse_m": float(np.sqrt(np.mean(d[:, k] ** 2))),
+                      "max_abs_m": float(abs(d[i, k])), "at_max_s": float(t[i])}
+    out = {"axes": axes, "spikes": [], "spike_threshold_m": None}
+    if len(t) < 3:
+        return out
+    ref_step, est_step = np.diff(result.reference_xyz, axis=0), np.diff(result.estimate_xyz, axis=0)
+    err = np.linalg.norm(est_step - ref_step, axis=1)
+    threshold = max(spike_factor * float(np.median(err)), min_spike_m)
+    out["spike_threshold_m"] = threshold
+    out["median_step_error_m"] = float(np.median(err))
+    out["spikes"] = [{"pose": int(i + 1), "t": float(t[i + 1]), "step_error_m": float(err[i]),
+                      "reference_step_m": float(np.linalg.norm(ref_step[i]))} for i in np.flatnonzero(err > threshold)]
+    return out
