@@ -150,3 +150,24 @@ def test_planar_corner_rejects_a_range_outside_the_log(aces_log):
     log = aces_log.subset(slice(0, 20))
     with pytest.raises(InputError, match="not inside the log"):
         planar_corner_recovery(log, 10, 30)
+
+
+def test_icp_on_every_frame_beside_the_vo(blurred_turn):
+    """recovery.icp_every_frame: ICP on every pair as the corner-recovery paper runs it (rendered turn: no real
+    stereo sequence with a blurred turn ships with the data); the poses stay those of the flagged-only run."""
+    from dataclasses import replace
+
+    from mapfuse.vo.config import VOConfig
+    from mapfuse.vo.recovery import recover_corners
+
+    frames, calib, _, blurred = blurred_turn
+    cfg = VOConfig()
+    res = recover_corners(frames, calib, replace(cfg, recovery=replace(cfg.recovery, icp_every_frame=True)))
+    every = res.metrics()["corner_recovery"]["icp_every_frame"]
+    assert every["summary"]["pairs"] == len(frames) - 1 and every["summary"]["registered"] >= len(frames) - 3
+    # where the VO tracked well its motion and the ICP's agree (a fraction of a degree)
+    clean = [v["rotation_vs_vo_deg"] for k, v in every["frames"].items()
+             if "rotation_vs_vo_deg" in v and abs(k - blurred).min() > 2]
+    assert np.median(clean) < 1.0
+    plain = recover_corners(frames, calib)
+    assert np.allclose(res.trajectory.poses, plain.trajectory.poses, atol=1e-9)

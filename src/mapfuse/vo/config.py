@@ -193,6 +193,9 @@ class RecoveryConfig:
     max_correspondence_m: Pos = 0.3
     yaw_starts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -40.0, 40.0, -60.0, 60.0)  # ICP starts around the prior
     min_fitness: Fraction = 0.5  # an ICP below this is not trusted (the frame keeps the VO motion)
+    # ICP on every pair of frames beside the VO, as the paper runs it (its 725 frames in 212 s include that):
+    # reported per frame against the VO's motion; only the flagged frames take the ICP motion either way
+    icp_every_frame: Bool = False
 
 
 @typed_config

@@ -31,9 +31,13 @@ class RecoveryResult:
     trajectory: Trajectory  # corrected: VO motions with ICP motions at the flagged frames
     decision: CornerDecision
     icp: dict  # frame -> {"fitness", "rmse", "yaw_start_deg"}
+    icp_every_frame: dict | None = None  # with recovery.icp_every_frame: ICP beside the VO on every pair
 
     def metrics(self) -> dict:
-        return {"corner_recovery": {**self.decision.to_dict(), "icp": self.icp}}
+        out = {**self.decision.to_dict(), "icp": self.icp}
+        if self.icp_every_frame is not None:
+            out["icp_every_frame"] = self.icp_every_frame
+        return {"corner_recovery": out}
 
 
 def _vo_motions(vo: VOResult, n: int) -> list[np.ndarray | None]:
@@ -140,9 +144,46 @@ def recover_corners(frames: Sequence[tuple[float, np.ndarray, np.ndarray]], cali
                 fallback[k] = step
             last = step
         i += 1
+    every = _icp_every_frame(frames, calib, rc, primary) if rc.icp_every_frame else None
     # the bridged frames take the ICP motion even where their own count had not collapsed
     primary = [None if flags[k] and fallback[k] is not None else primary[k] for k in range(n)]
     decision = choose_motions(counts, primary, fallback, cfg.corner)
     poses = chain(decision.motions, vo.trajectory.poses[0] if len(vo.posed) and vo.posed[0] == 0 else None)
     stamps = np.array([f.timestamp for f in vo.frames])
-    return RecoveryResult(vo, Trajectory(stamps, poses), decision, icp)
+    return RecoveryResult(vo, Trajectory(stamps, poses), decision, icp, every)
+
+
+def _icp_every_frame(frames, calib, rc: RecoveryConfig, vo_motions: list) -> dict:
+    """ICP between every pair of consecutive frames beside the VO, as the corner-recovery paper runs it: per frame
+    the ICP's fitness and how far its motion is from the VO's (rotation, translation), and a summary."""
+    clouds: dict[int, PointCloud | None] = {}
+
+    def cloud(k):
+        if k not in clouds:
+            try:
+                clouds[k] = _cloud(*frames[k][1:], calib, rc)
+            except InputError:
+                clouds[k] = None
+        return clouds[k]
+
+    per = {}
+    for k in range(1, len(frames)):
+        a, b, vo_m = cloud(k - 1), cloud(k), vo_motions[k]
+        if a is None or b is None:
+            per[k] = {"error": "no stereo cloud to register"}
+            continue
+        try:
+            T, info = icp_motion(a, b, vo_m if vo_m is not None else np.eye(4), rc)
+        except RegistrationError as exc:
+            per[k] = {"error": str(exc)}
+            continue
+        if vo_m is not None:
+            e = tf.transform_errors(T, vo_m)
+            info = {**info, "rotation_vs_vo_deg": e["rotation_error_deg"], "translation_vs_vo_m": e["translation_error"]}
+        per[k] = info
+        clouds.pop(k - 1, None)
+    rot = np.array([v["rotation_vs_vo_deg"] for v in per.values() if "rotation_vs_vo_deg" in v])
+    summary = {"pairs": len(per), "registered": sum("fitness" in v for v in per.values())}
+    if len(rot):
+        summary.update({"median_rotation_vs_vo_deg": float(np.median(rot)), "max_rotation_vs_vo_deg": float(rot.max())})
+    return {"summary": summary, "frames": per}
