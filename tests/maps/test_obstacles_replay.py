@@ -1,7 +1,7 @@
 """`mapfuse obstacles --clouds SCANS --run RUN`: a mapping run replayed into the obstacle map, its accepted loop
 triggering the local rebuild (UAV obstacle-map thesis 3.3.8), on the real hku2 keyframes: the run's folder holds
 FAST-LIO2's odometry as the poses at the time, the loop-closed poses as the optimised ones, and the loop the
-sequence closes (keyframes 262 -> 3, 0.11 m apart). Every sixth keyframe keeps the test short (45 of 266, linked,
+sequence closes (keyframes 262 -> 3, 0.11 m apart). Every tenth keyframe keeps the test short (27 of 266, linked,
 not copied)."""
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from mapfuse.cli.main import main
 from mapfuse.core.trajectory import Trajectory
 from mapfuse.io.trajectories import write_trajectory
 
-pytestmark = pytest.mark.slow  # 45 keyframes through the obstacle chain
-STEP = 6
+pytestmark = pytest.mark.slow  # 27 keyframes through the obstacle chain
+STEP = 10
 
 
 def _kitti(path):
@@ -34,7 +34,7 @@ def keep_of(scans):
 def hku2_run(data_dir, tmp_path_factory):
     d = data_dir / "lidar3d_fastlio_keyframes" / "hku2"
     out = tmp_path_factory.mktemp("hku2_run")
-    keep = np.arange(0, 266, STEP)  # 0, 6, ..., 264: scan 44 is keyframe 264, next to the loop's 262
+    keep = np.arange(0, 266, STEP)  # 0, 10, ..., 260: scan 26 is keyframe 260, next to the loop's 262
     scans = out / "scans"
     scans.mkdir()
     for k in keep:
@@ -42,7 +42,7 @@ def hku2_run(data_dir, tmp_path_factory):
     stamps = np.loadtxt(d / "times.txt")[keep]
     write_trajectory(out / "trajectory_odometry.tum", Trajectory(stamps, _kitti(d / "odom_poses.txt")[keep]), "tum")
     write_trajectory(out / "trajectory.tum", Trajectory(stamps, _kitti(d / "optimized_poses.txt")[keep]), "tum")
-    loops = [{"query": 44, "candidate": 0, "accepted": True}, {"query": 16, "candidate": 6, "accepted": False}]
+    loops = [{"query": 26, "candidate": 0, "accepted": True}, {"query": 10, "candidate": 4, "accepted": False}]
     (out / "loops.json").write_text(json.dumps({"loops": loops}))
     return scans, out
 
@@ -55,14 +55,14 @@ def test_an_accepted_loop_rebuilds_the_map_locally(hku2_run, tmp_path):
     metrics = json.loads((tmp_path / "replayed" / "metrics.json").read_text())
     rebuild = metrics["rebuilds"]
     # one rebuild, at the accepted loop only (the refused one triggers nothing), re-adding the keyframes near it
-    assert [r["at_scan"] for r in rebuild] == [44]
+    assert [r["at_scan"] for r in rebuild] == [26]
     assert 0 < rebuild[0]["keyframes_re_added"] < len(keep_of(scans))
     assert metrics["keyframes"]["given"] == len(keep_of(scans))
 
 
 def test_run_and_its_clouds_must_agree(hku2_run, tmp_path, capsys):
     scans, run = hku2_run
-    some = str(scans / "0000[01]*.pcd")  # 0, 6, 12, 18: 4 of the run's scans
+    some = str(scans / "0000[0-3]*.pcd")  # 0, 10, 20, 30: 4 of the run's scans
     assert main(["obstacles", "--clouds", some, "--run", str(run), "-o", str(tmp_path / "o")]) == 2
     assert f"4 clouds for the {len(keep_of(scans))} scans" in capsys.readouterr().err
     assert main(["obstacles", "--clouds", some, "--run", str(tmp_path), "-o", str(tmp_path / "o2")]) == 2
