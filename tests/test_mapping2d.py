@@ -678,3 +678,38 @@ def test_odometry_recovers_from_a_turn_the_wheels_got_wrong(data_dir):
             assert min(on_walls) > 0.6, on_walls
         else:
             assert max(on_walls) < 0.3, on_walls
+
+
+def test_wheels_that_contradict_the_scan_matcher_are_left_out(data_dir):
+    """fr079 scans 800-1000: the wheels count forward while the scan matcher sees the robot back up (0.1 m a
+    scan, 20-40 sigma apart). Fused anyway, the chain's own map contradicts itself (scan points where its
+    other scans saw free space: measured 0.079); with those wheel increments gated out it is as consistent as
+    the scan matches alone (measured 0.013 and 0.013)."""
+    import dataclasses
+
+    from mapfuse.mapping.map_quality2d import map_conflicts
+    from mapfuse.mapping.mapper2d import odometry_graph, time_aligned_log
+
+    cfg = MapConfig()
+    log, at_stamp, _ = time_aligned_log(read_carmen(data_dir / LOGS / "fr079.clf.bz2").subset(slice(0, 1000)), cfg)
+    odo = run_odometry2d(log, cfg.odometry2d, None, at_stamp)
+
+    def conflicts(poses):
+        scans = []
+        for i in range(800, 1000, 2):
+            c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+            R = np.array([[c, s], [-s, c]])
+            scans.append((log.sensor_origin(i) @ R + poses[i, :2], log.points(i, 0.05, 40.0) @ R + poses[i, :2]))
+        return map_conflicts(scans, cfg.quality2d)["conflict_fraction"]
+
+    chains = {}
+    for gate in (cfg.posegraph.wheel_gate_sigmas, float("inf")):
+        c = dataclasses.replace(cfg, posegraph=dataclasses.replace(cfg.posegraph, wheel_gate_sigmas=gate))
+        events = {}
+        g = odometry_graph(odo.poses, odo.covariances, c, log.odometry, None, events)
+        chains[gate] = (np.array([g.poses[i] for i in range(len(log))]), events["wheel_increments_gated"])
+    (gated, n_gated), (fused, n_fused) = chains[cfg.posegraph.wheel_gate_sigmas], chains[float("inf")]
+    assert n_gated > 10 and n_fused == 0
+    scan_only = conflicts(odo.poses)
+    assert conflicts(gated) < scan_only + 0.01
+    assert conflicts(fused) > conflicts(gated) + 0.03

@@ -211,6 +211,14 @@ class PoseGraphConfig:
     wheel_noise_from_log: bool = True
     wheel_noise_min_step_m: float = 0.01  # scans that move less say nothing about the translation noise
     wheel_noise_window_scans: int = 50  # 4-10 s of these logs: long enough for a bias to show
+    # a wheel increment that contradicts its scan match by more than this (Mahalanobis distance of the
+    # difference under both covariances) is left out of that edge: the scan match alone. fr079's wheels count
+    # forward while the scan matcher sees the robot back up 0.1 m per scan (20-40 sigma). On the first 2,000
+    # scans of each log the 99th percentile of the disagreement is 7.8 (aces), 4.1 (fr-clinic), 8.9 (intel),
+    # 15.9 (mit-csail), 32.7 (fr079); above 10 sigma lie 6, 3, 16, 39 and 97 of the 1,999 edges. The worst
+    # 400-scan stretch's conflict fraction (map_quality2d) of the fused chain there: fr079 0.160 without the
+    # gate, 0.057 at 15, 0.035 at 10 (the scan matches alone: 0.014); the other logs within 0.001 of ungated
+    wheel_gate_sigmas: float = 10.0
 
 
 @dataclass

@@ -91,14 +91,16 @@ def measured_wheel_floors(poses: np.ndarray, wheel: np.ndarray, pg,
 
 
 def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: np.ndarray | None = None,
-                   wheel_floors: tuple[float, float] | None = None) -> PoseGraph:
+                   wheel_floors: tuple[float, float] | None = None, events: dict | None = None) -> PoseGraph:
     """The chain of scan increments; with ``wheel`` (N, 3 wheel odometry poses) each edge is the
     information-weighted fusion of the scan match and the wheel increment (the optimum of the two parallel
     factors; ``wheel_floors`` (m, rad) replace the config's wheel floors), and the vertices start at the fused
-    chain."""
+    chain. A wheel increment beyond ``wheel_gate_sigmas`` of its scan match is left out of its edge (counted
+    in ``events["wheel_increments_gated"]``)."""
     pg = cfg.posegraph
     edges = []
     chain = poses.copy()
+    gated = 0
     for i in range(1, len(poses)):
         info = _relative_information(covs[i], poses[i - 1, 2], pg.odometry_sigma_floor_m, pg.odometry_sigma_floor_rad)
         z = between(poses[i - 1], poses[i])
@@ -107,11 +109,18 @@ def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: n
             iw = wheel_information(zw, pg, wheel_floors)
             dz = zw - z
             dz[2] = wrap(dz[2])
+            if float(dz @ np.linalg.solve(np.linalg.inv(info) + np.linalg.inv(iw), dz)) > pg.wheel_gate_sigmas ** 2:
+                gated += 1
+                edges.append(Edge(i - 1, i, z, info))
+                chain[i] = compose(chain[i - 1], z)
+                continue
             z = z + np.linalg.solve(info + iw, iw @ dz)
             z[2] = wrap(z[2])
             info = info + iw
             chain[i] = compose(chain[i - 1], z)
         edges.append(Edge(i - 1, i, z, info))
+    if events is not None and wheel is not None:
+        events["wheel_increments_gated"] = gated
     return PoseGraph(2, {i: chain[i].copy() for i in range(len(poses))}, edges)
 
 
@@ -384,7 +393,7 @@ def map_from_odometry(log_: LaserLog, odo: Odometry2DResult, cfg: MapConfig,
                                                 "measured_deg": round(float(np.degrees(measured[1])), 4),
                                                 "used_m": round(floors[0], 5),
                                                 "used_deg": round(float(np.degrees(floors[1])), 4)}
-    graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel, floors)
+    graph = odometry_graph(odo.poses, odo.covariances, cfg, wheel, floors, odo.events)
     loops: list[LoopCheck] = []
     opt = None
     odometry_poses = np.array([graph.poses[i] for i in range(len(odo.poses))])  # fused with the wheels when given
