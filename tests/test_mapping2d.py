@@ -713,3 +713,19 @@ def test_wheels_that_contradict_the_scan_matcher_are_left_out(data_dir):
     scan_only = conflicts(odo.poses)
     assert conflicts(gated) < scan_only + 0.01
     assert conflicts(fused) > conflicts(gated) + 0.03
+
+
+def test_the_quality_check_uses_rays_as_long_as_the_logs_beams_allow(data_dir, aces):
+    """The check's longest ray follows the log's own beam step (a beam two cells wide): 11.5 m for ACES's
+    1-deg beams and fr-clinic's ROBOTLASER1 field, 23 m for fr079's 0.5-deg beams; never past max_ray_m."""
+    import dataclasses
+
+    from mapfuse.mapping.map_quality2d import beam_step, max_ray_length
+
+    q = MapConfig().quality2d
+    fr079 = read_carmen(data_dir / LOGS / "fr079.clf.bz2").subset(slice(0, 10))
+    clinic = read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2").subset(slice(0, 10))
+    assert max_ray_length(q, beam_step(aces)) == pytest.approx(2 * 0.1 / np.radians(1.0), rel=1e-3)
+    assert max_ray_length(q, beam_step(clinic)) == pytest.approx(2 * 0.1 / np.radians(1.0), rel=1e-3)
+    assert max_ray_length(q, beam_step(fr079)) == pytest.approx(2 * 0.1 / np.radians(0.5), rel=1e-3)
+    assert max_ray_length(dataclasses.replace(q, max_ray_m=8.0), beam_step(fr079)) == 8.0

@@ -172,6 +172,12 @@ class MapQualityConfig:
     ray_margin_m: float = 0.30
     own_wall_cells: int = 2  # cells around a scan's own endpoints where its rays clear nothing
     max_ray_m: float = 30.0  # longer rays are skipped: at 1-deg beams they are 0.5 m apart, a sparse test
+    # ... and so are rays whose beam, one beam step wide, spans more than this many cells (the log's own beam
+    # step: 11.5 m at 1 deg, 23 m at 0.5 deg): a beam returns the nearest thing in its footprint, so its centre
+    # line claims free space its edge may have hit. The good maps' conflict fraction comes from those rays:
+    # ACES 0.045 at 30 m, 0.025 at 10 m; fr-clinic (median range 11.5 m) 0.064 -> 0.015; fr079 broken by its
+    # wheels 0.120 -> 0.102, fixed 0.021 -> 0.019 (all scans of the final maps, bench/suites/mapping2d.py)
+    max_ray_footprint_cells: float = 2.0
     min_free_rays: int = 2  # a cell seen through once may be a person walking by
     # a cell counts as free when this many times more rays crossed it than ended in it: glass, railings and
     # chairs are hit by some rays and seen through by others (ACES good map: 12% of the points at 1, 4.6% at 4)
@@ -211,14 +217,18 @@ class PoseGraphConfig:
     wheel_noise_from_log: bool = True
     wheel_noise_min_step_m: float = 0.01  # scans that move less say nothing about the translation noise
     wheel_noise_window_scans: int = 50  # 4-10 s of these logs: long enough for a bias to show
-    # a wheel increment that contradicts its scan match by more than this (Mahalanobis distance of the
-    # difference under both covariances) is left out of that edge: the scan match alone. fr079's wheels count
-    # forward while the scan matcher sees the robot back up 0.1 m per scan (20-40 sigma). On the first 2,000
-    # scans of each log the 99th percentile of the disagreement is 7.8 (aces), 4.1 (fr-clinic), 8.9 (intel),
-    # 15.9 (mit-csail), 32.7 (fr079); above 10 sigma lie 6, 3, 16, 39 and 97 of the 1,999 edges. The worst
-    # 400-scan stretch's conflict fraction (map_quality2d) of the fused chain there: fr079 0.160 without the
-    # gate, 0.057 at 15, 0.035 at 10 (the scan matches alone: 0.014); the other logs within 0.001 of ungated
+    # a wheel increment whose wheels contradict the scan matcher is left out of its edge (the scan match
+    # alone): the motion over wheel_gate_window_scans increments each side, by scans and by wheels, further
+    # apart than wheel_gate_sigmas (Mahalanobis, both chains' covariances summed). fr079's wheels count forward
+    # while the scan matcher (its chain consistent: 0.014 conflict fraction in its worst 400-scan stretch)
+    # sees the robot back up 0.1 m a scan, 20-40 sigma. Over a window the scan matcher's one-scan jitter
+    # cancels, which a one-increment test misses (ACES, Intel: +0.13 m then +0.04 m where the wheels say
+    # +0.07 twice: 10-16 sigma); one increment at 10 sigma gated 6 of ACES's first 2,000 (39 in the log, its
+    # relations 0.0344 -> 0.0349 m). On the first 2,000 scans of each log, gated at 10 sigma / +-2 scans:
+    # aces 0, fr-clinic 0, intel 3, mit-csail 23, fr079 146, and fr079's worst 400-scan stretch of the fused
+    # chain 0.160 -> 0.017 (+-0: 0.035; +-4: 0.015 with 203 gated); the other logs within 0.001 of ungated
     wheel_gate_sigmas: float = 10.0
+    wheel_gate_window_scans: int = 2
 
 
 @dataclass

@@ -42,12 +42,23 @@ def _dilated_keys(xy: np.ndarray, lo: np.ndarray, cell: float, ny: int, r: int) 
     return ((ij[:, 0:1] + di) * ny + (ij[:, 1:2] + dj)).ravel()
 
 
-def map_conflicts(scans: list[tuple[np.ndarray, np.ndarray]], cfg: MapQualityConfig) -> dict:
-    """The conflict statistics of world-frame scans, each (origin (2,), endpoints (M, 2))."""
+def max_ray_length(cfg: MapQualityConfig, beam_step_rad: float | None) -> float:
+    """The longest ray the check uses: ``max_ray_m``, or shorter where a beam ``beam_step_rad`` wide spans
+    more than ``max_ray_footprint_cells`` cells."""
+    if not beam_step_rad or beam_step_rad <= 0:
+        return cfg.max_ray_m
+    return float(min(cfg.max_ray_m, cfg.max_ray_footprint_cells * cfg.cell_m / beam_step_rad))
+
+
+def map_conflicts(scans: list[tuple[np.ndarray, np.ndarray]], cfg: MapQualityConfig,
+                  max_ray_m: float | None = None) -> dict:
+    """The conflict statistics of world-frame scans, each (origin (2,), endpoints (M, 2)); rays and
+    endpoints beyond ``max_ray_m`` (default: the config's) are left out."""
+    max_ray = cfg.max_ray_m if max_ray_m is None else max_ray_m
     kept = []
     for origin, pts in scans:
         r = np.hypot(*(pts - origin).T)
-        kept.append((origin, pts[r < cfg.max_ray_m]))
+        kept.append((origin, pts[r < max_ray]))
     ends = [p for _, p in kept]
     allp = np.vstack(ends + [o[None] for o, _ in kept])
     lo = allp.min(axis=0) - 1.0 - cfg.own_wall_cells * cfg.cell_m
@@ -83,10 +94,18 @@ def map_conflicts(scans: list[tuple[np.ndarray, np.ndarray]], cfg: MapQualityCon
     windows = np.convolve(per_scan, np.ones(w) / w, mode="valid") if w else np.zeros(1)
     worst = int(np.argmax(windows))
     fraction = total_bad / max(total_pts, 1)
-    return {"cell_m": cfg.cell_m, "scans_checked": len(kept), "points": int(total_pts),
+    return {"cell_m": cfg.cell_m, "max_ray_m": round(max_ray, 3), "scans_checked": len(kept), "points": int(total_pts),
             "conflict_fraction": round(float(fraction), 5),
             "worst_window_conflict_fraction": round(float(windows[worst]), 5), "worst_window_first_scan": worst,
             "per_scan": per_scan}
+
+
+def beam_step(log_) -> float | None:
+    """The log's angle between beams [rad] (the median over its scans), None when it has fewer than two."""
+    if log_.angle_step is not None:
+        return float(np.median(np.abs(log_.angle_step)))
+    a = log_.beam_angles
+    return float(a[1] - a[0]) if len(a) > 1 else None
 
 
 def map_quality_2d(log_, poses: np.ndarray, scan_ids: np.ndarray, cfg: MapQualityConfig, min_range: float,
@@ -102,7 +121,7 @@ def map_quality_2d(log_, poses: np.ndarray, scan_ids: np.ndarray, cfg: MapQualit
         R = np.array([[c, s], [-s, c]])
         pts = log_.points(int(i), min_range, max_range)
         scans.append((log_.sensor_origin(int(i)) @ R + poses[i, :2], pts @ R + poses[i, :2]))
-    out = map_conflicts(scans, cfg)
+    out = map_conflicts(scans, cfg, max_ray_length(cfg, beam_step(log_)))
     per_scan = out.pop("per_scan")
     first = out.pop("worst_window_first_scan")
     out["worst_window_scans"] = [int(ids[first]), int(ids[min(first + cfg.window_scans, len(ids)) - 1])]

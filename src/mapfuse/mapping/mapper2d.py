@@ -101,15 +101,21 @@ def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: n
     edges = []
     chain = poses.copy()
     gated = 0
-    for i in range(1, len(poses)):
-        info = _relative_information(covs[i], poses[i - 1, 2], pg.odometry_sigma_floor_m, pg.odometry_sigma_floor_rad)
+    n = len(poses)
+    infos = [None] + [_relative_information(covs[i], poses[i - 1, 2], pg.odometry_sigma_floor_m,
+                                            pg.odometry_sigma_floor_rad) for i in range(1, n)]
+    contradicted = np.zeros(n, dtype=bool)
+    if wheel is not None:
+        contradicted = _wheels_contradicted(poses, wheel, infos, pg, wheel_floors)
+    for i in range(1, n):
+        info = infos[i]
         z = between(poses[i - 1], poses[i])
         if wheel is not None:
             zw = between(wheel[i - 1], wheel[i])
             iw = wheel_information(zw, pg, wheel_floors)
             dz = zw - z
             dz[2] = wrap(dz[2])
-            if float(dz @ np.linalg.solve(np.linalg.inv(info) + np.linalg.inv(iw), dz)) > pg.wheel_gate_sigmas ** 2:
+            if contradicted[i]:
                 gated += 1
                 edges.append(Edge(i - 1, i, z, info))
                 chain[i] = compose(chain[i - 1], z)
@@ -122,6 +128,30 @@ def odometry_graph(poses: np.ndarray, covs: np.ndarray, cfg: MapConfig, wheel: n
     if events is not None and wheel is not None:
         events["wheel_increments_gated"] = gated
     return PoseGraph(2, {i: chain[i].copy() for i in range(len(poses))}, edges)
+
+
+def _wheels_contradicted(poses: np.ndarray, wheel: np.ndarray, infos: list, pg, floors) -> np.ndarray:
+    """(N,) True at the scan increments whose wheels contradict the scan matcher: the motion over the
+    ``wheel_gate_window_scans`` increments on each side, by the scans and by the wheels, further apart than
+    ``wheel_gate_sigmas`` under the sum of both chains' per-increment covariances. Over a window a scan
+    matcher's one-scan jitter cancels (ACES, Intel: +0.13 m then -0.04 m where the wheels say +0.07 twice),
+    a wheel that counts the wrong way does not (fr079 backing up)."""
+    n = len(poses)
+    h = pg.wheel_gate_window_scans
+    step_cov = np.zeros((n, 3, 3))
+    for i in range(1, n):
+        zw = between(wheel[i - 1], wheel[i])
+        step_cov[i] = np.linalg.inv(infos[i]) + np.linalg.inv(wheel_information(zw, pg, floors))
+    csum = np.cumsum(step_cov, axis=0)
+    out = np.zeros(n, dtype=bool)
+    for i in range(1, n):
+        a, b = max(0, i - 1 - h), min(n - 1, i + h)
+        d = between(wheel[a], wheel[b]) - between(poses[a], poses[b])
+        d[2] = wrap(d[2])
+        # both chains' motion in frame a: the per-increment covariances are in their own frames; their sum is
+        # the windowed covariance to first order over a few scans
+        out[i] = float(d @ np.linalg.solve(csum[b] - csum[a], d)) > pg.wheel_gate_sigmas ** 2
+    return out
 
 
 def _path_length(poses: np.ndarray) -> np.ndarray:
