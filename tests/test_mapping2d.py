@@ -683,8 +683,8 @@ def test_odometry_recovers_from_a_turn_the_wheels_got_wrong(data_dir):
 def test_wheels_that_contradict_the_scan_matcher_are_left_out(data_dir):
     """fr079 scans 800-1000: the wheels count forward while the scan matcher sees the robot back up (0.1 m a
     scan, 20-40 sigma apart). Fused anyway, the chain's own map contradicts itself (scan points where its
-    other scans saw free space: measured 0.079); with those wheel increments gated out it is as consistent as
-    the scan matches alone (measured 0.013 and 0.013)."""
+    other scans saw free space; over scans 800-1200: 0.078 fused, 0.013 for the scan matches alone); with
+    those wheel increments gated out it is within 0.01 of the scan matches alone."""
     import dataclasses
 
     from mapfuse.mapping.map_quality2d import map_conflicts

@@ -227,7 +227,7 @@ class PoseGraphConfig:
     # relations 0.0344 -> 0.0349 m). On the first 2,000 scans of each log, gated at 10 sigma / +-2 scans:
     # aces 0, fr-clinic 0, intel 3, mit-csail 23, fr079 146, and fr079's worst 400-scan stretch of the fused
     # chain 0.160 -> 0.017 (+-0: 0.035; +-4: 0.015 with 203 gated); the other logs within 0.001 of ungated
-    wheel_gate_sigmas: float = 10.0
+    wheel_gate_sigmas: float = 20.0
     wheel_gate_window_scans: int = 2
 
 
