@@ -597,7 +597,8 @@ def _with_wrong_loop(res, offset_m: float, robust: str):
 def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
     """On the ACES map of the first 3,000 scans: a wrong loop 6 m off is removed after the optimisation and
     the map is as without it; one 3 m off lies within what 1,300 scans of odometry allow (the residual check
-    cannot see it), and forced in it breaks the map: the map-quality check flags that, not the good map."""
+    cannot see it), and forced in it breaks the map: the map-quality check flags that, not the good map
+    (measured, whole map / worst window: good 0.024 / 0.078, broken 0.041 / 0.191; window limit 0.15)."""
     from mapfuse.mapping.map_quality2d import map_quality_2d
     from mapfuse.mapping.mapper2d import optimise_with_loop_check
     from mapfuse.mapping.posegraph import optimize
@@ -616,7 +617,9 @@ def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
     assert np.hypot(*(broken_poses[:, :2] - res.poses[:, :2]).T).max() > 2.0
     q = map_quality_2d(log, broken_poses, res.odometry.keyframes, cfg.quality2d, cfg.odometry2d.min_range,
                        cfg.odometry2d.max_range)
-    assert q["poor"] and "broken" in q["warning"], q
+    assert q["poor"] and "broken" in q["warning"], (q["conflict_fraction"], q["worst_window_conflict_fraction"],
+                                                    res.quality["conflict_fraction"],
+                                                    res.quality["worst_window_conflict_fraction"])
     assert q["worst_window_conflict_fraction"] > 2 * res.quality["worst_window_conflict_fraction"]
 
 

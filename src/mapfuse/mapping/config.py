@@ -184,10 +184,14 @@ class MapQualityConfig:
     free_to_hit_ratio: float = 4.0
     max_scans: int = 1500  # the scans checked, evenly spread over the keyframes (bounds the time)
     window_scans: int = 50  # consecutive checked scans in a window (a stretch of a few metres)
-    # the map is flagged poor above these; measured with the defaults (bench/suites/mapping2d.py): the good maps of
-    # all five Freiburg logs stay below them, a map broken by one injected wrong loop goes above
+    # the map is flagged poor above these. Measured with the defaults (bench/suites/mapping2d.py, rays as long as
+    # the beams allow): the good maps, whole log / worst window: aces 0.030 / 0.099, intel 0.011 / 0.045, fr079
+    # 0.019 / 0.073, mit-csail 0.013 / 0.061, fr-clinic 0.017 / 0.080. Broken ones: ACES's first 3,000 scans
+    # with a wrong loop forced in 0.041 / 0.191 (good: 0.024 / 0.078), fr079 fused with its backward-counting
+    # wheels 0.11 / 0.35, intel with the wheel gate at 10 sigma 0.041 / 0.549. The window limit lies between
+    # the worst good window (0.099) and the mildest broken one (0.191)
     max_conflict_fraction: float = 0.05
-    max_window_conflict_fraction: float = 0.20
+    max_window_conflict_fraction: float = 0.15
 
 
 @dataclass
@@ -223,10 +227,11 @@ class PoseGraphConfig:
     # while the scan matcher (its chain consistent: 0.014 conflict fraction in its worst 400-scan stretch)
     # sees the robot back up 0.1 m a scan, 20-40 sigma. Over a window the scan matcher's one-scan jitter
     # cancels, which a one-increment test misses (ACES, Intel: +0.13 m then +0.04 m where the wheels say
-    # +0.07 twice: 10-16 sigma); one increment at 10 sigma gated 6 of ACES's first 2,000 (39 in the log, its
-    # relations 0.0344 -> 0.0349 m). On the first 2,000 scans of each log, gated at 10 sigma / +-2 scans:
-    # aces 0, fr-clinic 0, intel 3, mit-csail 23, fr079 146, and fr079's worst 400-scan stretch of the fused
-    # chain 0.160 -> 0.017 (+-0: 0.035; +-4: 0.015 with 203 gated); the other logs within 0.001 of ungated
+    # +0.07 twice: 10-16 sigma); one increment at 10 sigma gated 39 of ACES's edges (relations 0.0344 ->
+    # 0.0349 m). On the first 2,000 scans of each log, gated over +-2 scans at 10 / 20 / 30 sigma: aces 0/0/0,
+    # fr-clinic 0/0/0, intel 3/1/0, mit-csail 23/5/1, fr079 146/111/75, and fr079's worst 400-scan stretch of
+    # the fused chain (0.160 ungated) 0.017 / 0.020 / 0.108. At 10 sigma the whole Intel log gated 17 and its
+    # stretch 10752-11271 broke (map quality 0.041 / 0.549); at 20: 0.0105 / 0.045
     wheel_gate_sigmas: float = 20.0
     wheel_gate_window_scans: int = 2
 
