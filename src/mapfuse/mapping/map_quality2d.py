@@ -5,7 +5,9 @@ map a wall is hit by every scan that sees it and crossed by none; when part of t
 loop, odometry lost in a stretch) its walls lie across space that the rest of the map saw as free. The
 conflict fraction is the share of scan endpoints whose cell was crossed by more rays than hit it (and by at
 least ``min_free_rays``); the worst window of consecutive scans catches a broken stretch that the whole-log
-mean dilutes.
+mean dilutes. Rays are used only as long as the log's beams stay narrow (``max_ray_footprint_cells`` cells
+wide at the log's own beam step): a beam returns the nearest thing in its footprint, so a long ray's centre
+line claims free space that its edge may have hit.
 """
 
 from __future__ import annotations
