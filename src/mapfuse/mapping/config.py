@@ -231,7 +231,10 @@ class PoseGraphConfig:
     # 0.0349 m). On the first 2,000 scans of each log, gated over +-2 scans at 10 / 20 / 30 sigma: aces 0/0/0,
     # fr-clinic 0/0/0, intel 3/1/0, mit-csail 23/5/1, fr079 146/111/75, and fr079's worst 400-scan stretch of
     # the fused chain (0.160 ungated) 0.017 / 0.020 / 0.108. At 10 sigma the whole Intel log gated 17 and its
-    # stretch 10752-11271 broke (map quality 0.041 / 0.549); at 20: 0.0105 / 0.045
+    # stretch 10752-11271 broke (map quality 0.041 / 0.549); at 20: 0.0105 / 0.045. The increment itself must
+    # also lie beyond half the gate: a window holding a recovered scan's jump gated two good ACES increments
+    # (scans 2943, 2948 of the first 3,000: the localisation test's map moved, 8 -> 11 cm median); with it,
+    # on the first 2,000 scans: aces 0, fr-clinic 0, intel 0, mit-csail 5, fr079 91 (worst stretch 0.037)
     wheel_gate_sigmas: float = 20.0
     wheel_gate_window_scans: int = 2
 

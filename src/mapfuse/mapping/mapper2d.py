@@ -150,7 +150,12 @@ def _wheels_contradicted(poses: np.ndarray, wheel: np.ndarray, infos: list, pg, 
         d[2] = wrap(d[2])
         # both chains' motion in frame a: the per-increment covariances are in their own frames; their sum is
         # the windowed covariance to first order over a few scans
-        out[i] = float(d @ np.linalg.solve(csum[b] - csum[a], d)) > pg.wheel_gate_sigmas ** 2
+        window = float(d @ np.linalg.solve(csum[b] - csum[a], d)) > pg.wheel_gate_sigmas ** 2
+        # ... and the increment itself disagrees (half the gate): a window holding one recovered scan's jump
+        # does not take out its neighbours' wheels
+        e = between(wheel[i - 1], wheel[i]) - between(poses[i - 1], poses[i])
+        e[2] = wrap(e[2])
+        out[i] = window and float(e @ np.linalg.solve(step_cov[i], e)) > (pg.wheel_gate_sigmas / 2) ** 2
     return out
 
 
