@@ -185,11 +185,11 @@ class MapQualityConfig:
     max_scans: int = 1500  # the scans checked, evenly spread over the keyframes (bounds the time)
     window_scans: int = 50  # consecutive checked scans in a window (a stretch of a few metres)
     # the map is flagged poor above these. Measured with the defaults (bench/suites/mapping2d.py, rays as long as
-    # the beams allow): the good maps, whole log / worst window: aces 0.030 / 0.099, intel 0.010 / 0.045, fr079
-    # 0.020 / 0.096, mit-csail 0.013 / 0.064, fr-clinic 0.017 / 0.080. Broken ones: ACES's first 3,000 scans
+    # the beams allow): the good maps, whole log / worst window: aces 0.030 / 0.098, intel 0.010 / 0.048, fr079
+    # 0.021 / 0.107, mit-csail 0.013 / 0.064, fr-clinic 0.017 / 0.080. Broken ones: ACES's first 3,000 scans
     # with a wrong loop forced in 0.041 / 0.191 (good: 0.024 / 0.078), fr079 fused with its backward-counting
     # wheels 0.11 / 0.35, intel with the wheel gate at 10 sigma 0.041 / 0.549. The window limit lies between
-    # the worst good window (0.099) and the mildest broken one (0.191)
+    # the worst good window (0.107) and the mildest broken one (0.191)
     max_conflict_fraction: float = 0.05
     max_window_conflict_fraction: float = 0.15
 
