@@ -1,6 +1,6 @@
 """Fleet test cases built from real data: the urban airborne LiDAR tile (lidar_urban_las_pdal/4_6_crop.las)
 cut into 4 LAS tiles as the reference survey, and metric drone maps cut from it with random rigid motions
-and drifting trajectories (as tests/test_georef.py builds its cases)."""
+and drifting trajectories (as tests/jobs/test_georef.py builds its cases)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.io import read_cloud, write_cloud, write_trajectory
 from mapfuse.io.transforms import write_transform
-from mapfuse.simulate import drifting, look_rotation, monocular_map, random_similarity
-from mapfuse.trajectory import Trajectory
+from mapfuse.synthetic.simulate import drifting, look_rotation, monocular_map, random_similarity
 
 URBAN = "lidar_urban_las_pdal/4_6_crop.las"
 

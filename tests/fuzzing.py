@@ -13,7 +13,7 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mapfuse.errors import MapfuseError
+from mapfuse.core.errors import MapfuseError
 
 DEADLINE_S = 10.0  # per example: a hang (minutes on main) fails; a loaded 2-core CI box still passes
 ALLOCATION_FACTOR = 12  # peak traced bytes <= factor x file size + the constant below

@@ -25,11 +25,11 @@ pin_threads(1)
 
 import numpy as np  # noqa: E402
 import small_gicp  # noqa: E402
+from suites.registration import pairs  # noqa: E402
 
-from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.core import transforms as tf
 from mapfuse.registration import compiled as ck  # noqa: E402
 from mapfuse.registration import factors, fine, kdtree, prepared, register  # noqa: E402
-from suites.registration import pairs  # noqa: E402
 
 DATA = ("lidar", "bunny bun045->bun000", "bunny top3->bun000")
 _acc: dict[str, list] = {}

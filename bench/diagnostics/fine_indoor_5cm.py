@@ -14,11 +14,11 @@ from harness import pin_threads  # noqa: E402
 
 pin_threads()
 import numpy as np  # noqa: E402
-
 import peers  # noqa: E402
-from mapfuse import transforms as tf  # noqa: E402
-from mapfuse.registration import register  # noqa: E402
 from suites.registration_real import k_seed, real_pairs, start_poses  # noqa: E402
+
+from mapfuse.core import transforms as tf
+from mapfuse.registration import register  # noqa: E402
 
 VARIANTS = {
     "gicp": {},

@@ -26,9 +26,9 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     from mapfuse.io import read_cloud
-    from mapfuse.mapping.config import GlobalLocalization2DConfig, Odometry2DConfig
-    from mapfuse.mapping.global_localize2d import global_localize
-    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.mapping.planar.config import GlobalLocalization2DConfig, Odometry2DConfig
+    from mapfuse.mapping.planar.global_localize import global_localize
+    from mapfuse.mapping.sources.sequences import read_carmen
 
     m = read_cloud(args.map).points[:, :2]
     part = read_carmen(DATA / "aces.clf.bz2").subset(slice(args.start, args.start + 20))

@@ -22,11 +22,11 @@ from harness import pin_threads  # noqa: E402
 pin_threads()
 
 import numpy as np  # noqa: E402
+from suites.registration import DATA, bunny_pose, draw_scaled_pose, pairs  # noqa: E402
 
-from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.core import transforms as tf
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from suites.registration import DATA, bunny_pose, draw_scaled_pose, pairs  # noqa: E402
 
 
 def all_pairs() -> dict:

@@ -26,14 +26,14 @@ pin_threads()
 
 import numpy as np  # noqa: E402
 import yaml  # noqa: E402
-
 from suites import low_overlap as lo  # noqa: E402
-import mapfuse.registration.global_ as global_  # noqa: E402
-from mapfuse import transforms as tf  # noqa: E402
+from suites.registration import DATA, bunny_pose  # noqa: E402
+
+import mapfuse.registration.global_search as global_  # noqa: E402
+from mapfuse.core import transforms as tf
 from mapfuse.io import read_cloud  # noqa: E402
 from mapfuse.registration import register_global  # noqa: E402
-from mapfuse.simulate import random_similarity  # noqa: E402
-from suites.registration import DATA, bunny_pose  # noqa: E402
+from mapfuse.synthetic.simulate import random_similarity  # noqa: E402
 
 _constraint = global_.overlap_constraint
 _last: dict[str, float] = {}

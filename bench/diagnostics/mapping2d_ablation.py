@@ -45,9 +45,9 @@ def nested(sets: list[str]) -> dict:
 
 
 def relation_split(stamps, poses, rel, short_s=5.0):
+    from mapfuse.core.se2 import planar_to_se3
+    from mapfuse.core.trajectory import Trajectory
     from mapfuse.eval.relations import relation_errors
-    from mapfuse.trajectory import Trajectory
-    from mapfuse.mapping.planar_icp import planar_to_se3
 
     t, r = relation_errors(Trajectory(stamps, planar_to_se3(poses)), rel)
     short = rel[:, 1] - rel[:, 0] < short_s
@@ -73,7 +73,7 @@ def main() -> int:
                     help="beam angle convention: -90 + i deg (carmen), spanning -90..90 (span), -89.5 + i (centred)")
     args = ap.parse_args()
     if args.beams != "carmen":
-        from mapfuse.mapping import sequences
+        from mapfuse.mapping.sources import sequences
 
         def angles(self, kind=args.beams):
             n = self.ranges.shape[1]
@@ -85,15 +85,16 @@ def main() -> int:
         sequences.LaserLog.beam_angles = property(angles)
     from mapfuse.eval.relations import read_relations
     from mapfuse.mapping.config import MapConfig, from_dict, to_dict
-    from mapfuse.mapping import mapper2d
-    from mapfuse.mapping.odometry2d import run_odometry2d
-    from mapfuse.mapping.sequences import read_carmen
+    from mapfuse.mapping.planar import mapper as mapper2d
+    from mapfuse.mapping.planar.odometry import run_odometry2d
+    from mapfuse.mapping.sources.sequences import read_carmen
 
     cfg = from_dict(MapConfig, nested(args.set))
     log_, at_stamp, offset_events = mapper2d.time_aligned_log(read_carmen(DATA / f"{args.log}.clf.bz2"), cfg)
     if args.offset is not None:
-        from mapfuse.mapping.scan_time_odometry import odometry_at_scan_stamps
         import dataclasses
+
+        from mapfuse.mapping.planar.scan_time_odometry import odometry_at_scan_stamps
 
         raw = read_carmen(DATA / f"{args.log}.clf.bz2")
         shifted, at_stamp = odometry_at_scan_stamps(dataclasses.replace(raw, stamps=raw.stamps + args.offset),

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
 from mapfuse.io.trajectories import read_trajectory
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.features import to_gray

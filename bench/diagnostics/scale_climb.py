@@ -21,11 +21,11 @@ from harness import pin_threads  # noqa: E402
 pin_threads()
 
 import numpy as np  # noqa: E402
-
-import mapfuse.registration.global_ as G  # noqa: E402
-from mapfuse import transforms as tf  # noqa: E402
-from mapfuse.registration import register_global  # noqa: E402
 from suites.registration import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
+
+import mapfuse.registration.global_search as G  # noqa: E402
+from mapfuse.core import transforms as tf
+from mapfuse.registration import register_global  # noqa: E402
 
 
 def poses(wanted: list[str], n: int):

@@ -15,11 +15,11 @@ from harness import pin_threads  # noqa: E402
 
 pin_threads()
 import numpy as np  # noqa: E402
+from suites.registration_real import SCALE_RANGE, _random_rotvec, k_seed, real_pairs  # noqa: E402
 
-from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.core import transforms as tf
 from mapfuse.registration import FineConfig, GlobalConfig, register, register_coarse_to_fine  # noqa: E402
 from mapfuse.registration.trust import scale_about  # noqa: E402
-from suites.registration_real import SCALE_RANGE, _random_rotvec, k_seed, real_pairs  # noqa: E402
 
 
 def main():

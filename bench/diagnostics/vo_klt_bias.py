@@ -13,12 +13,18 @@ Measured (KITTI 07_160, short=2, window 11, 3 levels): turn -0.20 % (plain) / -0
 -0.19 % / -0.19 %; turn_51: turn -0.45 % / -0.45 %, straight +0.07 %: no turn-specific bias, far from the
 ~3 % that would explain the depth excess.
 """
-import sys, numpy as np, cv2
+import sys
+
+import cv2
+import numpy as np
+
 sys.path[:0] = [str(__import__("pathlib").Path(__file__).resolve().parents[1] / d) for d in ("suites", ".")]
 import vo_kitti as vk
-from mapfuse.vo.images import iter_images, load_calibration
+
+from mapfuse.core import transforms as tf
 from mapfuse.io import read_trajectory
-from mapfuse import transforms as tf
+from mapfuse.vo.images import iter_images, load_calibration
+
 args = sys.argv[1:] + ["07_160", "2", "11", "3"][len(sys.argv) - 1:]
 name, short, win, lev = args[0], int(args[1]), int(args[2]), int(args[3])
 folder, images, poses = vk.SEQUENCES[name]

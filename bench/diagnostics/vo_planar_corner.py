@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mapfuse.eval.relations import read_relations, relation_errors
-from mapfuse.mapping.sequences import read_carmen
+from mapfuse.mapping.sources.sequences import read_carmen
 from mapfuse.vo.config import CornerConfig, PlanarCornerConfig
 from mapfuse.vo.planar_corner import planar_corner_recovery
 

@@ -29,17 +29,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import THREADS, interleaved, pin_threads, threads_from_argv  # noqa: E402
 
-
-
 pin_threads(threads_from_argv())
 
 import numpy as np  # noqa: E402
-
 import peers  # noqa: E402
-from mapfuse import transforms as tf  # noqa: E402
+from suites.registration import DATA, pairs  # noqa: E402
+
+from mapfuse.core import transforms as tf
 from mapfuse.registration import FineConfig, PreparedCloud, register  # noqa: E402
 from mapfuse.registration.fine import neighbours_for  # noqa: E402
-from suites.registration import DATA, pairs  # noqa: E402
 
 # the LiDAR pair's two references are both registration results (small_gicp's, which `pairs` uses, and
 # fast_gicp's), 0.23 deg / 19 mm apart: errors against both say how much an accuracy gap means

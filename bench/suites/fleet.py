@@ -42,8 +42,8 @@ def make_fleet(root: Path, n_jobs: int, points: int = 3000):
     """n_jobs drone flights over the real urban tile (cut in 4 LAS tiles), seeds reused round-robin; each
     moving map holds up to ``points`` points (at most the ~6,700 the tile has under a 60 ft flight)."""
     import yaml
-
     from fleet_cases import cut_tiles, drone_job, read_urban
+
     from mapfuse.distributed.batch import load_jobs
     from mapfuse.distributed.tiles import build_index
 
@@ -134,7 +134,7 @@ def bench_tiled(args) -> dict:
     """The real tile (23,875 points, 200 x 200 ft) repeated on a sqrt(copies)^2 grid, tiles of 200 ft."""
     import numpy as np
 
-    from mapfuse.cloud import PointCloud
+    from mapfuse.core.cloud import PointCloud
     from mapfuse.distributed.cluster import ClusterConfig, dask_client
     from mapfuse.distributed.tiled import TiledConfig, tiled_filter
     from mapfuse.filters.pipeline import FilterPipeline

@@ -2,7 +2,7 @@
 
     PYTHONPATH=src:tests python bench/suites/fuzz_campaign.py [--examples 150] [--only ply_binary,las]
 
-Same seeds, mutations and checks as tests/test_readers_fuzz.py (typed errors only, deadline per example,
+Same seeds, mutations and checks as tests/io/test_readers_fuzz.py (typed errors only, deadline per example,
 traced allocation bounded by a multiple of the file size); prints one line per reader and stops at the
 first failure with Hypothesis's minimal example. The native-decoder formats (laz, e57) run in-process here:
 run them alone (--only laz) so an abort ends only this script.

@@ -25,10 +25,10 @@ from harness import pin_threads  # noqa: E402
 pin_threads()
 
 import numpy as np  # noqa: E402
-
-from mapfuse import transforms as tf  # noqa: E402
-from mapfuse.registration import register_global  # noqa: E402
 from suites.registration import VIEWPOINTS, draw_scaled_pose, pairs  # noqa: E402
+
+from mapfuse.core import transforms as tf
+from mapfuse.registration import register_global  # noqa: E402
 
 
 def main() -> int:
@@ -46,7 +46,7 @@ def main() -> int:
     wanted = args.pairs.split(",")
     seen = []
     if args.evidence:  # the evidence the trust checks read, recorded as they read it
-        from mapfuse.registration import global_
+        from mapfuse.registration import global_search as global_
 
         def recording(checks, evidence, cfg, _first=global_.first_failure):
             seen.append(evidence)

@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
 from mapfuse.mapping.config import MapConfig
-from mapfuse.mapping.localize3d import localize_scans
-from mapfuse.mapping.mapper3d import map_cloud_3d, map_scans
-from mapfuse.mapping.outputs import time_stats
-from mapfuse.mapping.scan_cuts import cut_scans, loop_path
+from mapfuse.mapping.metrics import time_stats
+from mapfuse.mapping.scan3d.localize import localize_scans
+from mapfuse.mapping.scan3d.mapper import map_cloud_3d, map_scans
+from mapfuse.synthetic.scan_cuts import cut_scans, loop_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: mapping3d's scan environment
 from mapping3d import environment  # noqa: E402

@@ -32,14 +32,14 @@ def main() -> int:
     ap.add_argument("--odom-lines", action="store_true", help="keep the log's ODOM messages (the test has none)")
     args = ap.parse_args()
     from mapfuse.cli.main import main as cli
+    from mapfuse.core.se2 import planar_to_se3
+    from mapfuse.core.trajectory import Trajectory
     from mapfuse.eval.relations import read_relations, relation_metric
     from mapfuse.io import write_cloud
     from mapfuse.mapping.config import MapConfig
-    from mapfuse.mapping.mapper2d import map_laser_log
-    from mapfuse.mapping.outputs import map_cloud_2d
-    from mapfuse.mapping.planar_icp import planar_to_se3
-    from mapfuse.mapping.sequences import read_carmen
-    from mapfuse.trajectory import Trajectory
+    from mapfuse.mapping.planar.mapper import map_laser_log
+    from mapfuse.mapping.planar.outputs import map_cloud_2d
+    from mapfuse.mapping.sources.sequences import read_carmen
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

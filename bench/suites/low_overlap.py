@@ -30,13 +30,13 @@ from harness import pin_threads  # noqa: E402
 pin_threads()
 
 import numpy as np  # noqa: E402
-
-from mapfuse import transforms as tf  # noqa: E402
-from mapfuse.io import read_cloud  # noqa: E402
-from mapfuse.registration import register, register_global  # noqa: E402
-from mapfuse.simulate import random_similarity  # noqa: E402
 import peers  # noqa: E402
 from suites.registration import DATA, bunny_pose  # noqa: E402
+
+from mapfuse.core import transforms as tf
+from mapfuse.io import read_cloud  # noqa: E402
+from mapfuse.registration import register, register_global  # noqa: E402
+from mapfuse.synthetic.simulate import random_similarity  # noqa: E402
 
 
 def lidar_crop(overlap_lo=0.15, overlap_hi=0.30):

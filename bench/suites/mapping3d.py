@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.eval import ate
 from mapfuse.eval.metrics import rpe
 from mapfuse.io import read_cloud
-from mapfuse.mapping.config3d import Odometry3DConfig
-from mapfuse.mapping.odometry3d import Odometry3D
-from mapfuse.mapping.scan_cuts import cut_scans, loop_path
-from mapfuse.trajectory import Trajectory
+from mapfuse.mapping.scan3d.config import Odometry3DConfig
+from mapfuse.mapping.scan3d.odometry import Odometry3D
+from mapfuse.synthetic.scan_cuts import cut_scans, loop_path
 
 DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 

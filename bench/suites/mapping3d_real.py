@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.eval import ate
 from mapfuse.eval.metrics import rpe
 from mapfuse.io import read_cloud
 from mapfuse.mapping.config import MapConfig, from_dict
-from mapfuse.trajectory import Trajectory
 
 DATA = Path(os.environ.get("MAPFUSE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
 LOOP_WRONG_M, LOOP_WRONG_DEG = 1.0, 5.0
@@ -79,7 +79,7 @@ def loop_truth(loops, ref: np.ndarray) -> dict:
 
 
 def run_mapfuse(clouds, stamps, ref, overrides: dict) -> dict:
-    from mapfuse.mapping.mapper3d import map_scans
+    from mapfuse.mapping.scan3d.mapper import map_scans
 
     cfg = from_dict(MapConfig, overrides) if overrides else MapConfig()
     t0 = time.perf_counter()

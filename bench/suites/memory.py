@@ -50,9 +50,9 @@ def main() -> None:
     ap.add_argument("--work", help="folder for the generated inputs (reused when they exist)")
     args = ap.parse_args()
     sys.path.insert(0, str(REPO / "src"))
-    from mapfuse.cloud import PointCloud
+    from mapfuse.core.cloud import PointCloud
+    from mapfuse.core.trajectory import Trajectory
     from mapfuse.io import read_cloud, read_trajectory, write_cloud, write_trajectory
-    from mapfuse.trajectory import Trajectory
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="mapfuse-mem-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -143,9 +143,9 @@ def main() -> None:
 
 def _georef_inputs(work: Path, n_points: int) -> dict[str, Path]:
     """The demo scenario's inputs, its 35k-point reference repeated (1 cm jitter) to ``n_points``."""
-    from mapfuse.cloud import PointCloud
-    from mapfuse.demo import make_scenario
+    from mapfuse.core.cloud import PointCloud
     from mapfuse.io import write_cloud, write_trajectory
+    from mapfuse.synthetic.demo import make_scenario
 
     d = work / "georef_in"
     paths = {"reference": d / "reference.ply", "moving": d / "drone_map.ply", "trajectory": d / "drone.tum",
@@ -166,10 +166,10 @@ def _georef_inputs(work: Path, n_points: int) -> dict[str, Path]:
 
 def _euroc_poses(work: Path) -> Path:
     """TUM poses T_world_cam0 of the 30 EuRoC micro frames (Vicon body poses x the camera extrinsic)."""
+    from mapfuse.core.trajectory import Trajectory
     from mapfuse.eval import interpolate_poses
     from mapfuse.io import read_trajectory, write_trajectory
     from mapfuse.sensors.calibration import read_euroc_camera
-    from mapfuse.trajectory import Trajectory
 
     path = work / "euroc_cam0.tum"
     if path.exists():

@@ -25,7 +25,7 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.core import transforms as tf
 from mapfuse.eval import interpolate_poses  # noqa: E402
 from mapfuse.io import read_trajectory  # noqa: E402
 from mapfuse.maps import ObstacleConfig, ObstacleMap  # noqa: E402

@@ -22,9 +22,9 @@ from harness import THREADS, interleaved, peak_memory_of, pin_threads  # noqa: E
 pin_threads()
 
 import numpy as np  # noqa: E402
-
 import peers  # noqa: E402
-from mapfuse import transforms as tf  # noqa: E402
+
+from mapfuse.core import transforms as tf
 from mapfuse.io import read_cloud, read_trajectory  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
@@ -33,7 +33,7 @@ DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 def draw_scaled_pose(rng: np.random.Generator, extent: float) -> tuple[np.ndarray, float]:
     """One draw of the global case: a random rigid pose (any rotation, translation within ``extent``), then a
     scale in [0.05, 20], log-uniform. The scripts that reuse the case's poses draw with this, in this order."""
-    from mapfuse.simulate import random_similarity
+    from mapfuse.synthetic.simulate import random_similarity
 
     P = random_similarity(rng, np.pi, extent, (1.0, 1.0))
     return P, float(np.exp(rng.uniform(np.log(0.05), np.log(20.0))))
@@ -196,8 +196,14 @@ def _euroc_cloud(n_points: int) -> np.ndarray:
 
 
 def case_filters(repeats: int) -> list[dict]:
-    from mapfuse.cloud import PointCloud
-    from mapfuse.filters import pass_through, plane_fitting, radius_outlier_removal, statistical_outlier_removal, voxel_grid
+    from mapfuse.core.cloud import PointCloud
+    from mapfuse.filters import (
+        pass_through,
+        plane_fitting,
+        radius_outlier_removal,
+        statistical_outlier_removal,
+        voxel_grid,
+    )
 
     rows = []
     for n in (15_000, 1_000_000):
@@ -283,8 +289,8 @@ def hwm_mb():
 
 GEOREF_DEMO = HWM + """
 import json, time
-from mapfuse.demo import make_scenario
-from mapfuse.georef import georeference
+from mapfuse.synthetic.demo import make_scenario
+from mapfuse.jobs.georef import georeference
 sc = make_scenario(7)
 t0 = time.perf_counter()
 r = georeference(sc.reference_map, sc.moving_map, sc.moving_trajectory, sc.ground_truth, sc.init_guess)
@@ -295,9 +301,9 @@ print(json.dumps({"time_s": dt, "reference_points": len(sc.reference_map), "impr
 
 GEOREF_10M = HWM + """
 import json, time, numpy as np
-from mapfuse.cloud import PointCloud
-from mapfuse.demo import make_scenario
-from mapfuse.georef import georeference
+from mapfuse.core.cloud import PointCloud
+from mapfuse.synthetic.demo import make_scenario
+from mapfuse.jobs.georef import georeference
 sc = make_scenario(7)
 rng = np.random.default_rng(0)
 ref = sc.reference_map.points

@@ -37,14 +37,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/: harness, peers, suites
 from harness import THREADS, interleaved, pin_threads, threads_from_argv  # noqa: E402
 
-
-
 pin_threads(threads_from_argv())
 
 import numpy as np  # noqa: E402
-
 import peers  # noqa: E402
-from mapfuse import transforms as tf  # noqa: E402
+
+from mapfuse.core import transforms as tf
 from mapfuse.io import read_cloud  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data"

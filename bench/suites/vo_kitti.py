@@ -39,10 +39,10 @@ pin_threads()
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mapfuse import transforms as tf  # noqa: E402
+from mapfuse.core import transforms as tf
+from mapfuse.core.trajectory import Trajectory  # noqa: E402
 from mapfuse.eval import ate  # noqa: E402
 from mapfuse.io import read_trajectory  # noqa: E402
-from mapfuse.trajectory import Trajectory  # noqa: E402
 from mapfuse.vo.config import VOConfig  # noqa: E402
 from mapfuse.vo.images import iter_images, load_calibration  # noqa: E402
 from mapfuse.vo.pipeline import run_mono_frames  # noqa: E402

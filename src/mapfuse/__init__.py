@@ -1,7 +1,6 @@
 """mapfuse: fuse point clouds and trajectories from different robots into one geo-referenced map."""
 
-from mapfuse._lazy import lazy_namespace
-from mapfuse.errors import (
+from mapfuse.core.errors import (
     AssociationError,
     DegenerateGeometryError,
     FileFormatError,
@@ -9,12 +8,13 @@ from mapfuse.errors import (
     MapfuseError,
     RegistrationError,
 )
+from mapfuse.core.lazy import lazy_namespace
 
 __version__ = "0.1.0"
 
 __getattr__, __dir__, _lazy_members = lazy_namespace(__name__, {
-    "mapfuse.cloud": ("PointCloud",),
-    "mapfuse.trajectory": ("Trajectory",),
+    "mapfuse.core.cloud": ("PointCloud",),
+    "mapfuse.core.trajectory": ("Trajectory",),
 })
 
 __all__ = [

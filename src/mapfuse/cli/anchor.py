@@ -6,7 +6,7 @@ import argparse
 
 from mapfuse.cli.common import examples, load_yaml, status
 
-POSITION_FORMATS = ("csv", "tum", "nmea")  # mapfuse.anchor.POSITION_FORMATS, named here to keep start-up light
+POSITION_FORMATS = ("csv", "tum", "nmea")  # mapfuse.jobs.anchor.POSITION_FORMATS, named here to keep start-up light
 
 
 def add_parser(sub) -> None:
@@ -38,13 +38,13 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from mapfuse.anchor import AnchorConfig, fit_anchor, read_positions
-    from mapfuse.geo_outputs import GeoContext, parse_crs, to_wgs84, units_per_metre
     from mapfuse.io import read_cloud, read_trajectory, write_cloud, write_trajectory
     from mapfuse.io.jsonable import jsonable
     from mapfuse.io.las import LasGeoInfo
     from mapfuse.io.outputs import OutputSet, check_output_folder
     from mapfuse.io.transforms import write_transform
+    from mapfuse.jobs.anchor import AnchorConfig, fit_anchor, read_positions
+    from mapfuse.jobs.geo_outputs import GeoContext, parse_crs, to_wgs84, units_per_metre
 
     inputs = [f for f in (args.map, args.trajectory, args.positions, args.config) if f]
     check_output_folder(args.output, inputs, args.overwrite)

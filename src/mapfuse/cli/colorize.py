@@ -43,13 +43,13 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from mapfuse import transforms as tf
     from mapfuse.cli.common import write_json
-    from mapfuse.errors import FileFormatError, InputError
+    from mapfuse.core import transforms as tf
+    from mapfuse.core.errors import FileFormatError, InputError
     from mapfuse.io import read_cloud, read_trajectory, write_cloud
     from mapfuse.io.outputs import check_output_file
-    from mapfuse.vo.images import load_calibration
     from mapfuse.sensors.colorize import ColorCamera, colorize_cameras
+    from mapfuse.vo.images import load_calibration
 
     files = sorted(glob.glob(args.images))
     if not files:

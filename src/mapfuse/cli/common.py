@@ -8,7 +8,7 @@ import logging
 import sys
 from pathlib import Path
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.io.atomic import write_text
 
 
@@ -35,8 +35,8 @@ def load_yaml(path: str | Path | None) -> dict:
 # exit codes of every command (documented in `mapfuse --help` and the README)
 EXIT_OK = 0
 EXIT_INTERNAL = 1  # a bug in mapfuse: the message says so; -v prints the traceback
-EXIT_BAD_INPUT = 2  # a file, config or value mapfuse refuses (mapfuse.errors.InputError)
-EXIT_UNRELIABLE = 3  # the data gave no trustworthy result (mapfuse.errors.RegistrationError)
+EXIT_BAD_INPUT = 2  # a file, config or value mapfuse refuses (mapfuse.core.errors.InputError)
+EXIT_UNRELIABLE = 3  # the data gave no trustworthy result (mapfuse.core.errors.RegistrationError)
 EXIT_USAGE = 64  # the command line itself: unknown flag, missing argument, a flag value out of range
 EXIT_INTERRUPTED = 130
 EXIT_CODES_HELP = ("exit codes: 0 ok, 1 internal error, 2 bad input (file, config or value), 3 unreliable result "

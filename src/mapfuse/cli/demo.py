@@ -26,10 +26,10 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "from_images", False):
         return run_from_images(args)
-    from mapfuse.demo import make_scenario
-    from mapfuse.georef import GeorefConfig, georeference, write_outputs
     from mapfuse.io import write_cloud, write_trajectory
     from mapfuse.io.transforms import write_transform
+    from mapfuse.jobs.georef import GeorefConfig, georeference, write_outputs
+    from mapfuse.synthetic.demo import make_scenario
 
     if args.output:
         from mapfuse.io.outputs import OutputSet
@@ -63,14 +63,14 @@ def run_from_images(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from mapfuse.demo import make_image_scenario, rough_fix
-    from mapfuse.errors import InputError
+    from mapfuse.core.errors import InputError
     from mapfuse.eval import alignment_transform
     from mapfuse.eval.association import associate
-    from mapfuse.georef import GeorefConfig, georeference, write_outputs
     from mapfuse.io import write_cloud, write_trajectory
     from mapfuse.io.transforms import write_transform
+    from mapfuse.jobs.georef import GeorefConfig, georeference, write_outputs
     from mapfuse.sensors.calibration import PinholeCamera, StereoCalibration, write_calibration
+    from mapfuse.synthetic.demo import make_image_scenario, rough_fix
     from mapfuse.vo.output import write_vo_files
     from mapfuse.vo.pipeline import run_mono_frames
 

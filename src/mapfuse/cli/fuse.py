@@ -7,7 +7,7 @@ from dataclasses import fields
 
 from mapfuse.cli.batch import add_cluster_arguments
 from mapfuse.cli.common import load_yaml, status
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 
 def add_parser(sub) -> None:

@@ -7,8 +7,9 @@ from dataclasses import fields
 from pathlib import Path
 
 from mapfuse.cli.common import examples, load_yaml, positive_float, status
-from mapfuse.errors import InputError
-from mapfuse.choices import REGISTRATION_METHODS as METHODS, TRAJECTORY_FORMATS
+from mapfuse.core.choices import REGISTRATION_METHODS as METHODS
+from mapfuse.core.choices import TRAJECTORY_FORMATS
+from mapfuse.core.errors import InputError
 
 
 def add_parser(sub) -> None:
@@ -40,7 +41,7 @@ def add_parser(sub) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    from mapfuse.georef import GeorefConfig
+    from mapfuse.jobs.georef import GeorefConfig
 
     data = load_yaml(args.config)
     known = {f.name for f in fields(GeorefConfig)}
@@ -67,10 +68,10 @@ def config_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from mapfuse.geo_outputs import resolve_geo
-    from mapfuse.georef import georeference, write_outputs
-    from mapfuse.io import read_cloud, read_transform, read_trajectory
+    from mapfuse.io import read_cloud, read_trajectory, read_transform
     from mapfuse.io.outputs import OutputSet
+    from mapfuse.jobs.geo_outputs import resolve_geo
+    from mapfuse.jobs.georef import georeference, write_outputs
 
     inputs = [args.reference, args.moving, args.trajectory, args.ground_truth, args.init, args.config,
               args.moving_images, args.right_images, args.calib]
@@ -110,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
 def write_viewer(folder: Path, ref, res, gt) -> None:
     """OUTPUT/viewer: the fused map's LOD octree with the georeferenced (and ground-truth) trajectory."""
     from mapfuse.cli.lod import ProgressBars
-    from mapfuse.georef import fused_map
+    from mapfuse.jobs.georef import fused_map
     from mapfuse.viewer import export_map_viewer
 
     tracks = {"moving (georeferenced)": res.trajectory.positions}
@@ -152,7 +153,7 @@ def vars_for_config(args: argparse.Namespace) -> dict:
 
 
 def print_summary(metrics: dict) -> None:
-    from mapfuse.demo import paper_table
+    from mapfuse.synthetic.demo import paper_table
 
     reg = metrics["registration"]
     print(f"T_reference_moving: scale {metrics['scale']:.6f}, fitness {reg['fitness']:.3f}, "

@@ -21,9 +21,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapfuse.cli.common import add_camera_inputs, load_yaml, progress_disable, status, write_json
-from mapfuse.cli.common import nonnegative_float, positive_int  # 0 / -1 ran on everything
-from mapfuse.errors import InputError
+from mapfuse.cli.common import (  # 0 / -1 ran on everything
+    add_camera_inputs,
+    load_yaml,
+    nonnegative_float,
+    positive_int,
+    progress_disable,
+    status,
+    write_json,
+)
+from mapfuse.core.errors import InputError
 
 LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
 
@@ -56,13 +63,13 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from mapfuse.cli.map import _is_log
     from mapfuse.io import read_cloud
     from mapfuse.io.outputs import OutputSet
-    from mapfuse.mapping.config import Odometry2DConfig, from_dict
-    from mapfuse.mapping.localize2d import localize_log
-    from mapfuse.mapping.sequences import read_carmen
-
-    from mapfuse.cli.map_ import _is_log
+    from mapfuse.mapping.config import from_dict
+    from mapfuse.mapping.planar.config import Odometry2DConfig
+    from mapfuse.mapping.planar.localize import localize_log
+    from mapfuse.mapping.sources.sequences import read_carmen
 
     inputs = [args.scans, args.map, args.config, args.times, args.ground_truth, args.calib, args.calib_right]
     OutputSet(args.output, inputs=inputs, overwrite=args.overwrite).check()  # before any work
@@ -101,11 +108,11 @@ def run(args: argparse.Namespace) -> int:
 def _write(out: Path, args, log_, res, cfg) -> None:
     import numpy as np
 
+    from mapfuse.core.se2 import planar_to_se3
+    from mapfuse.core.trajectory import Trajectory
     from mapfuse.io.trajectories import write_trajectory
     from mapfuse.mapping.config import to_dict
-    from mapfuse.mapping.outputs import time_stats
-    from mapfuse.mapping.planar_icp import planar_to_se3
-    from mapfuse.trajectory import Trajectory
+    from mapfuse.mapping.metrics import time_stats
 
     write_trajectory(out / "trajectory.tum", Trajectory(log_.stamps, planar_to_se3(res.poses)), "tum")
     metrics = {"scans": len(log_), "time_per_scan": time_stats(res.times_s), "events": res.events,
@@ -120,7 +127,7 @@ def _write(out: Path, args, log_, res, cfg) -> None:
 def _initial_3d(values: list[float] | None):
     import numpy as np
 
-    from mapfuse import transforms as tf
+    from mapfuse.core import transforms as tf
 
     if values is None:
         return None
@@ -135,13 +142,13 @@ def _initial_3d(values: list[float] | None):
 def run_3d(args: argparse.Namespace, inputs: list) -> int:
     from tqdm import tqdm
 
-    from mapfuse.cli.map3d import _sequence
+    from mapfuse.cli.map_scans import _sequence
     from mapfuse.io import read_cloud
     from mapfuse.io.outputs import OutputSet
     from mapfuse.mapping.config import MapConfig, from_dict, to_dict
-    from mapfuse.mapping.config3d import Localize3DConfig
-    from mapfuse.mapping.localize3d import localize_scans
-    from mapfuse.mapping.outputs3d import write_localization_3d
+    from mapfuse.mapping.scan3d.config import Localize3DConfig
+    from mapfuse.mapping.scan3d.localize import localize_scans
+    from mapfuse.mapping.scan3d.outputs import write_localization_3d
 
     if args.search_radius:
         raise InputError("--search-radius is for 2D logs; in 3D the first pose is searched over the whole map")
@@ -164,9 +171,9 @@ def run_3d(args: argparse.Namespace, inputs: list) -> int:
         res = localize_scans(seq.clouds(), prior.points, cfg.odometry3d, loc_cfg, initial, bar.update)
     extra = {}
     if args.ground_truth:
+        from mapfuse.core.trajectory import Trajectory
         from mapfuse.eval import ate
         from mapfuse.io import read_trajectory
-        from mapfuse.trajectory import Trajectory
 
         # the map frame is the reference's: no alignment, the error is the localisation's own
         est = Trajectory(seq.stamps, res.poses)

@@ -6,11 +6,40 @@ import argparse
 import sys
 
 from mapfuse import __version__
-from mapfuse.cli import (anchor, batch, colorize, defaults, demo, eval_, filter_, fuse, georef, index, localize, lod, map_, obstacles,
-                         pipeline,
-                         posegraph, register, relpose, stereo, tiled, view, vo)
-from mapfuse.cli.common import EXIT_CODES_HELP, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_USAGE, CliParser, setup_logging, status
-from mapfuse.errors import MapfuseError
+from mapfuse.cli import (
+    anchor,
+    batch,
+    colorize,
+    defaults,
+    demo,
+    fuse,
+    georef,
+    index,
+    localize,
+    lod,
+    obstacles,
+    pipeline,
+    posegraph,
+    register,
+    relpose,
+    stereo,
+    tiled,
+    view,
+    vo,
+)
+from mapfuse.cli import evaluate as eval_
+from mapfuse.cli import filter as filter_
+from mapfuse.cli import map as map_
+from mapfuse.cli.common import (
+    EXIT_CODES_HELP,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    CliParser,
+    setup_logging,
+    status,
+)
+from mapfuse.core.errors import MapfuseError
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,7 +9,7 @@ import glob
 from pathlib import Path
 
 from mapfuse.cli.common import load_yaml, progress_disable, status
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core.errors import FileFormatError, InputError
 
 EXAMPLES = """examples:
   mapfuse obstacles --left 'cam0/*.png' --right 'cam1/*.png' --calib cam0/sensor.yaml \\
@@ -110,9 +110,9 @@ def _stereo_poses(args: argparse.Namespace, lefts: list[str], max_gap: float):
     are moved to the camera by T_body_camera (the EuRoC calibration's T_BS, or --extrinsic)."""
     import numpy as np
 
+    from mapfuse.core.trajectory import Trajectory
     from mapfuse.eval import interpolate_poses
     from mapfuse.io import read_trajectory, read_transform
-    from mapfuse.trajectory import Trajectory
 
     traj = read_trajectory(args.poses, "tum")
     by_stamp = len(traj) != len(lefts)
@@ -142,7 +142,7 @@ def _stereo_poses(args: argparse.Namespace, lefts: list[str], max_gap: float):
 
 def _body_to_camera(args: argparse.Namespace, by_stamp: bool, read_transform):
     """T_body_camera when the poses are body poses, else None (see --poses-frame)."""
-    from mapfuse.errors import MapfuseError
+    from mapfuse.core.errors import MapfuseError
     from mapfuse.sensors.calibration import read_euroc_camera
 
     try:
@@ -262,7 +262,7 @@ def _run_map(args, omap, tqdm):
     import numpy as np
     from scipy.spatial import cKDTree
 
-    from mapfuse import transforms as tf
+    from mapfuse.core import transforms as tf
     from mapfuse.io import read_cloud, read_trajectory
 
     if not args.keyframes:

@@ -6,7 +6,7 @@ import argparse
 
 from mapfuse.cli.common import examples, load_yaml, progress_disable, status
 
-PRESETS = ("thesis",)  # mapfuse.rig_pipeline.PRESETS, named here to keep start-up light
+PRESETS = ("thesis",)  # mapfuse.jobs.pipeline.PRESETS, named here to keep start-up light
 
 
 def add_parser(sub) -> None:
@@ -30,13 +30,13 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from mapfuse.cloud import PointCloud
-    from mapfuse.errors import InputError
+    from mapfuse.core.cloud import PointCloud
+    from mapfuse.core.errors import InputError
     from mapfuse.filters.grid import voxel_grid
     from mapfuse.io import write_cloud, write_trajectory
     from mapfuse.io.jsonable import jsonable
     from mapfuse.io.outputs import OutputSet, check_output_folder
-    from mapfuse.rig_pipeline import RigPipeline, make_config, read_rig
+    from mapfuse.jobs.pipeline import RigPipeline, make_config, read_rig
 
     rig, file_config = read_rig(args.rig)
     inputs = [args.rig, args.config] + [f for c in rig.cameras for f in c.depth_files + (c.color_files or [])]

@@ -4,10 +4,20 @@ from __future__ import annotations
 
 import argparse
 
-from mapfuse.cli.common import (examples, finite_float, nonnegative_float, positive_float, positive_int, ranged,
-                                status, write_json)
-from mapfuse.choices import CLOUD_FORMATS, REGISTRATION_METHODS as METHODS, ROBUST_KERNELS as KERNELS
-from mapfuse.errors import DegenerateGeometryError, RegistrationError
+from mapfuse.cli.common import (
+    examples,
+    finite_float,
+    nonnegative_float,
+    positive_float,
+    positive_int,
+    ranged,
+    status,
+    write_json,
+)
+from mapfuse.core.choices import CLOUD_FORMATS
+from mapfuse.core.choices import REGISTRATION_METHODS as METHODS
+from mapfuse.core.choices import ROBUST_KERNELS as KERNELS
+from mapfuse.core.errors import DegenerateGeometryError, RegistrationError
 
 # beyond 1e9 units (a million km in metres) the neighbour search's squared radii overflow
 MAX_DISTANCE = ranged(float, 0.0, 1e9, lo_open=True)
@@ -46,7 +56,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from mapfuse import transforms as tf
+    from mapfuse.core import transforms as tf
     from mapfuse.io import read_cloud, read_transform, write_cloud
     from mapfuse.io.outputs import check_output_file
     from mapfuse.registration import FineConfig, GlobalConfig, register, register_coarse_to_fine

@@ -6,7 +6,7 @@ import argparse
 import glob
 
 from mapfuse.cli.common import examples, finite_float, positive_float, progress_disable, ranged, status
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core.errors import FileFormatError, InputError
 
 
 def _odd_block(text: str) -> int:
@@ -61,12 +61,11 @@ def run(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from mapfuse.cloud import PointCloud
+    from mapfuse.core.cloud import PointCloud
     from mapfuse.filters import voxel_grid
     from mapfuse.io import read_trajectory, write_cloud
-    from mapfuse.sensors import SGBMConfig, read_calibration, stereo_to_cloud
-
     from mapfuse.io.outputs import check_output_file
+    from mapfuse.sensors import SGBMConfig, read_calibration, stereo_to_cloud
 
     lefts = sorted(glob.glob(args.left)) if any(ch in args.left for ch in "*?[") else [args.left]
     rights = sorted(glob.glob(args.right)) if any(ch in args.right for ch in "*?[") else [args.right]
@@ -119,9 +118,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    from mapfuse.sensors import calibrate_stereo_chessboard, write_calibration
-
     from mapfuse.io.outputs import check_output_file
+    from mapfuse.sensors import calibrate_stereo_chessboard, write_calibration
 
     lefts, rights = sorted(glob.glob(args.left)), sorted(glob.glob(args.right))
     check_output_file(args.output, lefts + rights, "-o/--output")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from mapfuse.cli.batch import add_cluster_arguments
 from mapfuse.cli.common import examples, load_yaml, ranged, status, write_json
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 WORK_DIR = ".tiled-work"  # the tiles between filter steps, inside the output set's staging folder
 

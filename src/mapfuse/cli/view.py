@@ -7,10 +7,10 @@ import json
 import tempfile
 from pathlib import Path
 
-from mapfuse.choices import TRAJECTORY_FORMATS
 from mapfuse.cli.common import status
 from mapfuse.cli.lod import add_lod_options, build, lod_config_from_args
-from mapfuse.errors import InputError
+from mapfuse.core.choices import TRAJECTORY_FORMATS
+from mapfuse.core.errors import InputError
 
 STAMP_FILE = "mapfuse-source.json"
 EXAMPLES = """examples:

@@ -6,9 +6,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from mapfuse.cli.common import load_yaml, status
-from mapfuse.cli.common import positive_float, positive_int  # --max-frames -1 read every frame
-from mapfuse.errors import InputError
+from mapfuse.cli.common import load_yaml, positive_float, positive_int, status  # --max-frames -1 read every frame
+from mapfuse.core.errors import InputError
 
 EXAMPLES = """examples:
   mapfuse vo ../shared/data/kitti_mono_2x51/KITTI_sequence_2/image_l \\

@@ -34,9 +34,9 @@ from typing import Callable
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError, MapfuseError, RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError, MapfuseError, RegistrationError
 from mapfuse.distributed.outputs import cell, table_csv
 from mapfuse.io.atomic import write_text
 
@@ -152,8 +152,8 @@ def search_windows(index, moving: PointCloud, with_scale: bool, units_per_metre:
 def georeference_job(job: GeorefJob, index, georef_config, window_config: JobWindowConfig | None = None):
     """Geo-reference one job against the tile index: returns (result, reference cloud, moving, ground
     truth, tiles used, how the window was found)."""
-    from mapfuse.georef import georeference
     from mapfuse.io import read_cloud, read_trajectory, read_transform
+    from mapfuse.jobs.georef import georeference
 
     wcfg = window_config or JobWindowConfig()
     gcfg = georef_config if job.units_per_metre is None else replace(georef_config, units_per_metre=job.units_per_metre)
@@ -184,9 +184,8 @@ def georeference_job(job: GeorefJob, index, georef_config, window_config: JobWin
 
 def publish_output_set(result, reference, moving, gt, outdir: Path, name: str, job_record: dict) -> Path:
     """Write the whole output set beside OUT/<name>, then rename it into place in one step."""
-    from mapfuse.georef import write_outputs
-
     from mapfuse.io.outputs import OutputSet
+    from mapfuse.jobs.georef import write_outputs
 
     final = outdir / name
     # a rerun (or a retried task) replaces the job's earlier set whole; any other folder of that name is refused
@@ -219,7 +218,7 @@ def run_job(job: GeorefJob, index_path: str, outdir: str, georef_config: dict | 
     """One batch job, as run on a worker (or in-process): returns its summary row. Bad data and
     untrustworthy registrations become a failed row; anything else raises, so Dask retries it."""
     from mapfuse.distributed.tiles import load_index
-    from mapfuse.georef import GeorefConfig
+    from mapfuse.jobs.georef import GeorefConfig
 
     out = Path(outdir)
     t0 = time.perf_counter()

@@ -8,7 +8,7 @@ import logging
 import os
 from dataclasses import asdict, dataclass
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 log = logging.getLogger(__name__)
 

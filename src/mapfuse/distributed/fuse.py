@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError, RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError, RegistrationError
 from mapfuse.registration.result import jsonable
 
 log = logging.getLogger(__name__)
@@ -167,7 +167,8 @@ def register_pair(target: SessionSpec, source: SessionSpec, cfg: FuseConfig) -> 
     from dataclasses import replace
 
     from mapfuse.io import read_cloud
-    from mapfuse.registration.config import FineConfig, GlobalConfig, config_from_dict
+    from mapfuse.core.typed_config import config_from_dict
+    from mapfuse.registration.config import FineConfig, GlobalConfig
     from mapfuse.registration.pipeline import register_coarse_to_fine
 
     t0 = time.perf_counter()

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 
 def load_entries(path: str | Path, key: str, known: tuple[str, ...], path_keys: tuple[str, ...],

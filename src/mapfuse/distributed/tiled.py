@@ -31,12 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 from mapfuse.filters.grid import pass_through, voxel_grid
 from mapfuse.filters.outliers import radius_outlier_removal
 from mapfuse.filters.pipeline import FilterPipeline, FilterStep
-from mapfuse.registration.neighbors import NeighborIndex
+from mapfuse.geometry.neighbors import NeighborIndex
 
 ORDER = "_untiled_order"  # extra field: the point's position in the single-process order (lexicographic rows)
 CORE = "_core"

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.lod.config import LodConfig
 
 TILESET_FILE = "tileset.json"

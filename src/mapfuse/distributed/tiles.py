@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.io.las import record_cloud  # colour depth guessed per chunk
 
 TILE_SUFFIXES = (".las", ".laz")

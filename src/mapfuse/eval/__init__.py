@@ -1,6 +1,6 @@
 """Trajectory and map evaluation (pure maths; file formats live in mapfuse.io, plots in mapfuse.eval.plots)."""
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.eval.alignment": ("ALIGNMENTS", "alignment_transform"),

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.choices import ALIGNMENTS
-from mapfuse import transforms as tf
-from mapfuse.alignment import umeyama
-from mapfuse.errors import InputError
-
+from mapfuse.core import transforms as tf
+from mapfuse.core.alignment import umeyama
+from mapfuse.core.choices import ALIGNMENTS
+from mapfuse.core.errors import InputError
 
 
 def posyaw_alignment(source: np.ndarray, target: np.ndarray) -> np.ndarray:

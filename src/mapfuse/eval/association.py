@@ -7,10 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from mapfuse.choices import ASSOCIATIONS
-from mapfuse.errors import AssociationError
-from mapfuse.trajectory import Trajectory
-
+from mapfuse.core.choices import ASSOCIATIONS
+from mapfuse.core.errors import AssociationError
+from mapfuse.core.trajectory import Trajectory
 
 
 @dataclass

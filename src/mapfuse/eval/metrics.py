@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from mapfuse import transforms as tf
-from mapfuse.errors import AssociationError, InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import AssociationError, InputError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.eval.alignment import alignment_transform
 from mapfuse.eval.association import associate, interpolate_poses
 from mapfuse.io.jsonable import jsonable
-from mapfuse.trajectory import Trajectory
 
 
 def error_stats(errors: np.ndarray, suffix: str = "_m") -> dict[str, float]:

@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 def trajectory_error_plot(path: Path, reference_xyz: np.ndarray, estimate_xyz: np.ndarray, errors: np.ndarray,
                           title: str) -> None:
     """Top view on the two axes of largest extent (x-z for KITTI's camera frame), coloured by the error."""
-    from mapfuse.report import _set_top_view_aspect, ground_axes
+    from mapfuse.eval.report import _set_top_view_aspect, ground_axes
 
     a, b = ground_axes(np.vstack([reference_xyz, estimate_xyz]))
     fig, ax = plt.subplots(figsize=(8, 6))

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError, InputError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.mapping.posegraph import rpy_matrix
-from mapfuse.trajectory import Trajectory
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Point cloud and depth-image filters: each a function on PointCloud (or a depth image), composable in a
 YAML pipeline (:mod:`mapfuse.filters.pipeline`)."""
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.filters.depth": ("decimate_depth", "depth_range", "spatial_edge_preserving"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 
 def _check_depth(depth: np.ndarray) -> np.ndarray:

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 

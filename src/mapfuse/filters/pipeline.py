@@ -18,9 +18,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 from mapfuse.filters.grid import keep_closest, pass_through, voxel_grid
 from mapfuse.filters.outliers import radius_outlier_removal, statistical_outlier_removal
 from mapfuse.filters.planes import plane_fitting

@@ -13,8 +13,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.neighbors import local_covariances, normals_from_covariances, orient_normals
 
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.neighbors import NeighborIndex
 
 

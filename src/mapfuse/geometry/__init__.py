@@ -1,6 +1,6 @@
 """Geometry under both the filters and registration: neighbour search, voxel grids, normals, covariances."""
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.geometry.neighbors": ("NeighborIndex", "estimate_normals", "local_covariances", "mean_spacing",

@@ -10,7 +10,7 @@ import numpy as np
 import small_gicp
 from scipy.spatial import cKDTree
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.compiled import covariance_kernel
 
 NUM_THREADS = 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import small_gicp
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.neighbors import mean_spacing
 
 AUTO_VOXEL_MAX_POINTS = 30000

@@ -1,6 +1,6 @@
 """File formats: point clouds and trajectories, chosen by extension or an explicit format."""
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.io.clouds": ("CLOUD_FORMATS", "read_cloud", "write_cloud"),

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError, InputError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.io.bounded import COMPRESSIONS, ChunkSizeError, decompress_exact
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
-from mapfuse.trajectory import Trajectory
 
 CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")

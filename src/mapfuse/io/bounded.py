@@ -9,7 +9,7 @@ header allows is ever produced, and a stream that would give more or fewer bytes
 
 from __future__ import annotations
 
-from mapfuse.errors import FileFormatError
+from mapfuse.core.errors import FileFormatError
 
 COMPRESSIONS = ("none", "", "bz2", "lz4", "zstd")
 

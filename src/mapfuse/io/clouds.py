@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.choices import CLOUD_FORMATS
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core.choices import CLOUD_FORMATS
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.io.atomic import atomic_path
 from mapfuse.io.paths import require_file
 
@@ -171,9 +171,9 @@ def _check_ply_body(path: Path) -> tuple[str, int, list, int]:
 
 
 def _read_ply(path: Path) -> PointCloud:
-    from plyfile import PlyData
-
     import warnings
+
+    from plyfile import PlyData
 
     fmt, offset, elements, body = _check_ply_body(path)
     with warnings.catch_warnings():

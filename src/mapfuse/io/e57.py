@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError
 
 
 def read_e57(path: Path) -> PointCloud:

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 from mapfuse.io.paths import require_file
 

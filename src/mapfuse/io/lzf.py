@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mapfuse.errors import FileFormatError
+from mapfuse.core.errors import FileFormatError
 
 _HASH_LOG = 14
 _MAX_OFFSET = 1 << 13

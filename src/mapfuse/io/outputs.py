@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from mapfuse.errors import InputError
-from mapfuse.io.atomic import pid_alive, file_mode
+from mapfuse.core.errors import InputError
+from mapfuse.io.atomic import file_mode, pid_alive
 
 MANIFEST = "manifest.json"
 _TMP_TAG = ".mapfuse-tmp-"

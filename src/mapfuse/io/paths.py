@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from mapfuse.errors import FileFormatError
+from mapfuse.core.errors import FileFormatError
 
 
 def require_file(path: str | os.PathLike, what: str = "file") -> Path:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError
 
 PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
              ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
@@ -119,7 +119,7 @@ def read_pcd(path: Path) -> PointCloud:
 
 def read_pcd_viewpoint(path: str | Path) -> np.ndarray:
     """The header's VIEWPOINT as a 4x4 T_cloud_sensor (PCL: translation, then quaternion w x y z)."""
-    from mapfuse import transforms as tf
+    from mapfuse.core import transforms as tf
 
     path = Path(path)
     with open(path, "rb") as fh:
@@ -193,7 +193,7 @@ def _compressed_body(h: PcdHeader, body: memoryview) -> np.ndarray:
 
 def write_pcd(path: Path, cloud: PointCloud, mode: str = "binary", viewpoint: np.ndarray | None = None) -> None:
     """``mode``: ascii, binary or binary_compressed; ``viewpoint`` a 4x4 T_cloud_sensor (the sensor origin)."""
-    from mapfuse import transforms as tf
+    from mapfuse.core import transforms as tf
 
     fields = [("x", "F", 8), ("y", "F", 8), ("z", "F", 8)]
     cols = list(cloud.points.T)

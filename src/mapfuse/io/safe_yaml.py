@@ -8,7 +8,7 @@ import functools
 import os
 from pathlib import Path
 
-from mapfuse.errors import FileFormatError
+from mapfuse.core.errors import FileFormatError
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 
 

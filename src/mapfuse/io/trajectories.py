@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.choices import TRAJECTORY_FORMATS
-from mapfuse.errors import FileFormatError
+from mapfuse.core.choices import TRAJECTORY_FORMATS
+from mapfuse.core.errors import FileFormatError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.io.atomic import write_text
 from mapfuse.io.limits import DEFAULT_LIMITS
-from mapfuse.trajectory import Trajectory
-
 
 
 def trajectory_format(path: str | Path, fmt: str | None = None) -> str:

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError
 from mapfuse.io.atomic import write_text
 
 

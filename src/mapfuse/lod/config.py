@@ -6,8 +6,8 @@ from dataclasses import asdict
 
 from pydantic import Field
 
-from mapfuse.errors import InputError
-from mapfuse.registration.config import Int, Pos, config_from_dict, typed_config
+from mapfuse.core.errors import InputError
+from mapfuse.core.typed_config import Int, Pos, config_from_dict, typed_config
 
 # morton codes hold 21 bits per axis in one uint64
 CODE_DEPTH = 21

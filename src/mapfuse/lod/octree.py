@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.lod import kernels
 from mapfuse.lod.config import CODE_DEPTH, LodConfig
 from mapfuse.lod.records import RECORD, take

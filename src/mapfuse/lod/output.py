@@ -6,7 +6,7 @@ import json
 import os
 from pathlib import Path
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.io.outputs import OutputSet
 from mapfuse.lod.config import LodConfig
 from mapfuse.lod.copc import CopcSink

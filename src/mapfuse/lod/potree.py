@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.errors import FileFormatError
+from mapfuse.core.errors import FileFormatError
 from mapfuse.lod.octree import Cube, Node, Sink
 from mapfuse.lod.quantize import offset_for, scale_for
 

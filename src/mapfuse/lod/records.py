@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
+from mapfuse.core.cloud import PointCloud
 
 RECORD = np.dtype([
     ("x", "<f8"), ("y", "<f8"), ("z", "<f8"),

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.lod.records import DEFAULT_GREY, RECORD, from_cloud
 
 log = logging.getLogger(__name__)

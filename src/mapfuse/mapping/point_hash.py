@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.compiled import neighbour_covariance_into
 from mapfuse.registration.pool import MIN_POINTS_PER_THREAD_NORMALS, chunk_count, run_chunks
 

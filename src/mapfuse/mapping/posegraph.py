@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.io.atomic import atomic_path
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Maps built from registered keyframes: obstacle level maps of growing tiles (UAV obstacle-map thesis)."""
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.maps.config": ("ObstacleConfig",),

@@ -8,8 +8,8 @@ from typing import Literal, Optional
 
 from pydantic import Field
 
-from mapfuse.errors import InputError
-from mapfuse.registration.config import Int, NonNeg, Num, Pos, config_from_dict, typed_config
+from mapfuse.core.errors import InputError
+from mapfuse.core.typed_config import Int, NonNeg, Num, Pos, config_from_dict, typed_config
 
 UP_AXES = ("+x", "-x", "+y", "-y", "+z", "-z")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.maps.obstacles import ObstacleMap
 
 # map_server reads p = value / 255 with negate 1: white obstacles (255) occupied, black (0) free

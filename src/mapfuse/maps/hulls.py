@@ -11,7 +11,7 @@ import numpy as np
 import shapely
 from scipy.spatial import ConvexHull, QhullError
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 AXES = {"x": 0, "y": 1, "z": 2}
 

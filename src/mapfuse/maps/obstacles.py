@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 from mapfuse.maps.config import ObstacleConfig
 from mapfuse.maps.hulls import FlatPolygon, HullStats, LocalHull, cluster_hulls, flatten, map_rotation
 from mapfuse.maps.levels import LevelMap
@@ -80,7 +80,7 @@ class ObstacleMap:
         from mapfuse.filters.grid import voxel_grid
         from mapfuse.filters.outliers import radius_outlier_removal
         from mapfuse.filters.segmentation import region_growing
-        from mapfuse.registration.neighbors import NeighborIndex
+        from mapfuse.geometry.neighbors import NeighborIndex
 
         c = self.config
         times = {}

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 _SUBPIXEL_BITS = 4  # fillConvexPoly's fixed-point fraction: 1/16 px vertex precision
 

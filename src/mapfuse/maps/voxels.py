@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 
 @dataclass

@@ -11,13 +11,13 @@ Two levels, as in small_gicp: one call (:func:`register`, :func:`register_global
 - :mod:`mapfuse.geometry` for neighbour search, voxel grids, normals and covariances, :mod:`.features`.
 """
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.registration.config": ("FineConfig", "GlobalConfig"),
     "mapfuse.registration.factors": ("FACTORS", "Factor", "FactorSettings", "make_factor"),
     "mapfuse.registration.fine": ("METHODS", "register"),
-    "mapfuse.registration.global_": ("register_global",),
+    "mapfuse.registration.global_search": ("register_global",),
     "mapfuse.registration.pipeline": ("register_coarse_to_fine",),
     "mapfuse.registration.prepared": ("PreparedCloud", "prepare"),
     "mapfuse.registration.result": ("GlobalResult", "RegistrationResult"),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
 
 
 def _params(T: np.ndarray) -> np.ndarray:

@@ -14,8 +14,8 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapfuse import transforms as tf
-from mapfuse.alignment import umeyama
+from mapfuse.core import transforms as tf
+from mapfuse.core.alignment import umeyama
 from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.features import FeatureNeighbours, feature_neighbours
 from mapfuse.registration.hypotheses import pair_hypotheses

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.compiled import point_mean
 from mapfuse.geometry.voxel import grid_offset
 

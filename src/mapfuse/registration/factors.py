@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.alignment import umeyama
+from mapfuse.core import transforms as tf
+from mapfuse.core.alignment import umeyama
 from mapfuse.registration import compiled as ck
 from mapfuse.registration.prepared import PreparedCloud
 

@@ -14,8 +14,8 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapfuse.errors import InputError
-from mapfuse.registration.neighbors import local_covariances, normals_from_covariances
+from mapfuse.core.errors import InputError
+from mapfuse.geometry.neighbors import local_covariances, normals_from_covariances
 from mapfuse.registration.pool import _pool, resolve_threads
 
 BINS = 11

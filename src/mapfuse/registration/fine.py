@@ -16,10 +16,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from mapfuse.choices import REGISTRATION_METHODS
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud, as_points
-from mapfuse.errors import DegenerateGeometryError, InputError, RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.choices import REGISTRATION_METHODS
+from mapfuse.core.cloud import PointCloud, as_points
+from mapfuse.core.errors import DegenerateGeometryError, InputError, RegistrationError
 from mapfuse.geometry.compiled import point_bounds
 from mapfuse.geometry.neighbors import mean_spacing
 from mapfuse.geometry.voxel import AUTO_VOXEL_MAX_POINTS, auto_voxel, voxel_downsample  # noqa: F401 (public here since v1)
@@ -49,7 +49,7 @@ STOP_TOLERANCES = {"p2p": (1e-4, 1e-3)}
 STOP_TOLERANCES_OTHER = (1e-3, 1e-2)
 # with scale, the pose steps get small while the scale still creeps, so the pipeline's scale probe
 # (refinements from 3 % above and below must agree within 1 %) needs the tight stop: the looser one left a
-# real urban tile's probes 2.1 % apart (tests/test_output_sets.py)
+# real urban tile's probes 2.1 % apart (tests/jobs/test_output_sets.py)
 STOP_TOLERANCES_SIM3 = (1e-4, 1e-3)
 DEFAULT_MAX_ITERATIONS = 50  # FineConfig.max_iterations None: 50, extended while the cost still falls
 # a pose scale this close to 1 sizes the source's voxels as 1 does (a 1e-6 change of a voxel moves no sample

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.registration.pool import run_ranges
 
 LEAF_SIZE = 12  # points per leaf: a scan of ~12 contiguous points costs about one more level of descent

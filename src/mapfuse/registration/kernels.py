@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.choices import ROBUST_KERNELS
-from mapfuse.errors import InputError
+from mapfuse.core.choices import ROBUST_KERNELS
+from mapfuse.core.errors import InputError
 
 KERNELS = ROBUST_KERNELS
 

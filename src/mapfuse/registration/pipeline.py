@@ -13,15 +13,20 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud, as_points
-from mapfuse.errors import MapfuseError, RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud, as_points
+from mapfuse.core.errors import MapfuseError, RegistrationError
 from mapfuse.registration.config import FineConfig, GlobalConfig, both_viewpoints
 from mapfuse.registration.fine import gicp_covariance_for, neighbours_for, register, voxel_downsample
-from mapfuse.registration.global_ import default_voxel, distinct_poses, register_global
+from mapfuse.registration.global_search import default_voxel, distinct_poses, register_global
 from mapfuse.registration.result import GlobalResult, RegistrationResult, jsonable
-from mapfuse.registration.trust import (free_space, scale_not_pinned, scale_not_settled, scale_profile,
-                                        sensor_below_surface)
+from mapfuse.registration.trust import (
+    free_space,
+    scale_not_pinned,
+    scale_not_settled,
+    scale_profile,
+    sensor_below_surface,
+)
 from mapfuse.registration.visibility import alignment_violation
 
 log = logging.getLogger(__name__)

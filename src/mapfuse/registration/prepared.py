@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud, as_points
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud, as_points
+from mapfuse.core.errors import InputError
 from mapfuse.geometry.compiled import point_mean
 from mapfuse.geometry.neighbors import local_covariances, orient_normals
-from mapfuse.registration.downsample import voxel_downsample
 from mapfuse.registration import compiled as ck
+from mapfuse.registration.downsample import voxel_downsample
 from mapfuse.registration.kdtree import KdTree
 from mapfuse.registration.pool import resolve_threads
 

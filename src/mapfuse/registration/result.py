@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
 from mapfuse.io.jsonable import jsonable
 
 

@@ -13,8 +13,8 @@ from typing import Callable
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import MapfuseError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import MapfuseError
 
 
 @dataclass

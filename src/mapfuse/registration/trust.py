@@ -9,8 +9,8 @@ from typing import Callable
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import MapfuseError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import MapfuseError
 from mapfuse.registration.config import FineConfig, GlobalConfig
 from mapfuse.registration.fine import register
 from mapfuse.registration.result import RegistrationResult

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import MapfuseError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import MapfuseError
 from mapfuse.geometry.neighbors import NeighborIndex
 from mapfuse.registration.candidates import Candidate, distinct_poses, overlap
 from mapfuse.registration.fine import register

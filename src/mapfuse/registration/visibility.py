@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import InputError
-from mapfuse.registration.neighbors import mean_spacing
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import InputError
+from mapfuse.geometry.neighbors import mean_spacing
 
 MIN_RANGE = 1e-6
 

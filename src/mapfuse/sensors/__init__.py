@@ -1,7 +1,7 @@
 """Sensor front-ends: stereo (calibration, rectification, SGBM, reprojection), depth images, LiDAR
 colourisation from cameras, and rigid multi-camera rigs."""
 
-from mapfuse._lazy import lazy_namespace
+from mapfuse.core.lazy import lazy_namespace
 
 __getattr__, __dir__, __all__ = lazy_namespace(__name__, {
     "mapfuse.sensors.calibration": ("PinholeCamera", "StereoCalibration", "calibrate_stereo_chessboard",

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 from mapfuse.io.paths import require_file
 

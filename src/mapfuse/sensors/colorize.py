@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 
 CHOICES = ("frontal", "closest", "first")
 MODELS = ("pinhole", "fisheye")

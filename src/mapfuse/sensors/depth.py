@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 
 
 def depth_to_cloud(depth: np.ndarray, K: np.ndarray, depth_scale: float = 1000.0, color: np.ndarray | None = None,

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
-from mapfuse.trajectory import Trajectory
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
+from mapfuse.core.trajectory import Trajectory
 
 
 def merge_rig_clouds(clouds: list[PointCloud], T_rig_cams: list[np.ndarray]) -> PointCloud:

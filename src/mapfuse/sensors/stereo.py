@@ -9,14 +9,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError
 from mapfuse.sensors.calibration import StereoCalibration
 
 
 @dataclass
 class SGBMConfig:
-    """Tuned defaults (see tests/test_sensors.py for the Aloe numbers against OpenCV's defaults)."""
+    """Tuned defaults (see tests/sensors/test_sensors.py for the Aloe numbers against OpenCV's defaults)."""
 
     block_size: int = 5
     min_disparity: int = 0

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 
 STATIC_FILES = ("index.html", "viewer.js", "three.module.min.js", "three.LICENSE")
 LOD_FOLDER = "lod"

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from mapfuse import transforms as tf
+from mapfuse.core import transforms as tf
 from mapfuse.vo.config import BundleConfig
 
 

@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from mapfuse.registration.config import Bool, Fraction, Int, NonNeg, Pos, typed_config
+from mapfuse.core.typed_config import Bool, Fraction, Int, NonNeg, Pos, typed_config
 
 
 @typed_config

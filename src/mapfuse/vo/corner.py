@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.vo.config import CornerConfig
 
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import FileFormatError, InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.sensors.calibration import PinholeCamera, StereoCalibration, read_calibration, validate_stereo
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")

@@ -9,8 +9,8 @@ from collections.abc import Iterable
 import cv2
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import RegistrationError
 from mapfuse.vo.bundle import bundle_adjust
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.features import detect_bucketed

@@ -63,8 +63,8 @@ def _plots(tmp: Path, result: VOResult) -> list[str]:
 
 def write_vo_files(result: VOResult, folder: str | Path, config: dict, extra_metrics: dict | None = None) -> list[Path]:
     """The VO files written straight into ``folder`` (a temporary folder of an output set)."""
+    from mapfuse.eval.report import html_page
     from mapfuse.io import write_trajectory
-    from mapfuse.report import html_page
 
     tmp = Path(folder)
     tmp.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapfuse.errors import InputError
+from mapfuse.core.errors import InputError
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.images import check_image_size, iter_images

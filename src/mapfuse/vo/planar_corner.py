@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapfuse.errors import InputError
-from mapfuse.mapping.config import Odometry2DConfig
-from mapfuse.mapping.planar_icp import (between, knn_normals, matrix_pose, planar_to_se3, pose_matrix,
-                                       register_planar)
-from mapfuse.mapping.sequences import LaserLog
-from mapfuse.trajectory import Trajectory
+from mapfuse.core.errors import InputError
+from mapfuse.core.se2 import between, matrix_pose, planar_to_se3, pose_matrix
+from mapfuse.core.trajectory import Trajectory
+from mapfuse.mapping.planar.config import Odometry2DConfig
+from mapfuse.mapping.planar.icp import knn_normals, register_planar
+from mapfuse.mapping.sources.sequences import LaserLog
 from mapfuse.vo.config import PlanarCornerConfig
 from mapfuse.vo.corner import CornerDecision, chain, choose_motions, collapse_flags
 

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError, RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError, RegistrationError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import stereo_to_cloud
-from mapfuse.trajectory import Trajectory
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.corner import CornerDecision, chain, choose_motions
 from mapfuse.vo.pipeline import run_stereo_frames

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import InputError, RegistrationError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import InputError, RegistrationError
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import rectify_pair, sgbm_disparity
 from mapfuse.vo.config import VOConfig

@@ -9,11 +9,11 @@ from dataclasses import replace
 
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.errors import InputError
+from mapfuse.core import transforms as tf
+from mapfuse.core.errors import InputError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.sensors.calibration import StereoCalibration
 from mapfuse.sensors.stereo import SGBMConfig, disparity_band, rectify_pair, sgbm_disparity
-from mapfuse.trajectory import Trajectory
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.features import detect_bucketed
 from mapfuse.vo.keyframes import Keyframe

@@ -11,10 +11,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from mapfuse import transforms as tf
-from mapfuse.cloud import PointCloud
-from mapfuse.errors import InputError, RegistrationError
-from mapfuse.trajectory import Trajectory
+from mapfuse.core import transforms as tf
+from mapfuse.core.cloud import PointCloud
+from mapfuse.core.errors import InputError, RegistrationError
+from mapfuse.core.trajectory import Trajectory
 from mapfuse.vo.bundle import bundle_adjust
 from mapfuse.vo.config import VOConfig
 from mapfuse.vo.features import detect_bucketed, homography_guess, to_gray, track_klt, track_orb

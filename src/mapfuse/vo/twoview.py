@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mapfuse.errors import RegistrationError
+from mapfuse.core.errors import RegistrationError
 from mapfuse.vo.config import TriangulationConfig, TwoViewConfig
 
 CHI2_1DOF = 3.841  # 95 % for an error with one degree of freedom (distance to an epipolar line)
@@ -182,7 +182,7 @@ def rotation_sigma_deg(K: np.ndarray, T_b_a: np.ndarray, a: np.ndarray, b: np.nd
     """First-order standard deviation [deg] of the rotation about camera b's x, y, z axes, from the Sampson
     residuals of the inliers over the 5 degrees of freedom (rotation, translation direction). A sideways
     baseline shows here: its yaw is several times less constrained than the other two axes."""
-    from mapfuse import transforms as tf
+    from mapfuse.core import transforms as tf
 
     if len(a) < 6:
         return np.full(3, np.nan)

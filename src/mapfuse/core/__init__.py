@@ -1,0 +1,1 @@
+"""Core types every stage shares (clouds, trajectories, transforms, alignment, errors); imports nothing else of mapfuse."""

@@ -1,0 +1,1 @@
+"""2D mapping: odometry, planar ICP, occupancy grid, loops, localisation, map quality."""

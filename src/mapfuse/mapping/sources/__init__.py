@@ -1,0 +1,1 @@
+"""Readers of mapping inputs: laser logs, LiDAR scan folders, keyframes, RGB-D and stereo sequences."""
