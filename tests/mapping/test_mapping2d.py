@@ -598,7 +598,8 @@ def _with_wrong_loop(res, offset_m: float, robust: str):
 def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
     """On the ACES map of the first 3,000 scans: a wrong loop 6 m off is removed after the optimisation and
     the map is as without it; one 3 m off lies within what 1,300 scans of odometry allow (the residual check
-    cannot see it), and forced in it breaks the map: the map-quality check flags that, not the good map."""
+    cannot see it), and forced in it breaks the map: the map-quality check flags that, not the good map
+    (measured, whole map / worst window: good 0.024 / 0.078, broken 0.041 / 0.191; window limit 0.15)."""
     from mapfuse.mapping.planar.mapper import optimise_with_loop_check
     from mapfuse.mapping.planar.quality import map_quality_2d
     from mapfuse.mapping.posegraph import optimize
@@ -617,7 +618,9 @@ def test_a_wrong_loop_is_removed_and_the_map_it_breaks_is_flagged(aces_mapped):
     assert np.hypot(*(broken_poses[:, :2] - res.poses[:, :2]).T).max() > 2.0
     q = map_quality_2d(log, broken_poses, res.odometry.keyframes, cfg.quality2d, cfg.odometry2d.min_range,
                        cfg.odometry2d.max_range)
-    assert q["poor"] and "broken" in q["warning"], q
+    assert q["poor"] and "broken" in q["warning"], (q["conflict_fraction"], q["worst_window_conflict_fraction"],
+                                                    res.quality["conflict_fraction"],
+                                                    res.quality["worst_window_conflict_fraction"])
     assert q["worst_window_conflict_fraction"] > 2 * res.quality["worst_window_conflict_fraction"]
 
 
@@ -679,3 +682,55 @@ def test_odometry_recovers_from_a_turn_the_wheels_got_wrong(data_dir):
             assert min(on_walls) > 0.6, on_walls
         else:
             assert max(on_walls) < 0.3, on_walls
+
+
+def test_wheels_that_contradict_the_scan_matcher_are_left_out(data_dir):
+    """fr079 scans 800-1000: the wheels count forward while the scan matcher sees the robot back up (0.1 m a
+    scan, 20-40 sigma apart). Fused anyway, the chain's own map contradicts itself (scan points where its
+    other scans saw free space; over scans 800-1200: 0.078 fused, 0.013 for the scan matches alone); with
+    those wheel increments gated out it is within 0.01 of the scan matches alone."""
+    import dataclasses
+
+    from mapfuse.mapping.planar.mapper import odometry_graph, time_aligned_log
+    from mapfuse.mapping.planar.quality import map_conflicts
+
+    cfg = MapConfig()
+    log, at_stamp, _ = time_aligned_log(read_carmen(data_dir / LOGS / "fr079.clf.bz2").subset(slice(0, 1000)), cfg)
+    odo = run_odometry2d(log, cfg.odometry2d, None, at_stamp)
+
+    def conflicts(poses):
+        scans = []
+        for i in range(800, 1000, 2):
+            c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+            R = np.array([[c, s], [-s, c]])
+            scans.append((log.sensor_origin(i) @ R + poses[i, :2], log.points(i, 0.05, 40.0) @ R + poses[i, :2]))
+        return map_conflicts(scans, cfg.quality2d)["conflict_fraction"]
+
+    chains = {}
+    ungated = 1e12  # sigmas: no wheel increment is that far off (the config refuses inf)
+    for gate in (cfg.posegraph.wheel_gate_sigmas, ungated):
+        c = dataclasses.replace(cfg, posegraph=dataclasses.replace(cfg.posegraph, wheel_gate_sigmas=gate))
+        events = {}
+        g = odometry_graph(odo.poses, odo.covariances, c, log.odometry, None, events)
+        chains[gate] = (np.array([g.poses[i] for i in range(len(log))]), events["wheel_increments_gated"])
+    (gated, n_gated), (fused, n_fused) = chains[cfg.posegraph.wheel_gate_sigmas], chains[ungated]
+    assert n_gated > 10 and n_fused == 0
+    scan_only = conflicts(odo.poses)
+    assert conflicts(gated) < scan_only + 0.01
+    assert conflicts(fused) > conflicts(gated) + 0.03
+
+
+def test_the_quality_check_uses_rays_as_long_as_the_logs_beams_allow(data_dir, aces):
+    """The check's longest ray follows the log's own beam step (a beam two cells wide): 11.5 m for ACES's
+    1-deg beams and fr-clinic's ROBOTLASER1 field, 23 m for fr079's 0.5-deg beams; never past max_ray_m."""
+    import dataclasses
+
+    from mapfuse.mapping.planar.quality import beam_step, max_ray_length
+
+    q = MapConfig().quality2d
+    fr079 = read_carmen(data_dir / LOGS / "fr079.clf.bz2").subset(slice(0, 10))
+    clinic = read_carmen(data_dir / LOGS / "fr-clinic_robotlaser.clf.bz2").subset(slice(0, 10))
+    assert max_ray_length(q, beam_step(aces)) == pytest.approx(2 * 0.1 / np.radians(1.0), rel=1e-3)
+    assert max_ray_length(q, beam_step(clinic)) == pytest.approx(2 * 0.1 / np.radians(1.0), rel=1e-3)
+    assert max_ray_length(q, beam_step(fr079)) == pytest.approx(2 * 0.1 / np.radians(0.5), rel=1e-3)
+    assert max_ray_length(dataclasses.replace(q, max_ray_m=8.0), beam_step(fr079)) == 8.0

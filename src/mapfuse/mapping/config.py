@@ -39,6 +39,22 @@ class PoseGraphConfig:
     wheel_noise_from_log: Bool = True
     wheel_noise_min_step_m: Num = 0.01  # scans that move less say nothing about the translation noise
     wheel_noise_window_scans: Int = 50  # 4-10 s of these logs: long enough for a bias to show
+    # a wheel increment whose wheels contradict the scan matcher is left out of its edge (the scan match
+    # alone): the motion over wheel_gate_window_scans increments each side, by scans and by wheels, further
+    # apart than wheel_gate_sigmas (Mahalanobis, both chains' covariances summed). fr079's wheels count forward
+    # while the scan matcher (its chain consistent: 0.014 conflict fraction in its worst 400-scan stretch)
+    # sees the robot back up 0.1 m a scan, 20-40 sigma. Over a window the scan matcher's one-scan jitter
+    # cancels, which a one-increment test misses (ACES, Intel: +0.13 m then +0.04 m where the wheels say
+    # +0.07 twice: 10-16 sigma); one increment at 10 sigma gated 39 of ACES's edges (relations 0.0344 ->
+    # 0.0349 m). On the first 2,000 scans of each log, gated over +-2 scans at 10 / 20 / 30 sigma: aces 0/0/0,
+    # fr-clinic 0/0/0, intel 3/1/0, mit-csail 23/5/1, fr079 146/111/75, and fr079's worst 400-scan stretch of
+    # the fused chain (0.160 ungated) 0.017 / 0.020 / 0.108. At 10 sigma the whole Intel log gated 17 and its
+    # stretch 10752-11271 broke (map quality 0.041 / 0.549); at 20: 0.0105 / 0.045. The increment itself must
+    # also lie beyond half the gate: a window holding a recovered scan's jump gated two good ACES increments
+    # (scans 2943, 2948 of the first 3,000: the localisation test's map moved, 8 -> 11 cm median); with it,
+    # on the first 2,000 scans: aces 0, fr-clinic 0, intel 0, mit-csail 5, fr079 91 (worst stretch 0.037)
+    wheel_gate_sigmas: Num = 20.0
+    wheel_gate_window_scans: Int = 2
 
 
 @typed_config

@@ -170,13 +170,23 @@ class MapQualityConfig:
     ray_margin_m: Num = 0.30
     own_wall_cells: Int = 2  # cells around a scan's own endpoints where its rays clear nothing
     max_ray_m: Num = 30.0  # longer rays are skipped: at 1-deg beams they are 0.5 m apart, a sparse test
+    # ... and so are rays whose beam, one beam step wide, spans more than this many cells (the log's own beam
+    # step: 11.5 m at 1 deg, 23 m at 0.5 deg): a beam returns the nearest thing in its footprint, so its centre
+    # line claims free space its edge may have hit. The good maps' conflict fraction comes from those rays:
+    # ACES 0.045 at 30 m, 0.025 at 10 m; fr-clinic (median range 11.5 m) 0.064 -> 0.015; fr079 broken by its
+    # wheels 0.120 -> 0.102, fixed 0.021 -> 0.019 (all scans of the final maps, bench/suites/mapping2d.py)
+    max_ray_footprint_cells: Num = 2.0
     min_free_rays: Int = 2  # a cell seen through once may be a person walking by
     # a cell counts as free when this many times more rays crossed it than ended in it: glass, railings and
     # chairs are hit by some rays and seen through by others (ACES good map: 12% of the points at 1, 4.6% at 4)
     free_to_hit_ratio: Num = 4.0
     max_scans: Int = 1500  # the scans checked, evenly spread over the keyframes (bounds the time)
     window_scans: Int = 50  # consecutive checked scans in a window (a stretch of a few metres)
-    # the map is flagged poor above these; measured with the defaults (bench/suites/mapping2d.py): the good maps of
-    # all five Freiburg logs stay below them, a map broken by one injected wrong loop goes above
+    # the map is flagged poor above these. Measured with the defaults (bench/suites/mapping2d.py, rays as long as
+    # the beams allow): the good maps, whole log / worst window: aces 0.030 / 0.098, intel 0.010 / 0.048, fr079
+    # 0.021 / 0.107, mit-csail 0.013 / 0.064, fr-clinic 0.017 / 0.080. Broken ones: ACES's first 3,000 scans
+    # with a wrong loop forced in 0.041 / 0.191 (good: 0.024 / 0.078), fr079 fused with its backward-counting
+    # wheels 0.11 / 0.35, intel with the wheel gate at 10 sigma 0.041 / 0.549. The window limit lies between
+    # the worst good window (0.107) and the mildest broken one (0.191)
     max_conflict_fraction: Num = 0.05
-    max_window_conflict_fraction: Num = 0.20
+    max_window_conflict_fraction: Num = 0.15
