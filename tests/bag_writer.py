@@ -63,3 +63,41 @@ def write_bag(path, kind: str, scans, traj, compression: str | None = None):
         q = traj.quaternions("xyzw")
         for t, p, qq in zip(traj.timestamps, traj.positions, q):
             w.write(codo, int(t * 1e9), ser(_odometry(ts, float(t), {"p": p, "q": qq}), "nav_msgs/msg/Odometry"))
+
+
+def _laser_scan(ts, t: float, ranges, angle_min: float, angle_increment: float, range_max: float):
+    LS = ts.types["sensor_msgs/msg/LaserScan"]
+    r = np.asarray(ranges, "<f4")
+    return LS(header=_header(ts, t, "laser"), angle_min=angle_min, angle_max=angle_min + angle_increment * (len(r) - 1),
+              angle_increment=angle_increment, time_increment=0.0, scan_time=0.0, range_min=0.0,
+              range_max=range_max, ranges=r, intensities=np.zeros(0, "<f4"))
+
+
+def write_laser_bag(path, kind: str, log, odometry: bool = True, range_max: float = 80.0):
+    """A 2D laser log (mapfuse.mapping.sources.carmen.LaserLog) as LaserScan (+ Odometry at the scan stamps)."""
+    from mapfuse.core import transforms as tf
+
+    ros1 = kind == "ros1"
+    ts = _typestore(ros1)
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        writer = Writer(path, version=9, storage_plugin=StoragePlugin[kind.upper()])
+    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    with writer as w:
+        cscan = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=ts)
+        codo = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts) if odometry else None
+        for i, t in enumerate(log.stamps):
+            a = log.scan_angles(i)
+            r = np.where(log.ranges[i] > 0, log.ranges[i], np.inf)  # no return: inf, as ROS drivers write it
+            w.write(cscan, int(t * 1e9), ser(_laser_scan(ts, float(t), r, float(a[0]), float(a[1] - a[0]), range_max),
+                                             "sensor_msgs/msg/LaserScan"))
+            if odometry:
+                x, y, yaw = log.odometry[i]
+                q = tf.matrix_to_quat(tf.euler_zyx_to_matrix(0.0, 0.0, yaw), "xyzw")
+                w.write(codo, int(t * 1e9), ser(_odometry(ts, float(t), {"p": [x, y, 0.0], "q": q}),
+                                                "nav_msgs/msg/Odometry"))

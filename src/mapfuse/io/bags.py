@@ -1,6 +1,7 @@
 """ROS 1 bags and ROS 2 bags (SQLite or MCAP storage, a folder with metadata.yaml) read with ``rosbags``
-(pure Python): sensor_msgs/PointCloud2 topics as clouds, nav_msgs/Odometry, geometry_msgs/PoseStamped and
-PoseWithCovarianceStamped topics as trajectories (stamps from the message headers).
+(pure Python): sensor_msgs/PointCloud2 topics as clouds, sensor_msgs/LaserScan topics as 2D scans,
+nav_msgs/Odometry, geometry_msgs/PoseStamped and PoseWithCovarianceStamped topics as trajectories (stamps from
+the message headers).
 
 A PointCloud2 is checked before it is viewed as an array: its data length against height x row_step, its
 row_step against width x point_step, and every field against the point step. Every compressed chunk
@@ -11,6 +12,7 @@ it (``ReaderLimits.max_bag_expansion``) and decompressed with a decoder that sto
 from __future__ import annotations
 
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ from mapfuse.io.bounded import COMPRESSIONS, ChunkSizeError, decompress_exact
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 
 CLOUD_TYPES = ("sensor_msgs/msg/PointCloud2",)
+SCAN_TYPES = ("sensor_msgs/msg/LaserScan",)
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 # sensor_msgs/PointField datatypes
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -260,6 +263,62 @@ def read_bag_clouds(path: str | Path, topic: str | None = None) -> list[tuple[fl
     if not out:
         raise FileFormatError(f"{path}: the PointCloud2 topic holds no valid points")
     return out
+
+
+def bag_message_types(path: str | Path) -> set[str]:
+    """The message types a bag's topics carry (an unreadable bag raises FileFormatError)."""
+    path = Path(path)
+    try:
+        with _open(path) as reader:
+            return {c.msgtype for c in reader.connections}
+    except (FileFormatError, InputError):
+        raise
+    except Exception as exc:
+        raise FileFormatError(f"{path}: cannot read the bag ({type(exc).__name__}: {str(exc)[:160]})") from None
+
+
+@dataclass
+class LaserScans:
+    """A LaserScan topic: per scan its header stamp, first bearing, bearing step and ranges (N, beams; shorter
+    scans padded with 0; a reading outside [range_min, range_max] or not finite is 0: no return)."""
+
+    topic: str
+    stamps: np.ndarray
+    angle_min: np.ndarray
+    angle_increment: np.ndarray
+    ranges: np.ndarray
+
+
+def read_bag_scans(path: str | Path, topic: str | None = None) -> LaserScans:
+    path = Path(path)
+    stamps, a0, da, rows = [], [], [], []
+    try:
+        with _open(path) as reader:
+            conns = _pick(reader, path, topic, SCAN_TYPES)
+            for conn, _, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                r = np.asarray(msg.ranges, dtype=np.float64)
+                lo, hi = float(msg.range_min), float(msg.range_max)
+                r = np.where(np.isfinite(r) & (r >= lo) & (r <= hi) & (r > 0), r, 0.0)
+                if not (np.isfinite(msg.angle_min) and np.isfinite(msg.angle_increment) and msg.angle_increment > 0):
+                    raise FileFormatError(f"{path}:{conn.topic}: scan {len(rows)} has angle_min {msg.angle_min} and "
+                                          f"angle_increment {msg.angle_increment} (a positive step is needed)")
+                stamps.append(_stamp(msg.header))
+                a0.append(float(msg.angle_min))
+                da.append(float(msg.angle_increment))
+                rows.append(r)
+            name = conns[0].topic
+    except (FileFormatError, InputError):
+        raise
+    except Exception as exc:
+        raise FileFormatError(f"{path}: cannot read the bag ({type(exc).__name__}: {str(exc)[:160]})") from None
+    if len(rows) < 2:
+        raise FileFormatError(f"{path}: the LaserScan topic holds {len(rows)} scan(s); mapping needs at least 2")
+    beams = max(len(r) for r in rows)
+    ranges = np.zeros((len(rows), beams))
+    for i, r in enumerate(rows):
+        ranges[i, :len(r)] = r
+    return LaserScans(name, np.asarray(stamps), np.asarray(a0), np.asarray(da), ranges)
 
 
 def read_bag_cloud(path: str | Path, topic: str | None = None) -> PointCloud:

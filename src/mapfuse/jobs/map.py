@@ -1,7 +1,7 @@
 """`mapfuse map` as one library call: a scan sequence in, an output set (trajectory, map, pose graph, loops,
 metrics, report, config) out.
 
-A CARMEN laser log goes through the 2D mapper; a folder or glob of clouds, an RGB-D folder, a EuRoC folder or
+A CARMEN laser log or a bag with a LaserScan topic goes through the 2D mapper; a folder or glob of clouds, an RGB-D folder, a EuRoC folder or
 stereo image globs go through the 3D mapper (:func:`mapfuse.mapping.sources.open.open_sequence` decides which
 reader). The output folder is checked before any work and written as a whole set, or not at all.
 """
@@ -16,6 +16,7 @@ import numpy as np
 from mapfuse.core.errors import InputError
 from mapfuse.jobs.progress import Progress, Report, silent_progress, silent_report
 from mapfuse.mapping.config import MapConfig
+from mapfuse.mapping.sources.laser_bags import is_laser_bag
 from mapfuse.mapping.sources.open import SequenceInputs, is_log, open_sequence
 
 
@@ -72,7 +73,7 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
     if not req.scans:
         raise InputError("nothing to map: give SCANS or --left / --right stereo pairs")
     src = Path(req.scans)
-    if not is_log(src):
+    if not (is_log(src) or is_laser_bag(src)):
         if not src.exists() and not any(ch in req.scans for ch in "*?["):
             raise InputError(f"{src}: no such file or folder")
         if src.is_file():
@@ -85,11 +86,12 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
 
 
 def _read_log(req: MapRequest, cfg: MapConfig, src: Path):
+    from mapfuse.mapping.sources.laser_bags import read_laser_bag
     from mapfuse.mapping.sources.sequences import read_carmen
 
     if req.sequence.calib or req.sequence.calib_right:
         raise InputError("--calib is for stereo pairs; a 2D laser log needs none")
-    log_ = read_carmen(src)
+    log_ = read_laser_bag(src) if is_laser_bag(src) else read_carmen(src)
     if req.max_scans:
         if req.max_scans < 2:
             raise InputError("--max-scans must be at least 2")
