@@ -1,6 +1,6 @@
 """`mapfuse map SCANS -o OUT`: build a trajectory and a map from a sequence of scans.
 
-SCANS is a CARMEN 2D laser log, a folder or glob of 3D clouds (KITTI .bin, PCD, PLY, LAS/LAZ, NPY; name
+SCANS is a CARMEN 2D laser log or a ROS bag with a LaserScan topic (2D), a folder or glob of 3D clouds (KITTI .bin, PCD, PLY, LAS/LAZ, NPY; name
 order; stamps from times.txt / --times or numeric names), an RGB-D folder (depth/ + rgb/ or color/,
 TUM associations.txt optional; needs --intrinsics and --depth-scale), or a EuRoC mav0 folder (cam0/ +
 cam1/ stereo pairs with data.csv and sensor.yaml). Stereo pairs also come as --left GLOB --right GLOB
@@ -10,6 +10,8 @@ Examples:
   mapfuse map ../shared/data/laser2d_radish_freiburg_slam_eval/aces.clf.bz2 -o out/aces \\
       --relations ../shared/data/laser2d_radish_freiburg_slam_eval/aces.relations
   mapfuse map intel.clf.bz2 -o out/intel --no-loops --max-scans 2000
+  mapfuse map run.bag -o out/run                       (sensor_msgs/LaserScan + nav_msgs/Odometry)
+  mapfuse map 'scans/*.pcd' --as-2d -o out/scans2d     (3D scans through the 2D mapper)
   mapfuse map 'kitti/00/velodyne/*.bin' -o out/kitti00 --times kitti/00/times.txt
   mapfuse map ../shared/data/rgbd_5frames_slambook2 -o out/rgbd --intrinsics 518 519 325.5 253.5 \\
       --depth-scale 1000
