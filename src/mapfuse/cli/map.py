@@ -1,7 +1,7 @@
 """`mapfuse map SCANS -o OUT`: build a trajectory and a map from a sequence of scans.
 
-SCANS is a CARMEN 2D laser log or a ROS bag with a LaserScan topic (2D), a folder or glob of 3D clouds (KITTI .bin, PCD, PLY, LAS/LAZ, NPY; name
-order; stamps from times.txt / --times or numeric names), an RGB-D folder (depth/ + rgb/ or color/,
+SCANS is a CARMEN 2D laser log or a ROS bag with a LaserScan topic (2D), a folder or glob of 3D
+clouds (KITTI .bin, PCD, PLY, LAS/LAZ, NPY; name order; stamps from times.txt / --times or numeric names), an RGB-D folder (depth/ + rgb/ or color/,
 TUM associations.txt optional; needs --intrinsics and --depth-scale), or a EuRoC mav0 folder (cam0/ +
 cam1/ stereo pairs with data.csv and sensor.yaml). Stereo pairs also come as --left GLOB --right GLOB
 --calib FILE without SCANS. Clouds with colour (RGB-D, stereo, coloured PLY / LAS) give a coloured map.
