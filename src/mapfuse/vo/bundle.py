@@ -56,6 +56,27 @@ def _huber_cost(res, huber):
 
 
 @numba.njit(cache=True)
+def _observe(T, X, u, v, K, huber):
+    """One observation: camera coordinates, pixel residual, Huber weight and d(u, v)/d(x, z), d(v)/d(y, z)."""
+    fx, fy = K[0, 0], K[1, 1]
+    x, y, z = _to_camera(T, X)
+    r0 = fx * x / z + K[0, 2] - u
+    r1 = fy * y / z + K[1, 2] - v
+    n = np.sqrt(r0 * r0 + r1 * r1)
+    w = 1.0 if n <= huber else huber / n
+    return x, y, z, r0, r1, w, fx / z, -fx * x / (z * z), fy / z, -fy * y / (z * z)
+
+
+@numba.njit(cache=True)
+def _pose_jacobian(Jc, x, y, z, a00, a02, a11, a12):
+    """d(u, v)/d(pose) into Jc (2 x 6): dPc/d(omega) = -[Pc]x, dPc/dv = I."""
+    Jc[0, 0], Jc[0, 1], Jc[0, 2] = a02 * y, a00 * z - a02 * x, -a00 * y
+    Jc[1, 0], Jc[1, 1], Jc[1, 2] = -a11 * z + a12 * y, -a12 * x, a11 * x
+    Jc[0, 3], Jc[0, 4], Jc[0, 5] = a00, 0.0, a02
+    Jc[1, 3], Jc[1, 4], Jc[1, 5] = 0.0, a11, a12
+
+
+@numba.njit(cache=True)
 def _linearize(poses, points, cam, pt, uv, K, free_idx, nf, huber):
     """Gauss-Newton blocks: U (cameras), V (points), W per observation, gradients; Huber-weighted."""
     O, P = len(cam), len(points)
@@ -64,24 +85,12 @@ def _linearize(poses, points, cam, pt, uv, K, free_idx, nf, huber):
     V = np.zeros((P, 3, 3))
     gp = np.zeros((P, 3))
     W = np.zeros((O, 6, 3))
-    fx, fy = K[0, 0], K[1, 1]
     Jc = np.zeros((2, 6))
     Jp = np.zeros((2, 3))
     for o in range(O):
         T = poses[cam[o]]
-        x, y, z = _to_camera(T, points[pt[o]])
-        r0 = fx * x / z + K[0, 2] - uv[o, 0]
-        r1 = fy * y / z + K[1, 2] - uv[o, 1]
-        n = np.sqrt(r0 * r0 + r1 * r1)
-        w = 1.0 if n <= huber else huber / n
-        # d(u, v)/d(x, y, z)
-        a00, a02 = fx / z, -fx * x / (z * z)
-        a11, a12 = fy / z, -fy * y / (z * z)
-        # pose part: dPc/d(omega) = -[Pc]x, dPc/dv = I
-        Jc[0, 0], Jc[0, 1], Jc[0, 2] = a02 * y, a00 * z - a02 * x, -a00 * y
-        Jc[1, 0], Jc[1, 1], Jc[1, 2] = -a11 * z + a12 * y, -a12 * x, a11 * x
-        Jc[0, 3], Jc[0, 4], Jc[0, 5] = a00, 0.0, a02
-        Jc[1, 3], Jc[1, 4], Jc[1, 5] = 0.0, a11, a12
+        x, y, z, r0, r1, w, a00, a02, a11, a12 = _observe(T, points[pt[o]], uv[o, 0], uv[o, 1], K, huber)
+        _pose_jacobian(Jc, x, y, z, a00, a02, a11, a12)
         for j in range(3):  # point part: dPc/dX = R
             Jp[0, j] = a00 * T[0, j] + a02 * T[2, j]
             Jp[1, j] = a11 * T[1, j] + a12 * T[2, j]
@@ -172,17 +181,11 @@ def _intrinsic_blocks(poses, points, cam, pt, uv, K, Ji, free_idx, nf, huber):
     Jc = np.zeros((2, 6))
     for o in range(O):
         T = poses[cam[o]]
-        x, y, z = _to_camera(T, points[pt[o]])
-        r0 = fx * x / z + K[0, 2] - uv[o, 0]
-        r1 = fy * y / z + K[1, 2] - uv[o, 1]
-        n = np.sqrt(r0 * r0 + r1 * r1)
-        w = 1.0 if n <= huber else huber / n
+        x, y, z, r0, r1, w, a00, a02, a11, a12 = _observe(T, points[pt[o]], uv[o, 0], uv[o, 1], K, huber)
         if given:
             jf0, jf1 = Ji[o, 0], Ji[o, 1]
         else:
             jf0, jf1 = fx * x / z, fy * y / z  # d(u, v) / d(focal scale)
-        a00, a02 = fx / z, -fx * x / (z * z)
-        a11, a12 = fy / z, -fy * y / (z * z)
         U_ff += w * (jf0 * jf0 + jf1 * jf1)
         g_f += w * (jf0 * r0 + jf1 * r1)
         p = pt[o]
@@ -190,10 +193,7 @@ def _intrinsic_blocks(poses, points, cam, pt, uv, K, Ji, free_idx, nf, huber):
             W_fp[p, j] += w * (jf0 * (a00 * T[0, j] + a02 * T[2, j]) + jf1 * (a11 * T[1, j] + a12 * T[2, j]))
         c = free_idx[cam[o]]
         if c >= 0:
-            Jc[0, 0], Jc[0, 1], Jc[0, 2] = a02 * y, a00 * z - a02 * x, -a00 * y
-            Jc[1, 0], Jc[1, 1], Jc[1, 2] = -a11 * z + a12 * y, -a12 * x, a11 * x
-            Jc[0, 3], Jc[0, 4], Jc[0, 5] = a00, 0.0, a02
-            Jc[1, 3], Jc[1, 4], Jc[1, 5] = 0.0, a11, a12
+            _pose_jacobian(Jc, x, y, z, a00, a02, a11, a12)
             for i in range(6):
                 U_cf[c, i] += w * (Jc[0, i] * jf0 + Jc[1, i] * jf1)
     return U_cf, U_ff, g_f, W_fp
