@@ -12,7 +12,8 @@ from bag_writer import write_laser_bag
 
 from mapfuse.cli.main import main
 from mapfuse.io import read_trajectory
-from mapfuse.mapping.sources.laser_bags import is_laser_bag, read_laser_bag
+from mapfuse.mapping.sources.laser_bags import read_laser_bag
+from mapfuse.mapping.sources.open import is_2d_log
 from mapfuse.mapping.sources.sequences import read_carmen
 
 LOGS = "laser2d_radish_freiburg_slam_eval"
@@ -27,7 +28,7 @@ def aces300(data_dir):
 def test_laser_scans_and_odometry_come_back_from_a_bag(aces300, tmp_path, kind):
     path = tmp_path / ("aces.bag" if kind == "ros1" else "aces_bag")
     write_laser_bag(path, kind, aces300)
-    assert is_laser_bag(path)
+    assert is_2d_log(path)
     log = read_laser_bag(path)
     assert log.ranges.shape == aces300.ranges.shape and log.kind == "LaserScan"
     assert np.allclose(log.ranges, aces300.ranges, atol=1e-5)  # float32 in the message
@@ -36,6 +37,21 @@ def test_laser_scans_and_odometry_come_back_from_a_bag(aces300, tmp_path, kind):
     bare = tmp_path / "bare.bag"
     write_laser_bag(bare, "ros1", aces300, odometry=False)
     assert read_laser_bag(bare).odometry is None
+
+
+def test_a_bag_without_laser_scans_is_refused_naming_its_topics(data_dir, tmp_path, capsys):
+    from bag_writer import write_bag
+
+    from mapfuse.core.cloud import PointCloud
+    from mapfuse.core.trajectory import Trajectory
+
+    cloud = PointCloud(np.random.default_rng(0).normal(size=(100, 3)), intensity=np.zeros(100))
+    traj = Trajectory(np.array([0.0, 0.1]), np.tile(np.eye(4), (2, 1, 1)))
+    write_bag(tmp_path / "points.bag", "ros1", [(0.0, cloud), (0.1, cloud)], traj)
+    assert main(["map", str(tmp_path / "points.bag"), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sensor_msgs/msg/LaserScan" in err[0] and "/velodyne_points" in err[0]
+    assert not (tmp_path / "out").exists()
 
 
 def test_map_a_laser_bag(data_dir, aces300, tmp_path):

@@ -265,18 +265,6 @@ def read_bag_clouds(path: str | Path, topic: str | None = None) -> list[tuple[fl
     return out
 
 
-def bag_message_types(path: str | Path) -> set[str]:
-    """The message types a bag's topics carry (an unreadable bag raises FileFormatError)."""
-    path = Path(path)
-    try:
-        with _open(path) as reader:
-            return {c.msgtype for c in reader.connections}
-    except (FileFormatError, InputError):
-        raise
-    except Exception as exc:
-        raise FileFormatError(f"{path}: cannot read the bag ({type(exc).__name__}: {str(exc)[:160]})") from None
-
-
 @dataclass
 class LaserScans:
     """A LaserScan topic: per scan its header stamp, first bearing, bearing step and ranges (N, beams; shorter
@@ -289,36 +277,45 @@ class LaserScans:
     ranges: np.ndarray
 
 
-def read_bag_scans(path: str | Path, topic: str | None = None) -> LaserScans:
+def read_bag_laser(path: str | Path, scan_topic: str | None = None,
+                   pose_topic: str | None = None) -> tuple[LaserScans, Trajectory | None]:
+    """The LaserScan topic and, when the bag has one, its odometry / pose topic, in one pass over the bag."""
     path = Path(path)
-    stamps, a0, da, rows = [], [], [], []
+    scans: list[tuple[float, float, float, np.ndarray]] = []
+    stamps, rows = [], []
     try:
         with _open(path) as reader:
-            conns = _pick(reader, path, topic, SCAN_TYPES)
-            for conn, _, raw in reader.messages(connections=conns):
+            scan_conns = _pick(reader, path, scan_topic, SCAN_TYPES)
+            has_poses = pose_topic is not None or any(c.msgtype in POSE_TYPES for c in reader.connections)
+            pose_conns = _pick(reader, path, pose_topic, POSE_TYPES) if has_poses else []
+            for conn, _, raw in reader.messages(connections=scan_conns + pose_conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-                r = np.asarray(msg.ranges, dtype=np.float64)
-                lo, hi = float(msg.range_min), float(msg.range_max)
-                r = np.where(np.isfinite(r) & (r >= lo) & (r <= hi) & (r > 0), r, 0.0)
-                if not (np.isfinite(msg.angle_min) and np.isfinite(msg.angle_increment) and msg.angle_increment > 0):
-                    raise FileFormatError(f"{path}:{conn.topic}: scan {len(rows)} has angle_min {msg.angle_min} and "
-                                          f"angle_increment {msg.angle_increment} (a positive step is needed)")
-                stamps.append(_stamp(msg.header))
-                a0.append(float(msg.angle_min))
-                da.append(float(msg.angle_increment))
-                rows.append(r)
-            name = conns[0].topic
+                if conn.msgtype in SCAN_TYPES:
+                    scans.append(_scan_row(path, conn.topic, len(scans), msg))
+                else:
+                    stamps.append(_stamp(msg.header))
+                    rows.append(_pose_row(msg, conn.msgtype))
     except (FileFormatError, InputError):
         raise
     except Exception as exc:
         raise FileFormatError(f"{path}: cannot read the bag ({type(exc).__name__}: {str(exc)[:160]})") from None
-    if len(rows) < 2:
-        raise FileFormatError(f"{path}: the LaserScan topic holds {len(rows)} scan(s); mapping needs at least 2")
-    beams = max(len(r) for r in rows)
-    ranges = np.zeros((len(rows), beams))
-    for i, r in enumerate(rows):
+    if len(scans) < 2:
+        raise FileFormatError(f"{path}: the LaserScan topic holds {len(scans)} scan(s); mapping needs at least 2")
+    ranges = np.zeros((len(scans), max(len(r[3]) for r in scans)))
+    for i, (*_, r) in enumerate(scans):
         ranges[i, :len(r)] = r
-    return LaserScans(name, np.asarray(stamps), np.asarray(a0), np.asarray(da), ranges)
+    laser = LaserScans(scan_conns[0].topic, *(np.array([r[k] for r in scans]) for k in range(3)), ranges)
+    return laser, (_trajectory(path, stamps, rows) if pose_conns else None)
+
+
+def _scan_row(path: Path, topic: str, index: int, msg) -> tuple[float, float, float, np.ndarray]:
+    r = np.asarray(msg.ranges, dtype=np.float64)
+    lo, hi = float(msg.range_min), float(msg.range_max)
+    if not (np.isfinite(msg.angle_min) and np.isfinite(msg.angle_increment) and msg.angle_increment > 0):
+        raise FileFormatError(f"{path}:{topic}: scan {index} has angle_min {msg.angle_min} and angle_increment "
+                              f"{msg.angle_increment} (a positive step is needed)")
+    r = np.where(np.isfinite(r) & (r >= lo) & (r <= hi) & (r > 0), r, 0.0)
+    return _stamp(msg.header), float(msg.angle_min), float(msg.angle_increment), r
 
 
 def read_bag_cloud(path: str | Path, topic: str | None = None) -> PointCloud:
@@ -331,8 +328,6 @@ def read_bag_cloud(path: str | Path, topic: str | None = None) -> PointCloud:
 
 def read_bag_trajectory(path: str | Path, topic: str | None = None) -> Trajectory:
     """Odometry / PoseStamped / PoseWithCovarianceStamped poses of one topic (quaternions checked to 1 %)."""
-    from mapfuse.io.trajectories import quaternion_tolerance
-
     path = Path(path)
     stamps, rows = [], []
     try:
@@ -340,14 +335,24 @@ def read_bag_trajectory(path: str | Path, topic: str | None = None) -> Trajector
             conns = _pick(reader, path, topic, POSE_TYPES)
             for conn, _, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-                pose = msg.pose.pose if conn.msgtype != "geometry_msgs/msg/PoseStamped" else msg.pose
-                p, q = pose.position, pose.orientation
                 stamps.append(_stamp(msg.header))
-                rows.append([p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+                rows.append(_pose_row(msg, conn.msgtype))
     except (FileFormatError, InputError):
         raise
     except Exception as exc:
         raise FileFormatError(f"{path}: cannot read the bag ({type(exc).__name__}: {str(exc)[:160]})") from None
+    return _trajectory(path, stamps, rows)
+
+
+def _pose_row(msg, msgtype: str) -> list[float]:
+    pose = msg.pose.pose if msgtype != "geometry_msgs/msg/PoseStamped" else msg.pose
+    p, q = pose.position, pose.orientation
+    return [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
+
+
+def _trajectory(path: Path, stamps: list, rows: list) -> Trajectory:
+    from mapfuse.io.trajectories import quaternion_tolerance
+
     if not rows:
         raise FileFormatError(f"{path}: the pose topic holds no messages")
     table = np.asarray(rows, dtype=np.float64)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mapfuse.core.errors import InputError
 from mapfuse.jobs.progress import Progress, Report, silent_progress, silent_report
-from mapfuse.mapping.sources.open import SequenceInputs, is_log, open_sequence
+from mapfuse.mapping.sources.open import SequenceInputs, is_2d_log, open_sequence
 
 # numpy is imported inside the functions: `mapfuse localize --help` reads this tuple
 LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d")
@@ -61,9 +61,7 @@ def run_localize(req: LocalizeRequest, progress: Progress = silent_progress,
         return _localize_3d(req, progress, report)
     if not req.scans:
         raise InputError("nothing to localise: give SCANS or --left / --right stereo pairs")
-    from mapfuse.mapping.sources.laser_bags import is_laser_bag
-
-    if not (is_log(Path(req.scans)) or is_laser_bag(Path(req.scans))):
+    if not is_2d_log(Path(req.scans)):
         return _localize_3d(req, progress, report)
     return _localize_2d(req)
 
@@ -72,11 +70,12 @@ def _localize_2d(req: LocalizeRequest) -> LocalizeRun:
     import numpy as np
 
     from mapfuse.io import read_cloud
+    from mapfuse.io.bags import is_bag
     from mapfuse.io.outputs import OutputSet
     from mapfuse.mapping.config import from_dict
     from mapfuse.mapping.planar.config import Odometry2DConfig
     from mapfuse.mapping.planar.localize import localize_log
-    from mapfuse.mapping.sources.laser_bags import is_laser_bag, read_laser_bag
+    from mapfuse.mapping.sources.laser_bags import read_laser_bag
     from mapfuse.mapping.sources.sequences import read_carmen
 
     s = req.sequence
@@ -87,7 +86,7 @@ def _localize_2d(req: LocalizeRequest) -> LocalizeRun:
     if req.initial is not None and len(req.initial) != 3:
         raise InputError(f"--initial for a 2D log is X Y YAW, got {len(req.initial)} values")
     cfg = from_dict(Odometry2DConfig, req.config)
-    log_ = read_laser_bag(req.scans) if is_laser_bag(Path(req.scans)) else read_carmen(req.scans)
+    log_ = read_laser_bag(req.scans) if is_bag(req.scans) else read_carmen(req.scans)
     if req.max_scans:
         if req.max_scans < 1:
             raise InputError("--max-scans must be positive")

@@ -16,8 +16,7 @@ import numpy as np
 from mapfuse.core.errors import InputError
 from mapfuse.jobs.progress import Progress, Report, silent_progress, silent_report
 from mapfuse.mapping.config import MapConfig
-from mapfuse.mapping.sources.laser_bags import is_laser_bag
-from mapfuse.mapping.sources.open import SequenceInputs, is_log, open_sequence
+from mapfuse.mapping.sources.open import SequenceInputs, is_2d_log, open_sequence
 
 
 @dataclass
@@ -73,7 +72,7 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
     if not req.scans:
         raise InputError("nothing to map: give SCANS or --left / --right stereo pairs")
     src = Path(req.scans)
-    if not (is_log(src) or is_laser_bag(src)):
+    if not is_2d_log(src):
         if not src.exists() and not any(ch in req.scans for ch in "*?["):
             raise InputError(f"{src}: no such file or folder")
         if src.is_file():
@@ -86,12 +85,13 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
 
 
 def _read_log(req: MapRequest, cfg: MapConfig, src: Path):
+    from mapfuse.io.bags import is_bag
     from mapfuse.mapping.sources.laser_bags import read_laser_bag
     from mapfuse.mapping.sources.sequences import read_carmen
 
     if req.sequence.calib or req.sequence.calib_right:
         raise InputError("--calib is for stereo pairs; a 2D laser log needs none")
-    log_ = read_laser_bag(src) if is_laser_bag(src) else read_carmen(src)
+    log_ = read_laser_bag(src) if is_bag(src) else read_carmen(src)
     if req.max_scans:
         if req.max_scans < 2:
             raise InputError("--max-scans must be at least 2")

@@ -19,6 +19,13 @@ def is_log(path: Path) -> bool:
     return path.is_file() and name.endswith(LOG_SUFFIXES)
 
 
+def is_2d_log(path: Path) -> bool:
+    """A 2D laser log: a CARMEN file, or a ROS bag (its LaserScan topic; a bag without one is refused when read)."""
+    from mapfuse.io.bags import is_bag
+
+    return is_log(path) or is_bag(path)
+
+
 @dataclass
 class SequenceInputs:
     """Where a 3D sequence comes from: ``scans`` (a folder or glob of clouds, an RGB-D folder, a EuRoC mav0
