@@ -8,7 +8,6 @@ import logging
 import sys
 from pathlib import Path
 
-from mapfuse.core.errors import InputError
 from mapfuse.io.atomic import write_text
 
 
@@ -20,16 +19,9 @@ def write_json(path: str | Path, data: dict) -> None:
 
 def load_yaml(path: str | Path | None) -> dict:
     """A YAML config as a dict: size, nesting depth and aliases capped (mapfuse.io.safe_yaml)."""
-    if path is None:
-        return {}
-    from mapfuse.io.safe_yaml import load_yaml_file
+    from mapfuse.io.safe_yaml import load_config_file
 
-    data = load_yaml_file(path)
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: the config must be a mapping of keys to values")
-    return data
+    return load_config_file(path)
 
 
 # exit codes of every command (documented in `mapfuse --help` and the README)

@@ -23,7 +23,6 @@ import argparse
 from mapfuse.cli.common import (  # 0 / -1 ran on everything
     add_camera_inputs,
     bars,
-    load_yaml,
     nonnegative_float,
     positive_int,
     status,
@@ -57,7 +56,6 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mapfuse.io.outputs import OutputSet
     from mapfuse.jobs.localize import LocalizeRequest, run_localize
     from mapfuse.mapping.sources.open import SequenceInputs
 
@@ -66,8 +64,6 @@ def run(args: argparse.Namespace) -> int:
     req = LocalizeRequest(args.scans, args.map, args.output, config_file=args.config, initial=args.initial,
                           search_radius=args.search_radius, max_scans=args.max_scans, ground_truth=args.ground_truth,
                           overwrite=args.overwrite, sequence=seq)
-    OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite).check()  # before reading the config
-    req.config = load_yaml(args.config)
     run = run_localize(req, bars(args.no_progress, "scan"), status)
     m = run.metrics
     if run.dimensions == 2:

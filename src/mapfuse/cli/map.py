@@ -28,7 +28,6 @@ from mapfuse.cli.common import (
     EXIT_UNRELIABLE,
     add_camera_inputs,
     bars,
-    load_yaml,
     ranged,  # --max-scans: 0 was falsy and mapped every scan
     status,
 )
@@ -66,7 +65,6 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapfuse.jobs.map import MapRequest, run_map
-    from mapfuse.mapping.config import MapConfig, from_dict
     from mapfuse.mapping.sources.open import SequenceInputs
 
     seq = SequenceInputs(None, getattr(args, "times", None), getattr(args, "intrinsics", None),
@@ -77,10 +75,6 @@ def run(args: argparse.Namespace) -> int:
                      map_format=args.map_format, lod=args.lod, overwrite=args.overwrite,
                      method=getattr(args, "method", None), odometry_prior=getattr(args, "odometry_prior", None),
                      as_2d=args.as_2d, sequence=seq)
-    from mapfuse.io.outputs import OutputSet
-
-    OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite).check()  # before reading the config
-    req.config = from_dict(MapConfig, load_yaml(args.config))
     run = run_map(req, bars(args.no_progress, "scan"), status)
     metrics, extra = run.metrics, run.extra
     t = metrics["time_per_scan"]

@@ -8,7 +8,7 @@ import functools
 import os
 from pathlib import Path
 
-from mapfuse.core.errors import FileFormatError
+from mapfuse.core.errors import FileFormatError, InputError
 from mapfuse.io.limits import DEFAULT_LIMITS, ReaderLimits
 
 
@@ -105,3 +105,15 @@ def load_yaml_file(path: str | os.PathLike, limits: ReaderLimits = DEFAULT_LIMIT
     """A YAML file's content (any type) after the size, depth and alias checks."""
     text = read_text_file(path, what, limits.max_yaml_bytes)
     return safe_load_yaml_text(text, str(path), limits)
+
+
+def load_config_file(path: str | os.PathLike | None) -> dict:
+    """A YAML config as a dict ({} for no file or an empty one); anything but a mapping is refused."""
+    if path is None:
+        return {}
+    data = load_yaml_file(path)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: the config must be a mapping of keys to values")
+    return data

@@ -7,7 +7,7 @@ registration against the whole map, ``initial`` (a TUM line: X Y Z QX QY QZ QW) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from mapfuse.core.errors import InputError
@@ -21,13 +21,13 @@ LOCALIZE_3D_SECTIONS = ("odometry3d", "localize3d", "rgbd", "scans3d", "stereo3d
 @dataclass
 class LocalizeRequest:
     """What to track in which prior map; ``config`` is the YAML as a dict (2D: Odometry2DConfig keys; 3D: the
-    sections in LOCALIZE_3D_SECTIONS)."""
+    sections in LOCALIZE_3D_SECTIONS); None: read from ``config_file``, or the defaults without one."""
 
     scans: str | None
     map: str
     output: str | Path
-    config: dict = field(default_factory=dict)
-    config_file: str | None = None  # where ``config`` was read from: an input the output must not touch
+    config: dict | None = None
+    config_file: str | None = None  # where ``config`` comes from: an input the output must not touch
     initial: list[float] | None = None
     search_radius: float = 0.0
     max_scans: int | None = None
@@ -54,6 +54,10 @@ def run_localize(req: LocalizeRequest, progress: Progress = silent_progress,
     from mapfuse.io.outputs import OutputSet
 
     OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite).check()  # before any work
+    if req.config is None:
+        from mapfuse.io.safe_yaml import load_config_file
+
+        req = replace(req, config=load_config_file(req.config_file))
     s = req.sequence
     if s.left or s.right:
         if req.scans:

@@ -8,6 +8,7 @@ reader). The output folder is checked before any work and written as a whole set
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,12 +22,13 @@ from mapfuse.mapping.sources.open import SequenceInputs, is_2d_log, open_sequenc
 
 @dataclass
 class MapRequest:
-    """What to map and where to write it; ``config`` is the mapping section (defaults when not given)."""
+    """What to map and where to write it; ``config`` is the mapping section (None: read from ``config_file``, or
+    the defaults without one)."""
 
     scans: str | None
     output: str | Path
-    config: MapConfig = field(default_factory=MapConfig)
-    config_file: str | None = None  # where ``config`` was read from: an input the output must not touch
+    config: MapConfig | None = None
+    config_file: str | None = None  # a YAML of the mapping section; an input the output must not touch
     no_loops: bool = False
     max_scans: int | None = None
     relations: str | None = None  # Freiburg relations (2D logs): the relation metric
@@ -61,7 +63,7 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
     from mapfuse.io.outputs import OutputSet
 
     OutputSet(req.output, inputs=req.inputs(), overwrite=req.overwrite).check()  # before any work
-    cfg = req.config
+    cfg = _config(req)
     if req.no_loops:
         cfg.loops2d.enabled = False
     seq_in = req.sequence
@@ -117,6 +119,16 @@ def _open(req: MapRequest, cfg: MapConfig):
             raise InputError("--max-scans must be at least 2")
         seq = seq.subset(req.max_scans)
     return seq, kind
+
+
+def _config(req: MapRequest) -> MapConfig:
+    """The run's own copy: the flags below change it, the caller's config stays as given."""
+    if req.config is not None:
+        return copy.deepcopy(req.config)
+    from mapfuse.io.safe_yaml import load_config_file
+    from mapfuse.mapping.config import from_dict
+
+    return from_dict(MapConfig, load_config_file(req.config_file))
 
 
 def _map_2d(req: MapRequest, cfg: MapConfig, src: Path | None, progress: Progress, report: Report) -> MapRun:
