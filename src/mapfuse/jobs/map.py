@@ -86,6 +86,13 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
     return _map_2d(req, cfg, src, progress, report)
 
 
+def _max_scans(req: MapRequest) -> bool:
+    """Whether the run is cut to the first ``max_scans`` scans (at least 2: a map needs two)."""
+    if req.max_scans is not None and req.max_scans < 2:
+        raise InputError("--max-scans must be at least 2")
+    return bool(req.max_scans)
+
+
 def _read_log(req: MapRequest, cfg: MapConfig, src: Path):
     from mapfuse.io.bags import is_bag
     from mapfuse.mapping.sources.laser_bags import read_laser_bag
@@ -94,9 +101,7 @@ def _read_log(req: MapRequest, cfg: MapConfig, src: Path):
     if req.sequence.calib or req.sequence.calib_right:
         raise InputError("--calib is for stereo pairs; a 2D laser log needs none")
     log_ = read_laser_bag(src) if is_bag(src) else read_carmen(src)
-    if req.max_scans:
-        if req.max_scans < 2:
-            raise InputError("--max-scans must be at least 2")
+    if _max_scans(req):
         log_ = log_.subset(slice(0, req.max_scans))
     return log_
 
@@ -114,9 +119,7 @@ def _open(req: MapRequest, cfg: MapConfig):
     s = req.sequence
     seq, kind = open_sequence(SequenceInputs(req.scans, s.times, s.intrinsics, s.depth_scale, s.left, s.right,
                                              s.calib, s.calib_right), cfg)
-    if req.max_scans:
-        if req.max_scans < 2:
-            raise InputError("--max-scans must be at least 2")
+    if _max_scans(req):
         seq = seq.subset(req.max_scans)
     return seq, kind
 
