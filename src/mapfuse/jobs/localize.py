@@ -159,7 +159,7 @@ def _localize_3d(req: LocalizeRequest, progress: Progress, report: Report) -> Lo
     loc_cfg = from_dict(Localize3DConfig, raw.pop("localize3d", None))
     cfg = from_dict(MapConfig, raw)
     initial = initial_pose_3d(req.initial)
-    seq, kind = open_sequence(SequenceInputs(req.scans, *_sequence_fields(req.sequence)), cfg)
+    seq, kind = open_sequence(replace(req.sequence, scans=req.scans), cfg)
     if req.max_scans:
         if req.max_scans < 1:
             raise InputError("--max-scans must be positive")
@@ -185,6 +185,3 @@ def _localize_3d(req: LocalizeRequest, progress: Progress, report: Report) -> Lo
         metrics = write_localization_3d(tmp, res, seq.stamps, prior.points, config, extra)
     return LocalizeRun(3, Path(req.output), metrics, extra, res.events)
 
-
-def _sequence_fields(s: SequenceInputs) -> tuple:
-    return s.times, s.intrinsics, s.depth_scale, s.left, s.right, s.calib, s.calib_right

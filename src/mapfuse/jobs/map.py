@@ -9,7 +9,7 @@ reader). The output folder is checked before any work and written as a whole set
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +70,7 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
     if seq_in.left or seq_in.right:
         if req.scans:
             raise InputError(f"give SCANS ({req.scans}) or --left / --right stereo pairs, not both")
-        return _map_3d(req, cfg, progress, report)
+        return _map_sequence(req, cfg, progress, report)
     if not req.scans:
         raise InputError("nothing to map: give SCANS or --left / --right stereo pairs")
     src = Path(req.scans)
@@ -80,10 +80,15 @@ def run_map(req: MapRequest, progress: Progress = silent_progress, report: Repor
         if src.is_file():
             raise InputError(f"{src}: a single file is neither a CARMEN log (.clf[.gz|.bz2]) nor a sequence; "
                              "give a folder or a glob of clouds")
-        return _map_3d(req, cfg, progress, report)
+        return _map_sequence(req, cfg, progress, report)
     if req.as_2d:
         raise InputError(f"{src} is a 2D laser log already; --as-2d is for 3D sequences")
     return _map_2d(req, cfg, src, progress, report)
+
+
+def _map_sequence(req: MapRequest, cfg: MapConfig, progress: Progress, report: Report) -> MapRun:
+    """A 3D sequence: through the 3D mapper, or projected to 2D scans through the 2D mapper (--as-2d)."""
+    return _map_2d(req, cfg, None, progress, report) if req.as_2d else _map_3d(req, cfg, progress, report)
 
 
 def _max_scans(req: MapRequest) -> bool:
@@ -93,7 +98,7 @@ def _max_scans(req: MapRequest) -> bool:
     return bool(req.max_scans)
 
 
-def _read_log(req: MapRequest, cfg: MapConfig, src: Path):
+def _read_log(req: MapRequest, src: Path):
     from mapfuse.io.bags import is_bag
     from mapfuse.mapping.sources.laser_bags import read_laser_bag
     from mapfuse.mapping.sources.sequences import read_carmen
@@ -116,9 +121,7 @@ def _projected_log(req: MapRequest, cfg: MapConfig):
 
 
 def _open(req: MapRequest, cfg: MapConfig):
-    s = req.sequence
-    seq, kind = open_sequence(SequenceInputs(req.scans, s.times, s.intrinsics, s.depth_scale, s.left, s.right,
-                                             s.calib, s.calib_right), cfg)
+    seq, kind = open_sequence(replace(req.sequence, scans=req.scans), cfg)
     if _max_scans(req):
         seq = seq.subset(req.max_scans)
     return seq, kind
@@ -141,7 +144,7 @@ def _map_2d(req: MapRequest, cfg: MapConfig, src: Path | None, progress: Progres
     from mapfuse.mapping.planar.outputs import write_results_2d
 
     if src is not None:
-        log_, kind = _read_log(req, cfg, src), "2D laser scans"
+        log_, kind = _read_log(req, src), "2D laser scans"
         report(f"{src.name}: {len(log_)} {log_.kind} scans, {log_.beams} beams")
     else:
         log_, kind = _projected_log(req, cfg)
@@ -164,8 +167,6 @@ def _map_2d(req: MapRequest, cfg: MapConfig, src: Path | None, progress: Progres
 
 
 def _map_3d(req: MapRequest, cfg: MapConfig, progress: Progress, report: Report) -> MapRun:
-    if req.as_2d:
-        return _map_2d(req, cfg, None, progress, report)
     from mapfuse.io.outputs import OutputSet
     from mapfuse.mapping.config import to_dict
     from mapfuse.mapping.scan3d.mapper import map_scans
